@@ -1,0 +1,28 @@
+"""Shared fixtures: the official reference data folder (``../shared/reference``) and small helpers.
+
+Tests that compare with the official implementation read everything from that folder and skip with a
+clear reason only where it is absent (set ``GAGEO_REFERENCE_DIR`` to point elsewhere).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+REFERENCE_DIR = Path(os.environ.get("GAGEO_REFERENCE_DIR", REPO_ROOT.parent / "shared" / "reference"))
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    """The official reference folder; skips the test where it is absent."""
+    if not (REFERENCE_DIR / "vectors" / "README.md").is_file():
+        pytest.skip(f"official reference data not found at {REFERENCE_DIR} (set GAGEO_REFERENCE_DIR)")
+    return REFERENCE_DIR
+
+
+@pytest.fixture(scope="session")
+def vectors_dir(reference_dir: Path) -> Path:
+    return reference_dir / "vectors"
