@@ -1,0 +1,181 @@
+"""Stateless loss terms and box geometry used by the GAGeo criterion, written to agree with the official code.
+
+Each function here is one term of the paper's objective (``research/datasets_metrics.md`` §1.7) or a box
+helper it needs; the criterion (``gageo.losses.criterion``) decides which terms run and how they are
+weighted. Boxes are normalised ``(cx, cy, w, h)`` unless a name says ``xyxy``. Terms that can be masked per
+sample take a boolean ``valid`` [B] and stay connected to the graph (a zero, never a constant) when no
+sample is valid, so DDP never sees unused parameters.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+# Official clamp of the rotation cosine: identical rotations give acos(1 - 1e-7) = 0.0256 deg, not 0.
+ROTATION_COS_EPS = 1e-7
+
+
+def box_cxcywh_to_xyxy(boxes: Tensor) -> Tensor:
+    """(cx, cy, w, h) -> (x1, y1, x2, y2), same units; works on any leading shape."""
+    cx, cy, w, h = boxes.unbind(-1)
+    return torch.stack([cx - 0.5 * w, cy - 0.5 * h, cx + 0.5 * w, cy + 0.5 * h], dim=-1)
+
+
+def box_iou_and_giou(boxes1_xyxy: Tensor, boxes2_xyxy: Tensor) -> tuple[Tensor, Tensor]:
+    """Element-wise IoU and generalised IoU of two aligned sets of xyxy boxes [..., 4] -> ([...], [...]).
+
+    Same arithmetic as DETR's pairwise ``box_iou`` / ``generalized_box_iou`` (no epsilon), taken on the
+    diagonal only, so it matches the official values while costing O(N) instead of O(N^2).
+    """
+    area1 = (boxes1_xyxy[..., 2] - boxes1_xyxy[..., 0]) * (boxes1_xyxy[..., 3] - boxes1_xyxy[..., 1])
+    area2 = (boxes2_xyxy[..., 2] - boxes2_xyxy[..., 0]) * (boxes2_xyxy[..., 3] - boxes2_xyxy[..., 1])
+    lt = torch.max(boxes1_xyxy[..., :2], boxes2_xyxy[..., :2])
+    rb = torch.min(boxes1_xyxy[..., 2:], boxes2_xyxy[..., 2:])
+    wh = (rb - lt).clamp(min=0)
+    inter = wh[..., 0] * wh[..., 1]
+    union = area1 + area2 - inter
+    iou = inter / union
+    enclose_lt = torch.min(boxes1_xyxy[..., :2], boxes2_xyxy[..., :2])
+    enclose_rb = torch.max(boxes1_xyxy[..., 2:], boxes2_xyxy[..., 2:])
+    enclose_wh = (enclose_rb - enclose_lt).clamp(min=0)
+    enclose = enclose_wh[..., 0] * enclose_wh[..., 1]
+    return iou, iou - (enclose - union) / enclose
+
+
+def sanitize_pred_boxes(boxes: Tensor) -> Tensor:
+    """Predicted cxcywh made finite and clamped to [0, 1] (official; NaN -> 0.5)."""
+    return torch.nan_to_num(boxes, nan=0.5, posinf=1.0, neginf=0.0).clamp(0.0, 1.0)
+
+
+def validate_target_boxes(boxes: Tensor, field: str = "target_box") -> Tensor:
+    """Check normalised cxcywh targets (within [-1e-4, 1+1e-4], w and h > 0) and clamp them to [0, 1].
+
+    A bad target is a data bug, so it raises (naming the field and the first bad sample) instead of being
+    silently repaired, as the official criterion does.
+    """
+    boxes = torch.nan_to_num(boxes, nan=0.5, posinf=1.0, neginf=0.0)
+    bad = (boxes < -1e-4).any(-1) | (boxes > 1.0 + 1e-4).any(-1) | (boxes[..., 2:] <= 0).any(-1)
+    if bool(bad.any()):
+        index = int(bad.nonzero()[0, 0])
+        raise ValueError(
+            f"batch[{field!r}][{index}] = {boxes[index].tolist()}: expected normalised (cx, cy, w, h) in [0, 1] "
+            "with w, h > 0; check the dataset's crop / resize box clipping"
+        )
+    return boxes.clamp(0.0, 1.0)
+
+
+def sanitize_class_logits(logits: Tensor) -> Tensor:
+    """Objectness logits made finite (official: NaN -> 0, +-inf -> +-30)."""
+    return torch.nan_to_num(logits, nan=0.0, posinf=30.0, neginf=-30.0)
+
+
+def sigmoid_focal_loss_sum(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
+    """Sigmoid focal loss (RetinaNet), **summed** over all elements; the caller divides by the box count."""
+    prob = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = prob * targets + (1 - prob) * (1 - targets)
+    loss = ce * ((1 - p_t) ** gamma)
+    if alpha >= 0:
+        loss = (alpha * targets + (1 - alpha) * (1 - targets)) * loss
+    return loss.sum()
+
+
+def resize_target_mask(target_mask: Tensor, size: tuple[int, int]) -> Tensor:
+    """[B,1,H,W] or [B,H,W] mask -> {0,1} float [B,h,w] at the prediction size.
+
+    Official rule: bilinear (align_corners=False) when the size differs, then > 0.5.
+    """
+    mask = target_mask.float()
+    if mask.dim() == 3:
+        mask = mask.unsqueeze(1)
+    if mask.dim() != 4 or mask.shape[1] != 1:
+        raise ValueError(f"batch['target_mask'] must be [B,1,H,W]; got {tuple(target_mask.shape)}")
+    if tuple(mask.shape[-2:]) != tuple(size):
+        mask = F.interpolate(mask, size=size, mode="bilinear", align_corners=False)
+    return (mask.squeeze(1) > 0.5).float()
+
+
+def dice_loss(prob: Tensor, target: Tensor, smooth: float = 1.0) -> Tensor:
+    """Mean over the batch of 1 - (2 sum(p t) + smooth) / (sum(p) + sum(t) + smooth); inputs [B,H,W]."""
+    prob, target = prob.flatten(1), target.flatten(1)
+    dice = (2.0 * (prob * target).sum(1) + smooth) / (prob.sum(1) + target.sum(1) + smooth)
+    return (1.0 - dice).mean()
+
+
+def heatmap_target(position: Tensor, height: int, width: int, sigma: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Gaussian target on the ``linspace(0, 1, n)`` grid with the nearest cell forced to 1.
+
+    Returns (target [B,H,W], center_row [B], center_col [B]); ``position`` is normalised (x, y) [B,2].
+    """
+    dtype, device = position.dtype, position.device
+    ys = torch.linspace(0, 1, height, device=device, dtype=dtype)
+    xs = torch.linspace(0, 1, width, device=device, dtype=dtype)
+    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
+    tx = position[:, 0].view(-1, 1, 1)
+    ty = position[:, 1].view(-1, 1, 1)
+    sigma = max(float(sigma), 1e-6)
+    dist_sq = (grid_x.unsqueeze(0) - tx) ** 2 + (grid_y.unsqueeze(0) - ty) ** 2
+    target = torch.exp(-dist_sq / (2.0 * sigma * sigma)).clamp_(0.0, 1.0)
+    col = torch.round(position[:, 0] * (width - 1)).long().clamp_(0, width - 1)
+    row = torch.round(position[:, 1] * (height - 1)).long().clamp_(0, height - 1)
+    target[torch.arange(position.shape[0], device=device), row, col] = 1.0
+    return target, row, col
+
+
+def heatmap_focal_loss(
+    logits: Tensor,
+    position: Tensor,
+    valid: Tensor | None = None,
+    sigma: float = 0.05,
+    alpha: float = 2.0,
+    beta: float = 4.0,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """CornerNet-style focal loss on the position logit map, damped with log1p (official GAGeo).
+
+    ``logits`` [B,H,W] (pre-sigmoid, before upsampling), ``position`` [B,2] normalised GT (x, y),
+    ``valid`` [B] bool (samples without pose GT add nothing). Computed in float32 with log-sigmoid via
+    softplus. Returns (loss, target [B,H,W], center_row [B], center_col [B]).
+    """
+    logits = logits.float()
+    if logits.dim() != 3:
+        raise ValueError(f"heatmap_logits must be [B,H,W]; got {tuple(logits.shape)}")
+    batch, height, width = logits.shape
+    target, row, col = heatmap_target(position.float(), height, width, sigma)
+    pred = torch.sigmoid(logits)
+    pos_inds = (target >= 1.0).float()
+    neg_inds = (target < 1.0).float()
+    if valid is not None:
+        keep = valid.to(logits.device, torch.float32).view(batch, 1, 1)
+        pos_inds = pos_inds * keep
+        neg_inds = neg_inds * keep
+    neg_weights = torch.pow(1.0 - target, beta)
+    log_p = -F.softplus(-logits)
+    log_not_p = -F.softplus(logits)
+    pos_loss = log_p * torch.pow(1.0 - pred, alpha) * pos_inds
+    neg_loss = log_not_p * torch.pow(pred, alpha) * neg_weights * neg_inds
+    num_pos = pos_inds.sum().clamp_min(1.0)
+    focal = -(pos_loss.sum() + neg_loss.sum()) / num_pos
+    return torch.log1p(focal), target, row, col
+
+
+def rotation_cosine(pred_rotation: Tensor, target_rotation: Tensor, eps: float = ROTATION_COS_EPS) -> Tensor:
+    """cos of the SO(3) geodesic angle, (tr(R_pred^T R_gt) - 1) / 2 clamped to [-1+eps, 1-eps]; [B,3,3] -> [B]."""
+    diff = pred_rotation.transpose(-2, -1) @ target_rotation
+    trace = diff[..., 0, 0] + diff[..., 1, 1] + diff[..., 2, 2]
+    return torch.clamp((trace - 1.0) / 2.0, -1.0 + eps, 1.0 - eps)
+
+
+def rotation_geodesic_angle(pred_rotation: Tensor, target_rotation: Tensor, eps: float = ROTATION_COS_EPS) -> Tensor:
+    """Per-sample geodesic rotation angle in **radians** [B] (for logging; degrees = ``torch.rad2deg``)."""
+    return torch.acos(rotation_cosine(pred_rotation, target_rotation, eps))
+
+
+def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
+    """Mean of ``values`` [B] over ``valid`` samples; a connected zero when none is valid."""
+    if valid is None:
+        return values.mean()
+    valid = valid.to(values.device)
+    total = torch.where(valid, values, torch.zeros_like(values)).sum()
+    return total / valid.sum().clamp_min(1).to(values.dtype)

@@ -1,0 +1,59 @@
+"""Hungarian matching of the box queries to the single target object of each sample (DETR-style).
+
+Cost per query = ``cost_bbox`` * L1(cxcywh) - ``cost_giou`` * GIoU - ``cost_class`` * sigmoid(objectness),
+solved per sample with ``scipy.optimize.linear_sum_assignment`` as in the official code. With one GT per
+sample the assignment picks one query; with one query it is trivially query 0. Costs are built for the
+whole batch at once and moved to the CPU in one transfer.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor, nn
+
+from gageo.losses.functional import (
+    box_cxcywh_to_xyxy,
+    box_iou_and_giou,
+    sanitize_class_logits,
+    sanitize_pred_boxes,
+    validate_target_boxes,
+)
+
+
+class HungarianMatcher(nn.Module):
+    """Assign one query per sample. ``forward(pred_boxes [B,Q,4], class_logits [B,Q,1], target_box [B,4])``
+    returns the matched query index per sample, int64 [B] (on the input device)."""
+
+    def __init__(self, cost_class: float = 1.0, cost_bbox: float = 5.0, cost_giou: float = 2.0):
+        super().__init__()
+        self.cost_class = float(cost_class)
+        self.cost_bbox = float(cost_bbox)
+        self.cost_giou = float(cost_giou)
+
+    def cost_matrix(self, pred_boxes: Tensor, class_logits: Tensor, target_box: Tensor) -> Tensor:
+        """Matching cost [B,Q] of every query against its sample's target."""
+        pred = sanitize_pred_boxes(pred_boxes).float()
+        target = validate_target_boxes(target_box).float()[:, None, :].expand_as(pred)
+        cost_bbox = (pred - target).abs().sum(-1)
+        _, giou = box_iou_and_giou(box_cxcywh_to_xyxy(pred), box_cxcywh_to_xyxy(target))
+        prob = sanitize_class_logits(class_logits).float().sigmoid()[..., 0]
+        return self.cost_bbox * cost_bbox - self.cost_giou * giou - self.cost_class * prob
+
+    @torch.no_grad()
+    def forward(self, pred_boxes: Tensor, class_logits: Tensor, target_box: Tensor) -> Tensor:
+        if pred_boxes.dim() != 3 or pred_boxes.shape[-1] != 4:
+            raise ValueError(f"pred_boxes must be [B,Q,4]; got {tuple(pred_boxes.shape)}")
+        if class_logits.shape[:2] != pred_boxes.shape[:2]:
+            raise ValueError(
+                f"class_logits {tuple(class_logits.shape)} does not match pred_boxes {tuple(pred_boxes.shape)}"
+            )
+        if pred_boxes.shape[1] == 1:
+            return torch.zeros(pred_boxes.shape[0], dtype=torch.long, device=pred_boxes.device)
+        costs = self.cost_matrix(pred_boxes, class_logits, target_box).cpu().numpy()
+        matched = np.empty(costs.shape[0], dtype=np.int64)
+        for sample, cost in enumerate(costs):
+            rows, _ = linear_sum_assignment(cost[:, None])
+            matched[sample] = rows[0]
+        return torch.from_numpy(matched).to(pred_boxes.device)

@@ -1,0 +1,236 @@
+"""GeoLocMetrics: the paper's evaluation metrics as a torchmetrics ``Metric``, overall and per group.
+
+Per sample it computes exactly the official values (``gageo.metrics.functional.per_sample_metrics``) and
+accumulates them in sum / count states (``dist_reduce_fx="sum"``), so a DDP sync gives the
+single-process result (integer-valued quantities bit for bit, the others up to float64 summation order).
+Groups follow the official summary: one slot per label of ``task_type``, ``size_category``,
+``shape_category`` and per (task, size) and (task, shape) pair, all fixed at construction so that every
+rank holds states of the same shape. Samples whose label is not among the known values count overall
+only, as in the official evaluator.
+
+``update(outputs, batch)`` reads the network output dict (``pred_boxes`` [B,Q,4] normalised cxcywh,
+``bbox_scores`` or ``class_logits`` to pick the query when Q > 1, ``mask_logits`` [B,Q,S,S], optional
+``rotation_matrix`` [B,3,3] and ``position`` [B,2]) and the batch (``target_box`` normalised cxcywh ->
+pixel xyxy at S in float32, ``target_mask`` [B,1,S,S], ``rotation``, ``camera_position`` (clipped to
+[0,1] as the official eval dataset does), ``has_rotation``, ``has_pose``, ``meta``).
+``compute()`` returns a flat dict: ``macc`` (A@0.5:0.95), ``acc75``, ``acc50``, ``box_miou``,
+``mask_miou``, ``mdice``, ``aae``, ``me``, ``rot_err`` (deg), ``pos_err`` (px), ``count``, and the same
+per group as ``<group>/<label>/<name>`` (e.g. ``size/small/acc50``, ``task×size/drone/small/macc``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+
+from gageo.metrics.functional import (
+    DEFAULT_GROUP_VALUES,
+    DET_THRESHOLDS,
+    GROUP_PREFIX,
+    cxcywh_norm_to_xyxy_px,
+    per_sample_metrics,
+)
+
+# Accumulated per-sample quantities (columns of the `sums` state).
+SUM_FIELDS: tuple[str, ...] = (
+    "det_iou", "det_hits", "acc50", "acc75", "mask_iou", "mask_dice", "mask_aae", "mask_me", "rot_err_deg",
+    "pos_err_px",
+)
+# Columns of the `counts` state: all samples, samples with a rotation GT, samples with a position GT.
+COUNT_FIELDS: tuple[str, ...] = ("count", "rot_count", "pos_count")
+# Names in compute() -> (sum field, count field, divisor per sample).
+REPORTED: dict[str, tuple[str, str, float]] = {
+    "macc": ("det_hits", "count", float(len(DET_THRESHOLDS))),
+    "acc75": ("acc75", "count", 1.0),
+    "acc50": ("acc50", "count", 1.0),
+    "box_miou": ("det_iou", "count", 1.0),
+    "mask_miou": ("mask_iou", "count", 1.0),
+    "mdice": ("mask_dice", "count", 1.0),
+    "aae": ("mask_aae", "count", 1.0),
+    "me": ("mask_me", "count", 1.0),
+    "rot_err": ("rot_err_deg", "rot_count", 1.0),
+    "pos_err": ("pos_err_px", "pos_count", 1.0),
+}
+METRIC_NAMES: tuple[str, ...] = (*REPORTED, "count")
+
+
+def _numpy(value) -> np.ndarray:
+    if isinstance(value, Tensor):
+        return value.detach().to("cpu").numpy()
+    return np.asarray(value)
+
+
+class GeoLocMetrics(Metric):
+    """Acc@0.5, Acc@0.75, mAcc, box mIoU, mask mIoU, mDice, AAE, ME, rotation and position error.
+
+    Args:
+        image_size: model resolution S; boxes and positions are scaled by S, masks must be S x S.
+        group_keys: ``meta`` keys to group by (any of ``task_type``, ``size_category``, ``shape_category``
+            or other keys together with ``group_values``).
+        group_values: known labels per group key (default: the official ones).
+        cross_groups: pairs of group keys reported jointly (default: task x size, task x shape).
+    """
+
+    full_state_update = False
+    is_differentiable = False
+    higher_is_better = None
+
+    def __init__(
+        self,
+        image_size: int,
+        group_keys: Sequence[str] = ("task_type", "size_category", "shape_category"),
+        group_values: Mapping[str, Sequence[str]] | None = None,
+        cross_groups: Sequence[Sequence[str]] = (("task_type", "size_category"), ("task_type", "shape_category")),
+        **kwargs,
+    ):
+        super().__init__(**kwargs)
+        self.image_size = int(image_size)
+        values = dict(DEFAULT_GROUP_VALUES)
+        values.update({k: tuple(v) for k, v in (group_values or {}).items()})
+        self.group_keys = tuple(group_keys)
+        missing = [k for k in self.group_keys if k not in values]
+        if missing:
+            raise ValueError(f"no known labels for group key(s) {missing}; pass group_values")
+        self.group_values = {k: tuple(values[k]) for k in self.group_keys}
+        self.cross_groups = tuple(tuple(pair) for pair in cross_groups if all(k in self.group_keys for k in pair))
+        # Slot 0 = overall; then one slot per label, then per label pair (official summary order).
+        self.slots: list[tuple[str, dict[str, str]]] = [("", {})]
+        for key in self.group_keys:
+            prefix = GROUP_PREFIX.get(key, key)
+            self.slots += [(f"{prefix}/{value}", {key: value}) for value in self.group_values[key]]
+        firsts = dict.fromkeys(pair[0] for pair in self.cross_groups)
+        for first in firsts:
+            for label in self.group_values[first]:
+                for a, b in (pair for pair in self.cross_groups if pair[0] == first):
+                    name = f"{GROUP_PREFIX.get(a, a)}×{GROUP_PREFIX.get(b, b)}"
+                    self.slots += [(f"{name}/{label}/{value}", {a: label, b: value})
+                                   for value in self.group_values[b]]
+        num_slots = len(self.slots)
+        self.add_state("sums", torch.zeros(num_slots, len(SUM_FIELDS), dtype=torch.float64),
+                       dist_reduce_fx="sum")
+        self.add_state("counts", torch.zeros(num_slots, len(COUNT_FIELDS), dtype=torch.int64),
+                       dist_reduce_fx="sum")
+
+    # ------------------------------------------------------------------ update
+    def update(self, outputs: Mapping | None = None, batch: Mapping | None = None,  # type: ignore[override]
+               **samples) -> None:
+        """Add one batch: the network output dict and the batch it was computed on.
+
+        (Called with keyword arguments only, it adds samples in the official evaluator's terms; use
+        ``update_samples`` for that, which goes through here so torchmetrics' bookkeeping stays right.)
+        """
+        if outputs is None and batch is None:
+            self._accumulate(**samples)
+            return
+        if outputs is None or batch is None or samples:
+            raise TypeError("GeoLocMetrics.update takes (outputs, batch); use update_samples(...) for raw samples")
+        for key in ("pred_boxes", "mask_logits"):
+            if key not in outputs:
+                raise KeyError(f"GeoLocMetrics.update: outputs have no {key!r}")
+        for key in ("target_box", "target_mask"):
+            if key not in batch:
+                raise KeyError(f"GeoLocMetrics.update: batch has no {key!r}")
+        pred_boxes, mask_logits = outputs["pred_boxes"], outputs["mask_logits"]
+        if pred_boxes.dim() != 3 or mask_logits.dim() != 4:
+            raise ValueError(f"pred_boxes must be [B,Q,4] and mask_logits [B,Q,H,W]; got "
+                             f"{tuple(pred_boxes.shape)} and {tuple(mask_logits.shape)}")
+        num = pred_boxes.shape[0]
+        rows = torch.arange(num, device=pred_boxes.device)
+        if pred_boxes.shape[1] > 1:
+            scores = outputs.get("bbox_scores")
+            if scores is None:
+                scores = outputs["class_logits"][..., 0]
+            best = scores.argmax(dim=1)  # official: the most confident query
+        else:
+            best = torch.zeros(num, dtype=torch.long, device=pred_boxes.device)
+        prob = torch.sigmoid(mask_logits[rows, best].float())
+        target_mask = batch["target_mask"]
+        target_mask = target_mask[:, 0] if target_mask.dim() == 4 else target_mask
+        size = (self.image_size, self.image_size)
+        if tuple(prob.shape[-2:]) != size or tuple(target_mask.shape[-2:]) != size:
+            raise ValueError(
+                f"GeoLocMetrics(image_size={self.image_size}) needs S x S masks; got outputs['mask_logits'] "
+                f"{tuple(mask_logits.shape)} and batch['target_mask'] {tuple(batch['target_mask'].shape)}"
+            )
+        gt_xyxy = cxcywh_norm_to_xyxy_px(_numpy(batch["target_box"]), self.image_size)
+        pose: dict = {}
+        if "rotation_matrix" in outputs and "rotation" in batch:
+            pose["pred_rotation"] = _numpy(outputs["rotation_matrix"])
+            pose["gt_rotation"] = _numpy(batch["rotation"])
+            pose["has_rotation"] = _numpy(batch.get("has_rotation", np.ones(num, bool))).astype(bool)
+        if "position" in outputs and "camera_position" in batch:
+            pose["pred_position"] = _numpy(outputs["position"])
+            pose["gt_position"] = np.clip(_numpy(batch["camera_position"]).astype(np.float32), 0.0, 1.0)
+            pose["has_pose"] = _numpy(batch.get("has_pose", np.ones(num, bool))).astype(bool)
+        meta = batch.get("meta") or {}
+        groups = {k: meta[k] for k in self.group_keys if k in meta}
+        self._accumulate(_numpy(pred_boxes[rows, best]), gt_xyxy, _numpy(prob), _numpy(target_mask),
+                         groups=groups, **pose)
+
+    def update_samples(
+        self,
+        pred_box_cxcywh,
+        gt_box_xyxy,
+        pred_mask_prob,
+        gt_mask,
+        groups: Mapping[str, Sequence] | None = None,
+        **pose,
+    ) -> None:
+        """Add samples given in the official evaluator's terms (see ``per_sample_metrics``).
+
+        ``groups`` maps group keys to one label per sample; ``pose`` takes ``pred_rotation``,
+        ``gt_rotation``, ``has_rotation``, ``pred_position``, ``gt_position``, ``has_pose``.
+        """
+        self.update(pred_box_cxcywh=pred_box_cxcywh, gt_box_xyxy=gt_box_xyxy, pred_mask_prob=pred_mask_prob,
+                    gt_mask=gt_mask, groups=groups, **pose)
+
+    def _accumulate(self, pred_box_cxcywh, gt_box_xyxy, pred_mask_prob, gt_mask,
+                    groups: Mapping[str, Sequence] | None = None, **pose) -> None:
+        values = per_sample_metrics(_numpy(pred_box_cxcywh), _numpy(gt_box_xyxy), _numpy(pred_mask_prob),
+                                    _numpy(gt_mask), self.image_size,
+                                    **{k: None if v is None else _numpy(v) for k, v in pose.items()})
+        num = values["det_iou"].shape[0]
+        member = self._membership(groups or {}, num)
+        table = np.stack([np.nan_to_num(values[k], nan=0.0) for k in SUM_FIELDS], axis=1)
+        present = np.stack([np.ones(num, bool), ~np.isnan(values["rot_err_deg"]),
+                            ~np.isnan(values["pos_err_px"])], axis=1)
+        sums = member.T.astype(np.float64) @ table
+        counts = member.T.astype(np.int64) @ present.astype(np.int64)
+        self.sums += torch.from_numpy(sums).to(self.sums.device)
+        self.counts += torch.from_numpy(counts).to(self.counts.device)
+
+    def _membership(self, groups: Mapping[str, Sequence], num: int) -> np.ndarray:
+        labels: dict[str, np.ndarray] = {}
+        for key, values in groups.items():
+            values = list(values)
+            if len(values) != num:
+                raise ValueError(f"batch['meta'][{key!r}] has {len(values)} labels for {num} samples")
+            labels[key] = np.asarray([None if v is None else str(v) for v in values], dtype=object)
+        member = np.zeros((num, len(self.slots)), dtype=bool)
+        for slot, (_, condition) in enumerate(self.slots):
+            keep = np.ones(num, bool)
+            for key, value in condition.items():
+                keep &= (labels[key] == value) if key in labels else False
+            member[:, slot] = keep
+        return member
+
+    # ------------------------------------------------------------------ compute
+    def compute(self) -> dict[str, float]:  # type: ignore[override]
+        sums = self.sums.detach().cpu().double().numpy()
+        counts = self.counts.detach().cpu().numpy()
+        result: dict[str, float] = {}
+        for slot, (name, _) in enumerate(self.slots):
+            count = int(counts[slot, 0])
+            if slot and count == 0:
+                continue  # empty groups are not reported (official)
+            prefix = f"{name}/" if name else ""
+            for metric, (field, count_field, per_sample) in REPORTED.items():
+                denominator = counts[slot, COUNT_FIELDS.index(count_field)] * per_sample
+                value = sums[slot, SUM_FIELDS.index(field)] / denominator if denominator else float("nan")
+                result[prefix + metric] = float(value)
+            result[prefix + "count"] = count
+        return result
