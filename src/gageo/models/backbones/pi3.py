@@ -1,0 +1,212 @@
+"""π³ backbone extended for GAGeo: DINOv2-reg encoder + alternating frame / global attention decoder.
+
+Implements :class:`gageo.models.backbones.base.GeoBackbone` (see there for the forward contract). Token
+streams per view (reference = view 0, query = view 1), with the same ``num_register_tokens`` shared
+registers in front of both views (π³: no view-specific parameter, hence permutation-equivariant):
+
+* frame blocks (even ``decoder.{2l}``): ``[reg | reference patches | task]`` and ``[reg | query patches |
+  prompts]``, each plain full self-attention;
+* global blocks (odd ``decoder.{2l+1}``): ``[reference(reg+patches) | query(reg+patches) | task | prompts]``
+  with the directional keep-mask when prompts are present, and the dense mask embedding on the query
+  patches' K/V input (``mask_inject_mode="global_kv"``).
+
+RoPE positions: patches (row+1, col+1); registers and task tokens (0, 0); prompts as given. Names follow the
+official checkpoint: ``encoder.*``, ``decoder.{i}.*``, ``register_token``, ``learnable_queries``,
+``intermediate_projs.{l}``, ``final_proj``, ``image_mean``, ``image_std`` (plus ``encoder_proj`` only when the
+encoder and decoder widths differ, which never happens at the official size).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from gageo.models.backbones.base import IMAGENET_MEAN, IMAGENET_STD, GeoBackbone, directional_keep_mask
+from gageo.models.encoder import DinoV2Encoder
+from gageo.models.layers import Block, RoPE2D, patch_positions
+
+__all__ = ["Pi3Backbone"]
+
+
+class Pi3Backbone(GeoBackbone):
+    """π³ encoder + decoder with GAGeo's task tokens, prompt tokens, mask injection and projections."""
+
+    def __init__(
+        self,
+        encoder_dim: int = 1024,
+        encoder_depth: int = 24,
+        encoder_heads: int = 16,
+        embed_dim: int = 1024,
+        depth: int = 36,
+        num_heads: int = 16,
+        patch_size: int = 14,
+        pos_embed_grid: int = 37,
+        num_register_tokens: int = 5,
+        num_object_tokens: int = 1,
+        num_position_tokens: int = 1,
+        supervision_layers: Sequence[int] = (4, 11, 17),
+        mask_inject_mode: str = "global_kv",
+        use_global_attn_mask: bool = True,
+        rope_base: float = 100.0,
+        mlp_ratio: float = 4.0,
+        freeze_encoder: bool = True,
+    ) -> None:
+        super().__init__()
+        if depth % 2:
+            raise ValueError(f"decoder depth must be even (frame + global pairs), got {depth}")
+        if mask_inject_mode not in self.MASK_INJECT_MODES:
+            raise ValueError(f"mask_inject_mode must be one of {self.MASK_INJECT_MODES}, got {mask_inject_mode!r}")
+        pairs = depth // 2
+        for layer in supervision_layers:
+            if not 0 <= layer < pairs:
+                raise ValueError(f"supervision layer {layer} outside [0, {pairs - 1}] for depth {depth}")
+        self.embed_dim = embed_dim
+        self.encoder_dim = encoder_dim
+        self.patch_size = patch_size
+        self.num_special_tokens = num_register_tokens
+        self.num_pair_layers = pairs
+        self.num_object_tokens = num_object_tokens
+        self.num_position_tokens = num_position_tokens
+        self.num_task_tokens = num_object_tokens + num_position_tokens
+        self.mask_inject_mode = mask_inject_mode
+        self.use_global_attn_mask = use_global_attn_mask
+        self.freeze_encoder = freeze_encoder
+
+        self.encoder = DinoV2Encoder(encoder_dim, encoder_depth, encoder_heads, patch_size, pos_embed_grid)
+        self.encoder_proj = nn.Linear(encoder_dim, embed_dim) if encoder_dim != embed_dim else None
+        self.rope = RoPE2D(rope_base)
+        self.decoder = nn.ModuleList(
+            Block(embed_dim, num_heads, mlp_ratio=mlp_ratio, init_values=0.01, qk_norm=True, rope=self.rope)
+            for _ in range(depth)
+        )
+        self.register_token = nn.Parameter(torch.randn(1, 1, num_register_tokens, embed_dim) * 1e-6)
+        self.learnable_queries = nn.Parameter(torch.randn(1, self.num_task_tokens, embed_dim) * 0.02)
+        self.intermediate_projs = nn.ModuleDict(
+            {str(layer): nn.Linear(embed_dim, 2 * embed_dim) for layer in sorted(set(supervision_layers))}
+        )
+        self.final_proj = nn.Linear(embed_dim, 2 * embed_dim)
+        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1))
+        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1))
+        if freeze_encoder:
+            self.encoder.requires_grad_(False)
+
+    # ------------------------------------------------------------------ encoder
+    def encode(self, reference_image: Tensor, query_image: Tensor) -> dict[str, Tensor]:
+        if reference_image.shape != query_image.shape:
+            raise ValueError(
+                f"reference_image {tuple(reference_image.shape)} and query_image {tuple(query_image.shape)} differ"
+            )
+        b = reference_image.shape[0]
+        images = torch.cat([reference_image, query_image], dim=0).to(self.image_mean.dtype)
+        images = (images - self.image_mean) / self.image_std
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_encoder):
+            tokens = self.encoder(images)
+        return {"reference_tokens": tokens[:b], "query_tokens": tokens[b:]}
+
+    # ------------------------------------------------------------------ decoder
+    def forward(
+        self,
+        encoder_features: dict[str, Tensor],
+        prompt_tokens: Tensor,
+        prompt_positions: Tensor,
+        dense_kv: Tensor | None = None,
+        return_layers: Sequence[int] = (),
+        task_tokens: Tensor | None = None,
+    ) -> dict:
+        ref, qry = encoder_features["reference_tokens"], encoder_features["query_tokens"]
+        if self.encoder_proj is not None:
+            ref, qry = self.encoder_proj(ref), self.encoder_proj(qry)
+        b, n_patch, c = ref.shape
+        grid = DinoV2Encoder.grid_from_tokens(n_patch)
+        n_reg = self.num_special_tokens
+        n_view = n_reg + n_patch
+        n_prompt = prompt_tokens.shape[1]
+        if task_tokens is None:
+            task_tokens = self.learnable_queries.expand(b, -1, -1)
+        n_task = task_tokens.shape[1]
+        device = ref.device
+        missing = [layer for layer in return_layers if str(layer) not in self.intermediate_projs]
+        if missing:
+            raise ValueError(f"no intermediate projection for layers {missing}; built for {list(self.intermediate_projs)}")
+
+        registers = self.register_token[0].expand(b, -1, -1)
+        ref_view = torch.cat([registers, ref], dim=1)
+        qry_view = torch.cat([registers, qry], dim=1)
+        if dense_kv is not None and self.mask_inject_mode == "pre_backbone":
+            qry_view = torch.cat([qry_view[:, :n_reg], qry_view[:, n_reg:] + dense_kv], dim=1)
+
+        # Positions and masks are built once per forward.
+        zeros = torch.zeros(1, n_reg, 2, dtype=torch.int64, device=device)
+        view_pos = torch.cat([zeros, patch_positions(grid, grid, offset=1, device=device)[None]], dim=1)
+        view_pos = view_pos.expand(b, -1, -1)
+        task_pos = torch.zeros(b, n_task, 2, dtype=torch.int64, device=device)
+        prompt_positions = prompt_positions.to(device=device, dtype=torch.int64)
+        ref_stream_pos = torch.cat([view_pos, task_pos], dim=1)
+        qry_stream_pos = torch.cat([view_pos, prompt_positions], dim=1)
+        global_pos = torch.cat([view_pos, view_pos, task_pos, prompt_positions], dim=1)
+        keep = None
+        if n_prompt > 0 and self.use_global_attn_mask:
+            keep = directional_keep_mask(n_view, n_view, n_task, n_prompt, device=device)
+        dense_full = None
+        if dense_kv is not None and self.mask_inject_mode in ("global_kv", "global_qkv"):
+            start = n_view + n_reg
+            dense_full = torch.cat(
+                [ref.new_zeros(b, start, c), dense_kv.to(ref.dtype), ref.new_zeros(b, n_task + n_prompt, c)],
+                dim=1,
+            )
+        same_length = n_task == n_prompt
+        frame_pos = torch.cat([ref_stream_pos, qry_stream_pos], dim=0) if same_length else None
+
+        tasks, prompts = task_tokens, prompt_tokens
+        intermediates: dict[int, dict[str, Tensor]] = {}
+        wanted = set(return_layers)
+        last_frame = None
+        for pair in range(self.num_pair_layers):
+            frame_block, global_block = self.decoder[2 * pair], self.decoder[2 * pair + 1]
+            ref_stream = torch.cat([ref_view, tasks], dim=1)
+            qry_stream = torch.cat([qry_view, prompts], dim=1)
+            if same_length:  # one batched call when both streams have the same length
+                out = frame_block(torch.cat([ref_stream, qry_stream], dim=0), frame_pos)
+                ref_stream, qry_stream = out[:b], out[b:]
+            else:
+                ref_stream = frame_block(ref_stream, ref_stream_pos)
+                qry_stream = frame_block(qry_stream, qry_stream_pos)
+            ref_view, tasks = ref_stream[:, :n_view], ref_stream[:, n_view:]
+            qry_view, prompts = qry_stream[:, :n_view], qry_stream[:, n_view:]
+            if pair == self.num_pair_layers - 1:
+                last_frame = (ref_view, qry_view)
+
+            x = torch.cat([ref_view, qry_view, tasks, prompts], dim=1)
+            if dense_full is None:
+                x = global_block(x, global_pos, attn_mask=keep)
+            elif self.mask_inject_mode == "global_kv":
+                x = global_block(x, global_pos, attn_mask=keep, kv_input=x + dense_full)
+            else:  # global_qkv: the embedding enters the tokens (and so Q and the residual) of global blocks
+                x = global_block(x + dense_full, global_pos, attn_mask=keep)
+            ref_view, qry_view = x[:, :n_view], x[:, n_view : 2 * n_view]
+            tasks, prompts = x[:, 2 * n_view : 2 * n_view + n_task], x[:, 2 * n_view + n_task :]
+
+            if pair in wanted:
+                proj = self.intermediate_projs[str(pair)]
+                ref_proj, qry_proj = proj(ref_view), proj(qry_view)
+                intermediates[pair] = {
+                    "task_tokens": proj(tasks),
+                    "reference_patches": ref_proj[:, n_reg:],
+                    "query_patches": qry_proj[:, n_reg:],
+                    "reference_view": ref_proj,
+                    "query_view": qry_proj,
+                }
+
+        assert last_frame is not None
+        features = torch.stack(
+            [torch.cat([last_frame[0], ref_view], dim=-1), torch.cat([last_frame[1], qry_view], dim=-1)], dim=1
+        )
+        return {
+            "reference_features": features[:, 0, n_reg:],
+            "query_features": features[:, 1, n_reg:],
+            "features_with_special": features,
+            "task_tokens": self.final_proj(tasks),
+            "intermediates": intermediates,
+        }

@@ -1,0 +1,139 @@
+"""π³ camera head run on both views: relative rotation of the query camera w.r.t. the reference camera.
+
+Names follow π³ (``camera_decoder.{projects, blocks.{i}, linear_out}``, ``camera_head.{res_conv.{0,1},
+more_mlps.{0,2}, fc_t, fc_rot}``) so π³'s pretrained camera weights load strictly.
+
+``forward(reference_features [B,P²,D_in], query_features [B,P²,D_in]) -> {"rotation_matrix" [B,3,3]
+(R_refᵀ·R_query), "yaw", "pitch", "roll" [B] radians (ZYX: R = Rz(yaw)·Ry(pitch)·Rx(roll))}``.
+Each view goes separately through the transformer decoder (RoPE on the patch grid) and the camera head;
+the 9-D rotation is row-normalised and projected onto SO(3) by SVD in float32.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gageo.models.layers import Block, RoPE2D, patch_positions
+
+__all__ = ["CameraDecoder", "Pi3CameraHead", "CameraRegressor", "svd_orthogonalize", "rotation_to_euler_zyx"]
+
+
+def _no_autocast(t: Tensor) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext() if t.is_meta else torch.autocast(t.device.type, enabled=False)
+
+
+def svd_orthogonalize(m: Tensor) -> Tensor:
+    """9-D -> SO(3): rows L2-normalised, A = Mᵀ = U Σ Vᵀ, R = V·diag(1,1,det(V Uᵀ))·Uᵀ (π³). [N,3,3]."""
+    a = F.normalize(m.float(), p=2, dim=-1).transpose(-1, -2)
+    u, _, vh = torch.linalg.svd(a)
+    v = vh.transpose(-1, -2)
+    det = torch.det(v @ u.transpose(-1, -2))
+    v = torch.cat([v[..., :-1], v[..., -1:] * det[..., None, None]], dim=-1)
+    return v @ u.transpose(-1, -2)
+
+
+def rotation_to_euler_zyx(r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """(yaw, pitch, roll) in radians of R = Rz(yaw)·Ry(pitch)·Rx(roll)."""
+    yaw = torch.atan2(r[..., 1, 0], r[..., 0, 0])
+    pitch = -torch.asin(r[..., 2, 0].clamp(-1.0, 1.0))
+    roll = torch.atan2(r[..., 2, 1], r[..., 2, 2])
+    return yaw, pitch, roll
+
+
+class CameraDecoder(nn.Module):
+    """π³ ``TransformerDecoder``: Linear in_dim->dim, ``depth`` RoPE blocks (no LayerScale / qk-norm), Linear out."""
+
+    def __init__(self, in_dim: int, dim: int, num_heads: int, out_dim: int, depth: int = 5,
+                 mlp_ratio: float = 4.0, rope: RoPE2D | None = None) -> None:
+        super().__init__()
+        self.projects = nn.Linear(in_dim, dim)
+        self.blocks = nn.ModuleList(
+            Block(dim, num_heads, mlp_ratio=mlp_ratio, init_values=None, qk_norm=False, rope=rope)
+            for _ in range(depth)
+        )
+        self.linear_out = nn.Linear(dim, out_dim)
+
+    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
+        x = self.projects(x)
+        for block in self.blocks:
+            x = block(x, pos)
+        return self.linear_out(x)
+
+
+class ResConvBlock(nn.Module):
+    """Three token-wise Linear+ReLU layers with an identity skip (π³ ``ResConvBlock``)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.res_conv1 = nn.Linear(dim, dim)
+        self.res_conv2 = nn.Linear(dim, dim)
+        self.res_conv3 = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.res_conv1(x))
+        y = F.relu(self.res_conv2(y))
+        y = F.relu(self.res_conv3(y))
+        return x + y
+
+
+class CameraRegressor(nn.Module):
+    """π³ ``CameraHead``: residual MLPs per token, mean over patches, MLPs, ``fc_t`` (3) and ``fc_rot`` (9)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.res_conv = nn.ModuleList(ResConvBlock(dim) for _ in range(2))
+        self.more_mlps = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU())
+        self.fc_t = nn.Linear(dim, 3)
+        self.fc_rot = nn.Linear(dim, 9)
+
+    def forward(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """tokens [N,P²,dim] -> (rotation [N,3,3], translation [N,3])."""
+        for block in self.res_conv:
+            tokens = block(tokens)
+        feat = self.more_mlps(tokens.mean(dim=1))
+        # the pose regression and SVD run in float32 with autocast off, as in π³
+        with _no_autocast(feat):
+            feat = feat.float()
+            translation = self.fc_t(feat)
+            rotation = svd_orthogonalize(self.fc_rot(feat).reshape(-1, 3, 3))
+        return rotation, translation
+
+
+class Pi3CameraHead(nn.Module):
+    """Camera decoder + regressor on both views; relative rotation R_refᵀ·R_query and its ZYX Euler angles.
+
+    ``position_offset`` is the RoPE offset of the patch grid: 0 is the official GAGeo behaviour (quirk:
+    (row, col) without π³'s +1, patches only); 1 is π³'s own layout. RoPE is relative, so a uniform shift
+    alone changes nothing beyond rounding: what differs is that π³ also feeds its ``num_special`` register
+    tokens at position (0, 0) through the decoder (pass ``num_special`` > 0 with features that include them;
+    only the patch tokens reach the regressor).
+    """
+
+    def __init__(self, in_dim: int, dim: int, num_heads: int, out_dim: int = 512, depth: int = 5,
+                 rope_base: float = 100.0, position_offset: int = 0) -> None:
+        super().__init__()
+        self.rope = RoPE2D(rope_base)
+        self.position_offset = position_offset
+        self.camera_decoder = CameraDecoder(in_dim, dim, num_heads, out_dim, depth, rope=self.rope)
+        self.camera_head = CameraRegressor(out_dim)
+
+    def forward(self, reference_features: Tensor, query_features: Tensor, num_special: int = 0) -> dict[str, Tensor]:
+        """Features [B,num_special+P²,D_in] of both views -> relative rotation and Euler angles."""
+        b, n, _ = reference_features.shape
+        grid = int(round((n - num_special) ** 0.5))
+        device = reference_features.device
+        pos = patch_positions(grid, grid, offset=self.position_offset, device=device)[None]
+        if num_special:
+            pos = torch.cat([torch.zeros(1, num_special, 2, dtype=torch.int64, device=device), pos], dim=1)
+        tokens = torch.cat([reference_features, query_features], dim=0)  # both views in one batched pass
+        decoded = self.camera_decoder(tokens, pos.expand(2 * b, -1, -1))
+        rotation, _ = self.camera_head(decoded[:, num_special:])
+        r_ref, r_query = rotation[:b], rotation[b:]
+        with _no_autocast(rotation):
+            relative = r_ref.transpose(-1, -2) @ r_query
+            yaw, pitch, roll = rotation_to_euler_zyx(relative)
+        return {"rotation_matrix": relative, "yaw": yaw, "pitch": pitch, "roll": roll}

@@ -1,0 +1,80 @@
+"""MoCo-style cross-view contrastive head (GAGeo's ``CrossViewContrastiveHead``).
+
+The reference object's masked-average-pooled features go through ``encoder_q`` (Linear-ReLU-Linear) to the
+query q; the query-view object's pooled features through the momentum copy ``encoder_k`` to the key k.
+One call, in the official order: (1) q; (2) EMA ``θ_k <- m·θ_k + (1-m)·θ_q``; (3) k (no grad); (4) InfoNCE
+over ``[q·k, q·queue] / T`` with target 0, mean over the batch; (5) FIFO enqueue of k into ``queue``
+[proj_dim, queue_size] at ``queue_ptr`` (wrap-around). State mutates in every call, train or eval.
+
+``forward(reference_features [B,N,D], query_features [B,N,D], reference_mask [B,1,H,W], query_mask
+[B,1,H,W]) -> scalar loss``. Pooling: masks are average-pooled to the √N x √N patch grid and thresholded at
+0.5; an empty mask pools to the zero vector. With ``all_gather=True`` (and an initialised process group)
+keys of all ranks are enqueued (the official env var ``GAGEO_CONTRASTIVE_ALL_GATHER``).
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["ContrastiveHead", "masked_average_pool"]
+
+
+def masked_average_pool(features: Tensor, mask: Tensor) -> Tensor:
+    """features [B,N,D], mask [B,1,H,W] -> [B,D]; mask pooled to the patch grid, > 0.5, normalised by max(Σ,1)."""
+    b, n, _ = features.shape
+    grid = int(round(n**0.5))
+    weights = (F.adaptive_avg_pool2d(mask.float(), (grid, grid)) > 0.5).to(features.dtype).reshape(b, n)
+    weights = weights / weights.sum(dim=1, keepdim=True).clamp(min=1.0)
+    return (weights[..., None] * features).sum(dim=1)
+
+
+class ContrastiveHead(nn.Module):
+    def __init__(self, in_dim: int, proj_dim: int = 256, queue_size: int = 16384, momentum: float = 0.999,
+                 temperature: float = 0.07, all_gather: bool = False) -> None:
+        super().__init__()
+        self.momentum = momentum
+        self.temperature = temperature
+        self.all_gather = all_gather
+        self.encoder_q = nn.Sequential(nn.Linear(in_dim, in_dim), nn.ReLU(), nn.Linear(in_dim, proj_dim))
+        self.encoder_k = copy.deepcopy(self.encoder_q)
+        self.encoder_k.requires_grad_(False)
+        self.register_buffer("queue", F.normalize(torch.randn(proj_dim, queue_size), dim=0))
+        self.register_buffer("queue_ptr", torch.zeros(1, dtype=torch.long))
+
+    @torch.no_grad()
+    def _momentum_update(self) -> None:
+        for p_q, p_k in zip(self.encoder_q.parameters(), self.encoder_k.parameters(), strict=True):
+            p_k.data = p_k.data * self.momentum + p_q.data * (1.0 - self.momentum)
+
+    @torch.no_grad()
+    def _enqueue(self, keys: Tensor) -> None:
+        if self.all_gather and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            gathered = [torch.zeros_like(keys) for _ in range(dist.get_world_size())]
+            dist.all_gather(gathered, keys.contiguous())
+            keys = torch.cat(gathered, dim=0)
+        size = self.queue.shape[1]
+        ptr = int(self.queue_ptr)
+        idx = (ptr + torch.arange(keys.shape[0], device=keys.device)) % size
+        self.queue[:, idx] = keys.T.to(self.queue.dtype)
+        self.queue_ptr[0] = (ptr + keys.shape[0]) % size
+
+    def forward(self, reference_features: Tensor, query_features: Tensor, reference_mask: Tensor,
+                query_mask: Tensor, update: bool = True) -> Tensor:
+        """InfoNCE loss; ``update=False`` computes it without touching encoder_k / queue."""
+        q = F.normalize(self.encoder_q(masked_average_pool(reference_features, reference_mask)), dim=1)
+        if update:
+            self._momentum_update()
+        with torch.no_grad():
+            k = F.normalize(self.encoder_k(masked_average_pool(query_features.detach(), query_mask)), dim=1)
+        positive = (q * k).sum(dim=1, keepdim=True)
+        negative = q @ self.queue.clone().detach()
+        logits = torch.cat([positive, negative], dim=1) / self.temperature
+        loss = F.cross_entropy(logits, torch.zeros(q.shape[0], dtype=torch.long, device=q.device))
+        if update:
+            self._enqueue(k)
+        return loss

@@ -1,0 +1,36 @@
+"""Camera-position heatmap head: dot product of the position query with every reference patch, soft-argmax.
+
+``forward(position_tokens [B,Qh,D], reference_features [B,P²,D], output_size S) ->
+{"heatmap_logits" [B,P,P] (raw, supervised), "heatmap" [B,S,S] (softmax over all S² pixels of the logits
+upsampled bilinearly with align_corners=True), "position" [B,2] soft-argmax (x, y) in [0,1]}``.
+The query is the mean of the Qh position tokens; ``query_to_weight`` gives softmax weights over the (single,
+averaged) query, which are exactly 1; it is kept because the official checkpoint has it.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["HeatmapHead"]
+
+
+class HeatmapHead(nn.Module):
+    def __init__(self, in_dim: int) -> None:
+        super().__init__()
+        self.query_to_weight = nn.Linear(in_dim, 1)
+
+    def forward(self, position_tokens: Tensor, reference_features: Tensor, output_size: int) -> dict[str, Tensor]:
+        b, n, _ = reference_features.shape
+        grid = int(round(n**0.5))
+        query = position_tokens.mean(dim=1, keepdim=True)  # [B,1,D]
+        weights = torch.softmax(self.query_to_weight(query), dim=1)  # [B,1,1] == 1
+        logits = (weights * (query @ reference_features.transpose(1, 2))).sum(dim=1)  # [B,P²]
+        logits = logits.reshape(b, grid, grid)
+        up = F.interpolate(logits[:, None], size=(output_size, output_size), mode="bilinear", align_corners=True)
+        prob = torch.softmax(up.reshape(b, -1), dim=-1).reshape(b, output_size, output_size)
+        axis = torch.linspace(0, 1, output_size, device=prob.device, dtype=prob.dtype)
+        x = (prob * axis[None, None, :]).sum(dim=(1, 2))
+        y = (prob * axis[None, :, None]).sum(dim=(1, 2))
+        return {"heatmap_logits": logits, "heatmap": prob, "position": torch.stack((x, y), dim=-1)}

@@ -1,0 +1,55 @@
+"""Size presets of the GAGeo network, nameable from a config (``model.size: tiny``).
+
+``gageo.models.build_gageo(size="tiny", backbone="pi3", image_size=112, **overrides)`` builds :class:`GAGeo` from a
+preset; ``overrides`` are plain ``GAGeo`` constructor arguments and win over the preset. ``large`` is the
+official layout (its state_dict matches ``reference/gageo_state_dict.tsv``); the official code builds only
+``large``, ours builds every size (a width projection ``backbone.encoder_proj`` exists only where encoder and
+decoder widths differ). ``tiny`` is the CPU default: 112 px (8 x 8 patches), trainable encoder.
+
+| preset | encoder (dim/depth/heads) | decoder (dim/blocks/heads) | supervision | camera (out/depth/heads) | head width | MoCo (proj/queue) | encoder frozen |
+|---|---|---|---|---|---|---|---|
+| tiny  | 64/2/4     | 96/8/4     | [1,2,3]    | 64/2/1    | 192  | 32/256     | no  |
+| small | 384/12/6   | 384/24/6   | [3,7,11]   | 256/5/6   | 768  | 128/4096   | yes |
+| base  | 768/12/12  | 768/24/12  | [3,7,11]   | 512/5/12  | 1536 | 256/8192   | yes |
+| large | 1024/24/16 | 1024/36/16 | [4,11,17]  | 512/5/16  | 2048 | 256/16384  | yes |
+
+All presets: patch 14, DINOv2 ``pos_embed`` stored for a 37 x 37 grid (interpolated to the image grid),
+5 decoder registers, Qb = Qh = 1 task tokens, SAM prompt width 256 with ``mask_in_chans`` 16.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["PRESETS", "SIZES", "preset_kwargs"]
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(
+        encoder_dim=64, encoder_depth=2, encoder_heads=4, embed_dim=96, depth=8, num_heads=4,
+        supervision_layers=(1, 2, 3), camera_out_dim=64, camera_depth=2, camera_heads=1,
+        contrastive_proj_dim=32, contrastive_queue_size=256, freeze_encoder=False,
+    ),
+    "small": dict(
+        encoder_dim=384, encoder_depth=12, encoder_heads=6, embed_dim=384, depth=24, num_heads=6,
+        supervision_layers=(3, 7, 11), camera_out_dim=256, camera_depth=5, camera_heads=6,
+        contrastive_proj_dim=128, contrastive_queue_size=4096, freeze_encoder=True,
+    ),
+    "base": dict(
+        encoder_dim=768, encoder_depth=12, encoder_heads=12, embed_dim=768, depth=24, num_heads=12,
+        supervision_layers=(3, 7, 11), camera_out_dim=512, camera_depth=5, camera_heads=12,
+        contrastive_proj_dim=256, contrastive_queue_size=8192, freeze_encoder=True,
+    ),
+    "large": dict(
+        encoder_dim=1024, encoder_depth=24, encoder_heads=16, embed_dim=1024, depth=36, num_heads=16,
+        supervision_layers=(4, 11, 17), camera_out_dim=512, camera_depth=5, camera_heads=16,
+        contrastive_proj_dim=256, contrastive_queue_size=16384, freeze_encoder=True,
+    ),
+}
+SIZES: tuple[str, ...] = tuple(PRESETS)
+
+
+def preset_kwargs(size: str) -> dict[str, Any]:
+    """A copy of the ``GAGeo`` constructor arguments of preset ``size``."""
+    if size not in PRESETS:
+        raise ValueError(f"unknown GAGeo size {size!r}; choose one of {SIZES}")
+    return dict(PRESETS[size])
