@@ -56,8 +56,10 @@ QUIRKS: dict[str, str] = {
 }
 
 # Parameter-name fragments of GAGeo's newly introduced tokens / projections: the ``new_tokens`` LR group.
-_NEW_TOKEN_KEYS = ("learnable_queries", "register_token", "intermediate_projs", "encoder_proj", "prompt_proj",
-                   "sparse_proj", "dense_proj")
+# New (non-pretrained-decoder) tokens and projections get the "new tokens" learning rate. VGGT's camera
+# token and WorldMirror's prior embedders are tokens in the same sense as pi3's register token.
+_NEW_TOKEN_KEYS = ("learnable_queries", "register_token", "camera_token", "intermediate_projs", "encoder_proj",
+                   "prompt_proj", "sparse_proj", "dense_proj", "pose_embed", "intrinsics_embed", "depth_embed")
 
 
 def prompt_coords(kind: str, prompt: Tensor, image_size: int, official: bool = True) -> Tensor:
@@ -365,7 +367,7 @@ def build_gageo(size: str = "tiny", backbone: str = "pi3", image_size: int = 112
     """Build the GAGeo network from size preset ``size`` (``tiny`` | ``small`` | ``base`` | ``large``; table in
     ``gageo.models.presets``) and backbone variant; ``overrides`` are ``GAGeo`` constructor arguments and win
     over the preset. ``large`` at ``image_size=518`` is the official checkpoint layout."""
-    kwargs = preset_kwargs(size)
+    kwargs = preset_kwargs(size, backbone)
     kwargs.update(backbone=backbone, image_size=image_size)
     kwargs.update(overrides)
     return GAGeo(**kwargs)

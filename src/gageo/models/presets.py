@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["PRESETS", "SIZES", "preset_kwargs"]
+__all__ = ["BACKBONE_PRESETS", "PRESETS", "SIZES", "preset_kwargs"]
 
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(
@@ -47,9 +47,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 SIZES: tuple[str, ...] = tuple(PRESETS)
 
+# Backbone-specific changes to a size preset. Official VGGT and WorldMirror aggregators have 24 frame /
+# global pairs (48 blocks) where pi3 has 18; at ``large`` their weights only load at that depth. The
+# deep-supervision layers are scaled to the same relative depths as pi3's [4, 11, 17] of 18 (Inferred:
+# the paper does not say which layers it supervised for these backbones).
+BACKBONE_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
+    ("large", "vggt"): dict(depth=48, supervision_layers=(5, 15, 23)),
+    ("large", "worldmirror"): dict(depth=48, supervision_layers=(5, 15, 23)),
+}
 
-def preset_kwargs(size: str) -> dict[str, Any]:
-    """A copy of the ``GAGeo`` constructor arguments of preset ``size``."""
+
+def preset_kwargs(size: str, backbone: str = "pi3") -> dict[str, Any]:
+    """A copy of the ``GAGeo`` constructor arguments of preset ``size`` for backbone variant ``backbone``."""
     if size not in PRESETS:
         raise ValueError(f"unknown GAGeo size {size!r}; choose one of {SIZES}")
-    return dict(PRESETS[size])
+    kwargs = dict(PRESETS[size])
+    kwargs.update(BACKBONE_PRESETS.get((size, backbone), {}))
+    return kwargs
