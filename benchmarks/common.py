@@ -1,0 +1,100 @@
+"""Shared helpers for the benchmark scripts: isolated child-process measurements and table output.
+
+Every figure is measured in a fresh child process so that peak resident memory (``ru_maxrss``) belongs
+to one configuration only, and torch's thread count is set explicitly (2 by default, this machine's
+core count). Tables are printed with rich and written as Markdown and CSV under
+``outputs/benchmarks/``. No benchmark is a test: nothing here asserts a timing.
+"""
+
+from __future__ import annotations
+
+import csv
+import multiprocessing as mp
+import os
+import resource
+import statistics
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+OUT_DIR = REPO_ROOT / "outputs" / "benchmarks"
+
+
+def _child(fn: Callable[..., dict], kwargs: dict, threads: int, queue: mp.Queue) -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+        result = fn(**kwargs)
+        result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        queue.put(("ok", result))
+    except BaseException as exc:  # report, never hang the parent
+        queue.put(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+
+
+def run_isolated(fn: Callable[..., dict], threads: int = 2, timeout_s: float = 900, **kwargs: Any) -> dict:
+    """Run ``fn(**kwargs)`` in a fresh spawned process; return its dict plus ``peak_rss_mb``."""
+    ctx = mp.get_context("spawn")
+    queue: mp.Queue = ctx.Queue()
+    proc = ctx.Process(target=_child, args=(fn, kwargs, threads, queue))
+    proc.start()
+    try:
+        status, payload = queue.get(timeout=timeout_s)
+    except Exception:
+        proc.kill()
+        return {"error": f"timed out after {timeout_s:.0f} s"}
+    proc.join()
+    if status == "error":
+        return {"error": payload.strip().splitlines()[0]}
+    return payload
+
+
+def time_call(fn: Callable[[], Any], repeats: int = 3, warmup: int = 1) -> dict:
+    """Median / min wall time of ``fn`` in seconds over ``repeats`` calls after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+
+
+def write_table(name: str, rows: list[dict], columns: list[str], title: str) -> None:
+    """Print ``rows`` as a rich table and write ``outputs/benchmarks/<name>.{md,csv}``."""
+    from rich.console import Console
+    from rich.table import Table
+
+    OUT_DIR.mkdir(parents=True, exist_ok=True)
+    table = Table(title=title)
+    for col in columns:
+        table.add_column(col, justify="right" if col not in ("case", "size", "prompt", "note") else "left")
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return "" if v is None else str(v)
+
+    for row in rows:
+        table.add_row(*[fmt(row.get(c)) for c in columns])
+    Console(width=200).print(table)
+    with open(OUT_DIR / f"{name}.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({c: row.get(c) for c in columns})
+    lines = [f"### {title}", "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c)) for c in columns) + " |" for r in rows]
+    (OUT_DIR / f"{name}.md").write_text("\n".join(lines) + "\n")
+
+
+def machine_note() -> str:
+    import platform
+
+    import torch
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
