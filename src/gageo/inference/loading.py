@@ -1,0 +1,197 @@
+"""Rebuild a GAGeo network for inference from whatever checkpoint the user has.
+
+Three kinds are recognised, in this order:
+
+* a **Lightning checkpoint** written by ``gageo.engine`` (``*.ckpt``): the network is instantiated from the
+  resolved run config embedded under ``gageo_config`` (``model.net``) and its ``net.*`` weights are loaded
+  strictly;
+* a **converted official checkpoint** (a folder with ``gageo_config.json`` + ``model.safetensors``, written by
+  ``python -m gageo.models.convert``): ``GAGeo(**gageo_kwargs)`` from the JSON, weights through
+  ``gageo.models.weights.load_gageo_checkpoint``;
+* an **official GAGeo checkpoint** (``mp_rank_00_model_states.pt``, ``pytorch_model.bin``,
+  ``model.safetensors`` or a folder holding one): the settings are read off the weights
+  (``infer_gageo_settings``), then loaded the same way.
+
+``net_overrides`` (plain ``GAGeo`` / ``build_gageo`` arguments, e.g. ``image_size``) win over what the
+checkpoint says; weights that then do not fit raise ``CheckpointMismatchError`` listing the offending keys.
+"""
+
+from __future__ import annotations
+
+import json
+import pickle
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from gageo.inference.errors import CheckpointMismatchError
+
+__all__ = ["LoadedNetwork", "load_network", "resolve_device", "check_state_fits"]
+
+
+@dataclass
+class LoadedNetwork:
+    """A network ready for inference (eval mode, on its device) and where it came from."""
+
+    net: nn.Module
+    kind: str  # "lightning" | "converted" | "official"
+    source: Path
+    image_size: int
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``auto`` (or None) picks CUDA when available, else the CPU; anything else is passed to torch."""
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def check_state_fits(net: nn.Module, state: Mapping[str, torch.Tensor], source: str, described_by: str,
+                     max_keys: int = 8) -> None:
+    """Raise ``CheckpointMismatchError`` unless ``state`` has exactly the network's keys and shapes."""
+    own = net.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [(k, tuple(state[k].shape), tuple(own[k].shape)) for k in sorted(set(own) & set(state))
+              if tuple(state[k].shape) != tuple(own[k].shape)]
+    if not (missing or unexpected or shapes):
+        return
+
+    def listing(items: list) -> str:
+        more = f" ... (+{len(items) - max_keys} more)" if len(items) > max_keys else ""
+        return ", ".join(str(i) for i in items[:max_keys]) + more
+
+    parts = []
+    if missing:
+        parts.append(f"{len(missing)} network keys missing from the checkpoint: {listing(missing)}")
+    if unexpected:
+        parts.append(f"{len(unexpected)} checkpoint keys the network does not have: {listing(unexpected)}")
+    if shapes:
+        parts.append(f"{len(shapes)} shape mismatches (key, checkpoint, network): {listing(shapes)}")
+    raise CheckpointMismatchError(
+        f"checkpoint {source} does not match the network described by {described_by}:\n  " + "\n  ".join(parts)
+    )
+
+
+def _torch_load(path: Path, allow_pickle: bool) -> Any:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        if not allow_pickle:
+            raise CheckpointMismatchError(
+                f"checkpoint {path} holds Python objects that safe loading (weights_only=True) refuses; "
+                f"if you trust the file, pass allow_pickle=true ({str(err).splitlines()[0]})"
+            ) from err
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except (RuntimeError, OSError, EOFError) as err:
+        raise CheckpointMismatchError(f"cannot read checkpoint {path}: {err}") from err
+
+
+def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mapping[str, Any]) -> LoadedNetwork:
+    import hydra
+    from omegaconf import OmegaConf
+
+    embedded = checkpoint.get("gageo_config")
+    if not isinstance(embedded, Mapping) or "model" not in embedded or "net" not in embedded["model"]:
+        raise CheckpointMismatchError(
+            f"checkpoint {path} has a Lightning 'state_dict' but no embedded 'gageo_config.model.net' "
+            "(not written by gageo's train job?); convert it or pass an official GAGeo checkpoint"
+        )
+    net_cfg = OmegaConf.create(dict(embedded["model"]["net"]))
+    for key, value in overrides.items():
+        OmegaConf.update(net_cfg, key, value, force_add=True)
+    net = hydra.utils.instantiate(net_cfg, _convert_="partial")
+    state = {k.removeprefix("net."): v for k, v in checkpoint["state_dict"].items() if k.startswith("net.")}
+    if not state:
+        raise CheckpointMismatchError(f"checkpoint {path}: 'state_dict' has no 'net.*' keys")
+    described = "its embedded config (model.net)" + (f" with overrides {dict(overrides)}" if overrides else "")
+    check_state_fits(net, state, str(path), described)
+    net.load_state_dict(state, strict=True)
+    settings = OmegaConf.to_container(net_cfg, resolve=True)
+    return LoadedNetwork(net, "lightning", path, int(net.image_size), settings)
+
+
+def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
+                   already_read: Mapping[str, Any] | None = None) -> LoadedNetwork:
+    from gageo.models.gageo import GAGeo
+    from gageo.models.weights import (
+        CONVERTED_CONFIG_NAME,
+        WeightsError,
+        infer_gageo_settings,
+        load_gageo_checkpoint,
+        read_gageo_checkpoint,
+    )
+
+    config_file = (path if path.is_dir() else path.parent) / CONVERTED_CONFIG_NAME
+    try:
+        state, _ = read_gageo_checkpoint(path if already_read is None else already_read, allow_pickle=allow_pickle)
+    except WeightsError as err:
+        raise CheckpointMismatchError(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
+    if config_file.is_file():
+        kind, settings = "converted", json.loads(config_file.read_text())
+        described = str(config_file)
+    else:
+        kind, described = "official", "the settings inferred from its weights"
+        try:
+            settings = infer_gageo_settings(state)
+        except WeightsError as err:
+            raise CheckpointMismatchError(f"{path}: {err}") from err
+    kwargs = dict(settings.get("gageo_kwargs") or {})
+    if not kwargs:
+        raise CheckpointMismatchError(f"{described}: no 'gageo_kwargs' (network settings)")
+    kwargs.update(overrides)
+    if overrides:
+        described += f" with overrides {dict(overrides)}"
+    net = GAGeo(**kwargs)
+    check_state_fits(net, state, str(path), described)
+    try:
+        load_gageo_checkpoint(net, state).raise_if_failed()
+    except WeightsError as err:
+        raise CheckpointMismatchError(f"checkpoint {path} does not load into the network ({described}): {err}") from err
+    return LoadedNetwork(net, kind, path, int(net.image_size), kwargs)
+
+
+def _run_folder_checkpoint(path: Path) -> Path:
+    """A gageo run folder (``<run>/checkpoints/*.ckpt``) stands for its best checkpoint, else ``last.ckpt``."""
+    folder = path / "checkpoints"
+    if not path.is_dir() or not folder.is_dir():
+        return path
+    best = sorted(p for p in folder.glob("*.ckpt") if p.name != "last.ckpt")
+    if best:
+        return best[-1]
+    if (folder / "last.ckpt").is_file():
+        return folder / "last.ckpt"
+    return path
+
+
+def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = None, *,
+                 device: str | torch.device | None = "cpu", allow_pickle: bool = False) -> LoadedNetwork:
+    """Build the network a checkpoint describes, load its weights strictly, move it to ``device``, eval mode.
+
+    ``ckpt_path`` may also be a gageo run folder: its best checkpoint (else ``last.ckpt``) is used.
+
+    ``allow_pickle`` permits full unpickling of files that ``weights_only=True`` refuses (trusted files only).
+    """
+    path = Path(str(ckpt_path)).expanduser()
+    if not path.exists():
+        raise CheckpointMismatchError(f"ckpt_path: no checkpoint file or folder at {path}")
+    path = _run_folder_checkpoint(path)
+    overrides = dict(net_overrides or {})
+    loaded: LoadedNetwork | None = None
+    checkpoint = None
+    if path.is_file() and path.suffix != ".safetensors":
+        checkpoint = _torch_load(path, allow_pickle)  # read once; reused below for official files
+        if isinstance(checkpoint, Mapping) and "state_dict" in checkpoint and (
+            "gageo_config" in checkpoint or "pytorch-lightning_version" in checkpoint
+        ):
+            loaded = _load_lightning(path, checkpoint, overrides)
+    if loaded is None:
+        loaded = _load_official(path, overrides, allow_pickle,
+                                checkpoint if isinstance(checkpoint, Mapping) else None)
+    loaded.net.to(resolve_device(device)).eval()
+    return loaded

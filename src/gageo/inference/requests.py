@@ -1,0 +1,243 @@
+"""What the user asks inference to do: one pair (query + reference + prompt) or a list of them.
+
+``PairRequest`` is one validated request in the user's own pixel frames: a query image, a reference image,
+and one prompt (point (x, y), box (x, y, w, h), or a mask PNG the size of the query) in **original query
+pixels**. ``read_pair_list`` reads a JSON list (or ``{"pairs": [...]}``) or a CSV of them, resolving relative
+paths against the list's folder; ``validate_request`` checks files and prompt bounds from the image headers
+before any compute, so a bad record fails at once with its name, never halfway through a batch.
+
+JSON record: ``{"id"?, "query", "reference", "point": [x, y] | "box": [x, y, w, h] | "mask": "m.png"}``,
+optionally with ground truth in reference pixels, ``"gt_box": [x, y, w, h]`` and ``"gt_camera": [x, y]``
+(the result then carries the box IoU / camera error and the overlay draws it in green).
+CSV columns: ``query, reference`` and ``point_x, point_y`` or ``box_x, box_y, box_w, box_h`` or ``mask``
+(optional ``id``, ``gt_box_x, gt_box_y, gt_box_w, gt_box_h``, ``gt_camera_x, gt_camera_y``); the cells of
+unused columns are left empty.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from gageo.data.transforms import DataError, load_rgb, read_image_size
+from gageo.inference.errors import PredictInputError
+
+__all__ = ["PairRequest", "make_request", "read_pair_list", "requests_from_values", "validate_request", "read_image",
+           "read_mask"]
+
+PROMPT_FIELDS = ("point", "box", "mask")
+EXIF_ORIENTATION = 274  # EXIF tag; values 5-8 rotate the image by 90 degrees
+
+
+@dataclass
+class PairRequest:
+    """One pair to predict, in original pixels. ``where`` names it in error messages."""
+
+    id: str
+    query: Path
+    reference: Path
+    prompt_type: str  # point | box | mask
+    point: tuple[float, float] | None = None
+    box: tuple[float, float, float, float] | None = None
+    mask: Path | None = None
+    where: str = "request"
+    gt_box: tuple[float, float, float, float] | None = None  # reference pixels x, y, w, h
+    gt_camera: tuple[float, float] | None = None  # reference pixels x, y
+    query_size: tuple[int, int] | None = None  # (W, H), filled by validate_request
+    reference_size: tuple[int, int] | None = None
+
+    @property
+    def prompt(self) -> Any:
+        return {"point": self.point, "box": self.box, "mask": self.mask}[self.prompt_type]
+
+
+def _numbers(value: Any, n: int, where: str, name: str) -> tuple[float, ...]:
+    if isinstance(value, str):
+        value = [v for v in re.split(r"[,\s]+", value.strip().strip("[]()")) if v]
+    try:
+        numbers = tuple(float(v) for v in value)
+    except (TypeError, ValueError) as err:
+        raise PredictInputError(f"{where}: {name} must be {n} numbers, got {value!r}") from err
+    if len(numbers) != n or not all(math.isfinite(v) for v in numbers):
+        raise PredictInputError(f"{where}: {name} must be {n} finite numbers, got {value!r}")
+    return numbers
+
+
+def _safe_id(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "pair"
+
+
+def make_request(query: Any, reference: Any, point: Any = None, box: Any = None, mask: Any = None,
+                 id: str | None = None, where: str = "request", base_dir: Path | None = None,
+                 gt_box: Any = None, gt_camera: Any = None) -> PairRequest:
+    """Build a request from plain values; exactly one of ``point`` / ``box`` / ``mask`` must be given.
+    ``gt_box`` (x, y, w, h) and ``gt_camera`` (x, y) are optional ground truth in reference pixels."""
+    given = {k: v for k, v in {"point": point, "box": box, "mask": mask}.items() if v not in (None, "")}
+    if len(given) != 1:
+        raise PredictInputError(
+            f"{where}: give exactly one prompt (point=[x,y], box=[x,y,w,h] or mask=PNG), got "
+            f"{sorted(given) or 'none'}"
+        )
+    for name, value in (("query", query), ("reference", reference)):
+        if value in (None, ""):
+            raise PredictInputError(f"{where}: '{name}' image path is missing")
+
+    def path(value: Any) -> Path:
+        p = Path(str(value)).expanduser()
+        return p if p.is_absolute() or base_dir is None else base_dir / p
+
+    kind = next(iter(given))
+    req = PairRequest(id="", query=path(query), reference=path(reference), prompt_type=kind, where=where)
+    if kind == "point":
+        req.point = _numbers(point, 2, where, "point")  # type: ignore[assignment]
+    elif kind == "box":
+        req.box = _numbers(box, 4, where, "box")  # type: ignore[assignment]
+    else:
+        req.mask = path(mask)
+    if gt_box not in (None, ""):
+        req.gt_box = _numbers(gt_box, 4, where, "gt_box")  # type: ignore[assignment]
+    if gt_camera not in (None, ""):
+        req.gt_camera = _numbers(gt_camera, 2, where, "gt_camera")  # type: ignore[assignment]
+    req.id = _safe_id(str(id)) if id not in (None, "") else _safe_id(req.query.stem)
+    return req
+
+
+def read_pair_list(path: str | Path) -> list[PairRequest]:
+    """Requests from a JSON (list of records, or ``{"pairs": [...]}``) or CSV file; ids made unique."""
+    path = Path(str(path)).expanduser()
+    if not path.is_file():
+        raise PredictInputError(f"pairs: list file not found: {path}")
+    base = path.parent
+    records: list[Mapping[str, Any]]
+    if path.suffix.lower() == ".csv":
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            if not reader.fieldnames or not {"query", "reference"} <= set(reader.fieldnames):
+                raise PredictInputError(f"{path}: CSV needs a header with 'query' and 'reference' columns "
+                                        f"(got {reader.fieldnames})")
+            records = []
+            for row in reader:
+                rec: dict[str, Any] = {k: (v or "").strip() for k, v in row.items() if k}
+                if rec.get("point_x") or rec.get("point_y"):
+                    rec["point"] = [rec.get("point_x"), rec.get("point_y")]
+                if any(rec.get(f"box_{c}") for c in "xywh"):
+                    rec["box"] = [rec.get(f"box_{c}") for c in "xywh"]
+                if any(rec.get(f"gt_box_{c}") for c in "xywh"):
+                    rec["gt_box"] = [rec.get(f"gt_box_{c}") for c in "xywh"]
+                if rec.get("gt_camera_x") or rec.get("gt_camera_y"):
+                    rec["gt_camera"] = [rec.get("gt_camera_x"), rec.get("gt_camera_y")]
+                for key in [k for k in rec if k.startswith(("point_", "box_", "gt_box_", "gt_camera_"))]:
+                    del rec[key]
+                records.append(rec)
+    else:
+        try:
+            data = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise PredictInputError(f"{path}: not valid JSON ({err})") from err
+        if isinstance(data, Mapping) and isinstance(data.get("pairs"), list):
+            data = data["pairs"]
+        if not isinstance(data, list):
+            raise PredictInputError(f"{path}: expected a JSON list of pair records (or {{'pairs': [...]}})")
+        records = data
+    if not records:
+        raise PredictInputError(f"{path}: no pairs listed")
+    requests, seen = [], set()
+    for i, rec in enumerate(records):
+        where = f"{path.name} record {i}"
+        if not isinstance(rec, Mapping):
+            raise PredictInputError(f"{where}: expected an object with query / reference / prompt, got {rec!r}")
+        unknown = set(rec) - {"id", "query", "reference", "point", "box", "mask", "gt_box", "gt_camera"}
+        if unknown:
+            raise PredictInputError(f"{where}: unknown field(s) {sorted(unknown)}")
+        req = make_request(rec.get("query"), rec.get("reference"), rec.get("point"), rec.get("box"),
+                           rec.get("mask"), id=rec.get("id") or f"{i:05d}_{Path(str(rec.get('query'))).stem}",
+                           where=where, base_dir=base, gt_box=rec.get("gt_box"), gt_camera=rec.get("gt_camera"))
+        if req.id in seen:
+            req.id = f"{req.id}_{i}"
+        seen.add(req.id)
+        requests.append(req)
+    return requests
+
+
+def _image_size(path: Path, where: str, name: str) -> tuple[int, int]:
+    """(W, H) as displayed: OpenCV, which decodes the pixels, applies the EXIF orientation of phone photos,
+    so a rotated file's header size is swapped here to match the frame prompts are given in."""
+    try:
+        width, height = read_image_size(path)
+    except DataError as err:
+        raise PredictInputError(f"{where}: {name} image: {err}") from err
+    try:
+        with Image.open(path) as im:
+            orientation = im.getexif().get(EXIF_ORIENTATION, 1)
+    except (OSError, ValueError, SyntaxError):
+        orientation = 1
+    return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
+
+
+def read_image(path: Path, where: str = "request", name: str = "image") -> np.ndarray:
+    """uint8 RGB ``[H, W, 3]``; ``PredictInputError`` naming the file when missing or undecodable."""
+    try:
+        return load_rgb(path, "cv2")
+    except DataError as err:
+        raise PredictInputError(f"{where}: {name} image: {err}") from err
+
+
+def read_mask(path: Path, size: tuple[int, int], where: str = "request") -> np.ndarray:
+    """A mask prompt PNG as bool ``[H, W]`` (any non-zero pixel is inside); must be the query's size."""
+    import cv2
+
+    if not path.is_file():
+        raise PredictInputError(f"{where}: mask prompt file not found: {path}")
+    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if mask is None:
+        raise PredictInputError(f"{where}: cannot decode mask prompt {path}")
+    if (mask.shape[1], mask.shape[0]) != tuple(size):
+        raise PredictInputError(f"{where}: mask prompt {path} is {mask.shape[1]}x{mask.shape[0]} but the query "
+                                f"image is {size[0]}x{size[1]} (W x H); draw the mask on the query itself")
+    if not mask.any():
+        raise PredictInputError(f"{where}: mask prompt {path} is empty (no non-zero pixel)")
+    return mask > 0
+
+
+def validate_request(req: PairRequest) -> PairRequest:
+    """Check both images open and the prompt lies inside the query; fills the image sizes."""
+    req.query_size = _image_size(req.query, req.where, "query")
+    req.reference_size = _image_size(req.reference, req.where, "reference")
+    w, h = req.query_size
+    if req.prompt_type == "point":
+        x, y = req.point  # type: ignore[misc]
+        if not (0 <= x <= w and 0 <= y <= h):
+            raise PredictInputError(f"{req.where}: point prompt ({x:g}, {y:g}) lies outside the query image "
+                                    f"{req.query} of {w}x{h} pixels (x in [0, {w}], y in [0, {h}])")
+    elif req.prompt_type == "box":
+        x, y, bw, bh = req.box  # type: ignore[misc]
+        if bw <= 0 or bh <= 0:
+            raise PredictInputError(f"{req.where}: box prompt {list(req.box)} needs positive width and height "
+                                    "(format x, y, w, h in query pixels)")
+        if x < 0 or y < 0 or x + bw > w + 1e-6 or y + bh > h + 1e-6:
+            raise PredictInputError(f"{req.where}: box prompt (x, y, w, h) = {[f'{v:g}' for v in req.box]} "
+                                    f"extends outside the query image {req.query} of {w}x{h} pixels")
+    else:
+        read_mask(req.mask, req.query_size, req.where)  # type: ignore[arg-type]
+    if req.gt_box is not None:
+        rw, rh = req.reference_size
+        x, y, bw, bh = req.gt_box
+        if bw <= 0 or bh <= 0 or x < 0 or y < 0 or x + bw > rw + 1e-6 or y + bh > rh + 1e-6:
+            raise PredictInputError(f"{req.where}: gt_box (x, y, w, h) = {[f'{v:g}' for v in req.gt_box]} is not a "
+                                    f"box inside the reference image {req.reference} of {rw}x{rh} pixels")
+    return req
+
+
+def requests_from_values(values: Sequence[Mapping[str, Any]]) -> list[PairRequest]:
+    """Requests from in-memory records (same fields as the JSON list), for notebooks."""
+    return [make_request(r.get("query"), r.get("reference"), r.get("point"), r.get("box"), r.get("mask"),
+                         id=r.get("id") or f"{i:05d}", where=f"pairs[{i}]") for i, r in enumerate(values)]
