@@ -1,0 +1,45 @@
+"""Run every benchmark script in turn; each prints its table and writes Markdown / CSV under
+``outputs/benchmarks/``. Then the tables are concatenated into ``outputs/benchmarks/ALL.md``.
+
+    python benchmarks/run_all.py            # everything (the large 518 forward takes a few minutes)
+    python benchmarks/run_all.py --quick    # skip the large 518 cases
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE.parent / "outputs" / "benchmarks"
+SCRIPTS = ["bench_matmul.py", "bench_model.py", "bench_train_step.py", "bench_dataloader.py", "bench_synthcity.py"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    failed = []
+    for script in SCRIPTS:
+        cmd = [sys.executable, str(HERE / script)]
+        if args.quick and script == "bench_model.py":
+            cmd.append("--quick")
+        print(f"\n=== {script} ===", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.call(cmd)
+        print(f"({script}: {time.perf_counter() - t0:.0f} s, exit {rc})", flush=True)
+        if rc:
+            failed.append(script)
+    OUT.mkdir(parents=True, exist_ok=True)
+    parts = [p.read_text() for p in sorted(OUT.glob("*.md")) if p.name != "ALL.md"]
+    (OUT / "ALL.md").write_text("\n".join(parts))
+    print(f"\nwrote {OUT / 'ALL.md'}")
+    if failed:
+        sys.exit(f"benchmarks that failed: {', '.join(failed)}")
+
+
+if __name__ == "__main__":
+    main()
