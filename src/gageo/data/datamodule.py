@@ -1,0 +1,424 @@
+"""``GeoLocDataModule``: the LightningDataModule that feeds training, validation and testing.
+
+It reads one CMA-Loc-layout folder (real CMA-Loc or SynthCity output; ``prepare_data`` generates
+SynthCity first when ``synthcity`` settings are given). Training mixes G->S and D->S samples with
+configurable weights (``train_samples_per_epoch``: samples drawn per epoch per setup; default every
+record once), draws one prompt type per batch (``gageo.data.prompts.TrainingCollate``) and drops the
+last incomplete batch. Validation and testing return one loader per (split, setup), named
+``<split name>/<setup>`` in ``val_loader_names`` / ``test_loader_names`` (e.g. ``seen/d2s``,
+``unseen/g2s``), plus optional zero-shot ground->drone triplet loaders (``seen/g2d``, ``unseen/g2d``;
+SynthCity writes ``triplets/{seen,unseen}_triplets.json``) and optional zero-shot CVOGL / CVOGL-Seg
+loaders (``cvogl`` settings; named ``<split>/<setup>``, e.g. ``test/g2s`` for ``CVOGL_SVI``).
+``loader_prompt_types`` says which prompt types each evaluation loader supports (triplets and CVOGL:
+point only; their batches carry no box / mask prompt).
+
+Batch size is **per device**: under DDP each rank gets ``batch_size`` samples per step (global batch =
+``batch_size x devices x accumulate_grad_batches``); Lightning shards the training sampler across ranks.
+Worker seeding: crop offsets use torch's RNG, which DataLoader seeds per worker from its generator
+(``seed``), and the prompt type is a hash of ``seed`` and the batch's sample ids, so both are
+reproducible and independent of the number of workers. All records are validated in ``setup``, in the
+main process, before any worker starts.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler, Subset
+
+from gageo.data.cmaloc import CMALocDataset
+from gageo.data.prompts import TrainingCollate, evaluation_collate
+from gageo.data.schema import PROMPT_TYPES
+
+log = logging.getLogger(__name__)
+
+TRAIN_SETUPS = ("d2s", "g2s")
+
+
+def limit_worker_threads(worker_id: int) -> None:
+    """DataLoader ``worker_init_fn``: OpenCV without its thread pool inside workers.
+
+    OpenCV's pool is not fork-safe (a forked worker can hang in ``cv2.resize`` when the parent used
+    the pool; pytorch/pytorch#1355); workers are the parallelism. torch already uses 1 thread there.
+    """
+    import cv2
+
+    cv2.setNumThreads(0)
+
+
+class MixedSetupSampler(Sampler[int]):
+    """Each epoch: ``counts[setup]`` indices drawn from that setup's pool, then shuffled together.
+
+    A pool is drawn without replacement while the count fits (repeated whole permutations beyond).
+    The epoch's order comes from ``seed`` and an epoch counter advanced on every ``__iter__``, in the
+    main process, so it does not depend on workers; ``set_epoch`` pins the counter (resume, DDP).
+    """
+
+    def __init__(self, pools: Mapping[str, list[int]], counts: Mapping[str, int], seed: int = 0) -> None:
+        self.pools = {k: list(v) for k, v in pools.items() if counts.get(k, 0) > 0 and len(v) > 0}
+        self.counts = {k: int(counts[k]) for k in self.pools}
+        self.seed = int(seed)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return sum(self.counts.values())
+
+    def __iter__(self) -> Iterator[int]:
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        self.epoch += 1
+        chosen: list[int] = []
+        for setup in sorted(self.pools):
+            pool, count = self.pools[setup], self.counts[setup]
+            picks: list[int] = []
+            while len(picks) < count:
+                order = torch.randperm(len(pool), generator=generator).tolist()
+                picks.extend(pool[i] for i in order[: count - len(picks)])
+            chosen.extend(picks)
+        order = torch.randperm(len(chosen), generator=generator).tolist()
+        return iter([chosen[i] for i in order])
+
+
+class GeoLocDataModule(L.LightningDataModule):
+    """Multi-setup data module over a CMA-Loc-layout folder.
+
+    Args:
+        root: dataset folder (``json/`` + ``urban/``).
+        image_size: model resolution S.
+        batch_size: training batch size **per device**; ``eval_batch_size`` (default: same) for val / test.
+        num_workers: DataLoader workers (persistent when > 0); ``prefetch_factor`` when > 0.
+        train_split: split file key for training (``train``).
+        val_splits / test_splits: loader-name prefix -> split key, e.g. ``{"seen": "val"}`` and
+            ``{"seen": "test", "unseen": "unseen_test"}``; one loader per (entry, setup present).
+        setups: setups used everywhere (``d2s``, ``g2s``).
+        train_samples_per_epoch: setup -> samples per epoch (weights of the mix); None = every record once.
+        style: ``eval`` | ``crossview`` (``CMALocDataset``); ``train_style`` overrides it for training.
+        crop_size: raw-satellite window of the training crop (default: SynthCity's ``crop_size`` when
+            ``synthcity`` is given, else S).
+        raw_satellite_size: raw satellite side (camera default in the crossview style; default:
+            SynthCity's ``raw_size`` when ``synthcity`` is given, else the official 1280).
+        on_bad_record: ``raise`` | ``skip``; image_check: ``decode`` | ``header`` | ``none``.
+        fixed_prompt_type: train with one prompt type only (default: one drawn per batch).
+        seed: sampler / prompt-draw / worker seed.
+        synthcity: SynthCity settings (mapping); when given, ``prepare_data`` generates / reuses the
+            dataset at ``root`` with ``gageo.synthcity.ensure_dataset``.
+        triplets: optional University-1652-style triplet JSONs, split name -> path (absolute or relative
+            to ``root``), e.g. ``{"seen": "triplets/seen_triplets.json"}``; one ``<name>/g2d`` test loader
+            each (and validation loaders when ``triplets_in_val``). ``triplet_root``: image root of
+            their paths (default ``root``; University-1652: the ``University-Release`` folder).
+        cvogl: optional zero-shot CVOGL test loaders: ``{"subsets": [CVOGL_SVI, CVOGL_DroneAerial],
+            "splits": [val, test], "root": <CVOGL folder, default root>, "seg_root": <CVOGL-Seg folder,
+            default the sibling CVOGL-Seg when it exists, else none (filled-box masks)>, "fov_deg": 90,
+            "trust_pickle": false}``.
+        pin_memory: None = when CUDA is available.
+        multiprocessing_context: DataLoader worker start method (None = platform default, ``fork`` on
+            Linux; ``spawn`` is the safest with third-party thread pools but starts slower).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        image_size: int = 112,
+        batch_size: int = 8,
+        eval_batch_size: int | None = None,
+        num_workers: int = 0,
+        prefetch_factor: int | None = None,
+        train_split: str = "train",
+        val_splits: Mapping[str, str] | None = None,
+        test_splits: Mapping[str, str] | None = None,
+        setups: tuple[str, ...] | list[str] = TRAIN_SETUPS,
+        train_samples_per_epoch: Mapping[str, int] | None = None,
+        style: str = "eval",
+        train_style: str | None = None,
+        crop_size: int | None = None,
+        raw_satellite_size: int | None = None,
+        on_bad_record: str = "raise",
+        image_check: str = "decode",
+        box_tolerance: float = 0.1,
+        fixed_prompt_type: str | None = None,
+        seed: int = 0,
+        synthcity: Mapping[str, Any] | None = None,
+        triplets: Mapping[str, str | Path] | None = None,
+        triplet_root: str | Path | None = None,
+        triplets_in_val: bool = False,
+        cvogl: Mapping[str, Any] | None = None,
+        pin_memory: bool | None = None,
+        multiprocessing_context: str | None = None,
+    ) -> None:
+        super().__init__()
+        self.root = Path(root)
+        self.image_size = int(image_size)
+        self.batch_size = int(batch_size)
+        self.eval_batch_size = int(eval_batch_size) if eval_batch_size is not None else self.batch_size
+        self.num_workers = int(num_workers)
+        self.prefetch_factor = prefetch_factor
+        self.train_split = train_split
+        self.val_splits = dict(val_splits) if val_splits is not None else {"seen": "val"}
+        self.test_splits = dict(test_splits) if test_splits is not None else {"seen": "test", "unseen": "unseen_test"}
+        unknown = [s for s in setups if s not in TRAIN_SETUPS]
+        if unknown:
+            raise ValueError(f"setups must be among {TRAIN_SETUPS} (g2d comes from triplets), got {unknown}")
+        self.setups = tuple(setups)
+        self.train_samples_per_epoch = dict(train_samples_per_epoch) if train_samples_per_epoch else None
+        self.style = style
+        self.train_style = train_style or style
+        self.synthcity = dict(synthcity) if synthcity is not None else None
+        if self.synthcity is not None:
+            # SynthCity's own sizes: the training window matches its crop_sate scale
+            from gageo.synthcity.settings import SynthCitySettings
+
+            generated = SynthCitySettings.from_any(self.synthcity)
+            crop_size = generated.crop_size if crop_size is None else crop_size
+            raw_satellite_size = generated.raw_size if raw_satellite_size is None else raw_satellite_size
+        self.crop_size = crop_size
+        self.raw_satellite_size = int(raw_satellite_size) if raw_satellite_size is not None else 1280
+        self.on_bad_record = on_bad_record
+        self.image_check = image_check
+        self.box_tolerance = float(box_tolerance)
+        if fixed_prompt_type is not None and fixed_prompt_type not in PROMPT_TYPES:
+            raise ValueError(f"fixed_prompt_type must be one of {PROMPT_TYPES}, got {fixed_prompt_type!r}")
+        self.fixed_prompt_type = fixed_prompt_type
+        self.seed = int(seed)
+        self.triplets = {k: Path(v) for k, v in triplets.items()} if triplets else {}
+        self.triplet_root = Path(triplet_root) if triplet_root is not None else self.root
+        self.triplets_in_val = bool(triplets_in_val)
+        self.cvogl = dict(cvogl) if cvogl is not None else None
+        self.pin_memory = torch.cuda.is_available() if pin_memory is None else bool(pin_memory)
+        self.multiprocessing_context = multiprocessing_context
+
+        self.train_dataset: CMALocDataset | None = None
+        self.train_sampler: MixedSetupSampler | None = None
+        self._val: dict[str, Dataset] = {}
+        self._test: dict[str, Dataset] = {}
+        self.loader_prompt_types: dict[str, tuple[str, ...]] = {}
+        self._mean_box: torch.Tensor | None = None
+
+    # ------------------------------------------------------------------ datasets
+    def prepare_data(self) -> None:
+        """Generate (or reuse, by fingerprint) SynthCity at ``root`` when settings are given."""
+        if self.synthcity is not None:
+            from gageo.synthcity import ensure_dataset  # lazy: only SynthCity runs need the generator
+
+            ensure_dataset(self.root, self.synthcity)
+
+    def _dataset(self, split: str, style: str, crop: str | None = None) -> CMALocDataset:
+        return CMALocDataset(
+            self.root,
+            split=split,
+            image_size=self.image_size,
+            style=style,
+            crop=crop,
+            crop_size=self.crop_size,
+            raw_satellite_size=self.raw_satellite_size,
+            on_bad_record=self.on_bad_record,
+            image_check=self.image_check,
+            box_tolerance=self.box_tolerance,
+        )
+
+    def _per_setup(self, splits: Mapping[str, str]) -> dict[str, Dataset]:
+        loaders: dict[str, Dataset] = {}
+        for name, split in splits.items():
+            dataset = self._dataset(split, self.style)
+            for setup in self.setups:
+                indices = dataset.indices_of_setup(setup)
+                if indices:
+                    loaders[f"{name}/{setup}"] = Subset(dataset, indices)
+                    self.loader_prompt_types[f"{name}/{setup}"] = PROMPT_TYPES
+                else:
+                    log.info("%s (%s) has no %s records; no loader %s/%s", split, dataset.json_file, setup, name, setup)
+        return loaders
+
+    def _triplets(self) -> dict[str, Dataset]:
+        from gageo.data.university1652 import TripletDataset
+
+        loaders: dict[str, Dataset] = {}
+        for name, path in self.triplets.items():
+            dataset = TripletDataset(
+                path if path.is_absolute() else self.root / path,
+                root=self.triplet_root,
+                image_size=self.image_size,
+                split=name,
+                on_bad_record=self.on_bad_record,
+                image_check=self.image_check,
+                box_tolerance=self.box_tolerance,
+            )
+            if len(dataset) == 0:
+                log.info("%s has no triplets; no loader %s/g2d", dataset.json_file, name)
+                continue
+            loaders[f"{name}/g2d"] = dataset
+            self.loader_prompt_types[f"{name}/g2d"] = TripletDataset.prompt_types
+        return loaders
+
+    def _cvogl(self) -> dict[str, Dataset]:
+        if self.cvogl is None:
+            return {}
+        from gageo.data.cvogl import SUBSETS, CVOGLDataset
+
+        known = {"subsets", "splits", "root", "seg_root", "fov_deg", "trust_pickle"}
+        unknown = sorted(set(self.cvogl) - known)
+        if unknown:
+            raise ValueError(f"unknown cvogl setting(s) {unknown}; known: {sorted(known)}")
+        root = Path(self.cvogl.get("root") or self.root)
+        seg_root = self.cvogl.get("seg_root")
+        if seg_root is None and (root.parent / "CVOGL-Seg").is_dir():
+            seg_root = root.parent / "CVOGL-Seg"
+        loaders: dict[str, Dataset] = {}
+        for subset in self.cvogl.get("subsets", list(SUBSETS)):
+            for split in self.cvogl.get("splits", ["test"]):
+                dataset = CVOGLDataset(
+                    root,
+                    subset=subset,
+                    split=split,
+                    image_size=self.image_size,
+                    seg_root=seg_root,
+                    fov_deg=float(self.cvogl.get("fov_deg", 90.0)),
+                    resize_library="pil" if self.style == "crossview" else "cv2",
+                    on_bad_record=self.on_bad_record,
+                    image_check=self.image_check,
+                    box_tolerance=self.box_tolerance,
+                    trust_pickle=bool(self.cvogl.get("trust_pickle", False)),
+                )
+                name = f"{split}/{dataset.setup}"
+                loaders[name] = dataset
+                self.loader_prompt_types[name] = CVOGLDataset.prompt_types
+        return loaders
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and self.train_dataset is None:
+            self.train_dataset = self._dataset(self.train_split, self.train_style)
+            pools = {s: self.train_dataset.indices_of_setup(s) for s in self.setups}
+            counts = self.train_samples_per_epoch or {s: len(p) for s, p in pools.items()}
+            missing = [s for s in counts if s not in self.setups]
+            if missing:
+                raise ValueError(f"train_samples_per_epoch names setups {missing} not in setups {self.setups}")
+            empty = [s for s in counts if counts[s] > 0 and not pools.get(s)]
+            if empty:
+                raise ValueError(
+                    f"train_samples_per_epoch asks for setups {empty} but {self.train_dataset.json_file} has no such records"
+                )
+            self.train_sampler = MixedSetupSampler(pools, counts, seed=self.seed)
+            self.train_sampler.set_epoch(getattr(self, "_resume_epoch", 0))
+            if len(self.train_sampler) == 0:
+                raise ValueError(f"no training samples in {self.train_dataset.json_file} for setups {self.setups}")
+            log.info(
+                "training data %s: %d records (%s), %d samples per epoch (%s), %d skipped as invalid",
+                self.train_dataset.json_file, len(self.train_dataset),
+                ", ".join(f"{k} {len(v)}" for k, v in pools.items()), len(self.train_sampler),
+                ", ".join(f"{k} {v}" for k, v in self.train_sampler.counts.items()),
+                len({p.index for p in self.train_dataset.skipped}),
+            )
+        if stage in (None, "fit", "validate") and not self._val:
+            self._val = self._per_setup(self.val_splits)
+            if self.triplets_in_val:
+                self._val.update(self._triplets())
+            log.info("validation loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._val.items()) or "none")
+        if stage in (None, "test", "predict") and not self._test:
+            self._test = self._per_setup(self.test_splits)
+            self._test.update(self._triplets())
+            self._test.update(self._cvogl())
+            log.info("test loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._test.items()) or "none")
+
+    @property
+    def val_loader_names(self) -> list[str]:
+        if not self._val:
+            self.setup("validate")
+        return list(self._val)
+
+    @property
+    def test_loader_names(self) -> list[str]:
+        if not self._test:
+            self.setup("test")
+        return list(self._test)
+
+    def mean_train_box(self) -> torch.Tensor | None:
+        """Mean training target box, normalised cxcywh [4] (one deterministic pass of the training crops).
+
+        Only the geometry is computed (no pixel is decoded; outside training the records are read with
+        header-only image checks); crops use a generator seeded by ``seed``. None when ``root`` has no
+        training annotation file (e.g. a zero-shot CVOGL root): there is no baseline then.
+        """
+        if self._mean_box is None:
+            dataset = self.train_dataset
+            if dataset is None:
+                from gageo.data.cmaloc import SPLIT_FILES
+
+                if not (self.root / "json" / SPLIT_FILES.get(self.train_split, self.train_split)).is_file():
+                    log.warning("no training annotations under %s: mean_train_box() is None", self.root / "json")
+                    return None
+                dataset = CMALocDataset(
+                    self.root, split=self.train_split, image_size=self.image_size, style=self.train_style,
+                    crop_size=self.crop_size, raw_satellite_size=self.raw_satellite_size,
+                    on_bad_record=self.on_bad_record, image_check="header" if self.image_check != "none" else "none",
+                    box_tolerance=self.box_tolerance,
+                )
+            indices = sorted(i for s in self.setups for i in dataset.indices_of_setup(s))
+            if not indices:
+                raise ValueError(f"no training records in {dataset.json_file} to average")
+            generator = torch.Generator().manual_seed(self.seed)
+            boxes = torch.stack([dataset.target_box(i, generator) for i in indices])
+            self._mean_box = boxes.mean(dim=0)
+        return self._mean_box.clone()
+
+    # ------------------------------------------------------------------ loaders
+    def _loader_kwargs(self) -> dict[str, Any]:
+        kwargs: dict[str, Any] = {"num_workers": self.num_workers, "pin_memory": self.pin_memory}
+        if self.num_workers > 0:
+            kwargs["persistent_workers"] = True
+            kwargs["worker_init_fn"] = limit_worker_threads
+            if self.multiprocessing_context is not None:
+                kwargs["multiprocessing_context"] = self.multiprocessing_context
+            if self.prefetch_factor is not None:
+                kwargs["prefetch_factor"] = int(self.prefetch_factor)
+        return kwargs
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_dataset is None:
+            self.setup("fit")
+        return DataLoader(
+            self.train_dataset,
+            batch_size=self.batch_size,
+            sampler=self.train_sampler,
+            drop_last=True,
+            collate_fn=TrainingCollate(seed=self.seed, fixed_prompt_type=self.fixed_prompt_type),
+            generator=torch.Generator().manual_seed(self.seed),
+            **self._loader_kwargs(),
+        )
+
+    def _eval_loaders(self, datasets: Mapping[str, Dataset]) -> list[DataLoader]:
+        return [
+            DataLoader(
+                dataset,
+                batch_size=self.eval_batch_size,
+                shuffle=False,
+                drop_last=False,
+                collate_fn=evaluation_collate,
+                **self._loader_kwargs(),
+            )
+            for dataset in datasets.values()
+        ]
+
+    def val_dataloader(self) -> list[DataLoader]:
+        if not self._val:
+            self.setup("validate")
+        return self._eval_loaders(self._val)
+
+    def test_dataloader(self) -> list[DataLoader]:
+        if not self._test:
+            self.setup("test")
+        return self._eval_loaders(self._test)
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        return {"sampler_epoch": self.train_sampler.epoch if self.train_sampler is not None else 0}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._resume_epoch = int(state_dict.get("sampler_epoch", 0))
+        if self.train_sampler is not None:
+            self.train_sampler.set_epoch(self._resume_epoch)

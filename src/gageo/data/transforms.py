@@ -1,0 +1,158 @@
+"""Image, mask, box and rotation primitives shared by the dataset readers.
+
+Everything here is a small pure function on numpy arrays / tensors with the exact arithmetic of the
+official GAGeo loaders (verified bit-for-bit against ``reference/vectors/dataset_val.*``): images are
+read and resized either with PIL (bilinear; the official training / validation ``CrossViewDataset``) or
+with OpenCV (``INTER_LINEAR``; the official paper-test ``EvalDataset``), masks are COCO RLE decoded with
+pycocotools and resized with OpenCV nearest-neighbour, and the rotation target is the ZYX Euler product
+``Rz(yaw) Ry(pitch) Rx(roll)`` built in float64 and stored as float32. Failures raise ``DataError`` with
+the offending file named, never an opaque library trace.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+from pycocotools import mask as coco_mask
+
+RESIZE_LIBRARIES = ("pil", "cv2")
+
+
+class DataError(RuntimeError):
+    """A data file or record cannot be used; the message names the file (and record / field)."""
+
+
+def read_image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the image header only (cheap); raises ``DataError`` if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"image file not found: {path}")
+    try:
+        with Image.open(path) as im:
+            return int(im.size[0]), int(im.size[1])
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise DataError(f"cannot decode image {path}: {exc}") from exc
+
+
+def load_rgb(path: Path, library: str = "cv2") -> np.ndarray:
+    """Decode an image file to uint8 RGB ``[H, W, 3]`` with PIL or OpenCV (the official readers)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"image file not found: {path}")
+    if library == "pil":
+        try:
+            with Image.open(path) as im:
+                return np.asarray(im.convert("RGB"))
+        except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+            raise DataError(f"cannot decode image {path}: {exc}") from exc
+    if library == "cv2":
+        # cv2.imread returns None on a bad file instead of raising.
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DataError(f"cannot decode image {path} (OpenCV returned no data)")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    raise ValueError(f"resize library must be one of {RESIZE_LIBRARIES}, got {library!r}")
+
+
+def resize_rgb(image: np.ndarray, size: int, library: str = "cv2") -> np.ndarray:
+    """Resize uint8 RGB to ``size x size`` (PIL BILINEAR or cv2 INTER_LINEAR); no-op when already there."""
+    if image.shape[0] == size and image.shape[1] == size:
+        return image
+    if library == "pil":
+        return np.asarray(Image.fromarray(image).resize((size, size), Image.BILINEAR))
+    if library == "cv2":
+        return cv2.resize(image, (size, size), interpolation=cv2.INTER_LINEAR)
+    raise ValueError(f"resize library must be one of {RESIZE_LIBRARIES}, got {library!r}")
+
+
+def image_to_tensor(image: np.ndarray) -> torch.Tensor:
+    """uint8 ``[H, W, 3]`` -> float32 ``[3, H, W]`` in [0, 1] (same as torchvision ``to_tensor``)."""
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1))).float().div_(255.0)
+
+
+def decode_rle(rle: dict) -> np.ndarray:
+    """COCO RLE (``{"size": [H, W], "counts": str | list}``) -> uint8 ``[H, W]`` in {0, 1}."""
+    counts = rle["counts"]
+    height, width = (int(v) for v in rle["size"])
+    if isinstance(counts, list):  # uncompressed RLE
+        encoded = coco_mask.frPyObjects({"size": [height, width], "counts": counts}, height, width)
+    else:
+        encoded = {"size": [height, width], "counts": counts.encode("ascii") if isinstance(counts, str) else counts}
+    with warnings.catch_warnings():
+        # pycocotools 2.0.x triggers a numpy-2 copy-keyword DeprecationWarning inside decode()
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return np.ascontiguousarray(coco_mask.decode(encoded), dtype=np.uint8)
+
+
+def resize_mask(mask: np.ndarray, size: int) -> np.ndarray:
+    """Nearest-neighbour resize of a {0,1} mask to ``size x size`` (cv2 INTER_NEAREST, as official)."""
+    if mask.shape[0] == size and mask.shape[1] == size:
+        return mask
+    return cv2.resize(mask, (size, size), interpolation=cv2.INTER_NEAREST)
+
+
+def mask_to_tensor(mask: np.ndarray) -> torch.Tensor:
+    """{0,1} ``[H, W]`` -> float32 ``[1, H, W]``."""
+    return torch.from_numpy((np.asarray(mask) > 0).astype(np.float32))[None]
+
+
+def clip_xywh_to_cxcywh(box_xywh: np.ndarray, size: int) -> np.ndarray:
+    """Clip a float32 pixel xywh box to ``[0, size]`` and return normalised cxcywh (float32).
+
+    Official ``_clip_bbox_xywh`` + normalisation: all arithmetic in float32.
+    """
+    box = np.asarray(box_xywh, dtype=np.float32)
+    limit = np.float32(size)
+    x1 = max(box[0], np.float32(0.0))
+    y1 = max(box[1], np.float32(0.0))
+    x2 = min(box[0] + box[2], limit)
+    y2 = min(box[1] + box[3], limit)
+    width = x2 - x1
+    height = y2 - y1
+    return np.array([x1 + width / 2, y1 + height / 2, width, height], dtype=np.float32) / limit
+
+
+def xywh_to_xyxy(box_xywh: np.ndarray) -> np.ndarray:
+    """float32 pixel xywh -> float32 pixel xyxy (unclipped)."""
+    box = np.asarray(box_xywh, dtype=np.float32)
+    return np.array([box[0], box[1], box[0] + box[2], box[1] + box[3]], dtype=np.float32)
+
+
+def xyxy_to_cxcywh_normalised(box_xyxy: np.ndarray, size: int, clip: bool = True) -> np.ndarray:
+    """float32 pixel xyxy -> normalised cxcywh; clipped to ``[0, size]`` first when ``clip``."""
+    box = np.asarray(box_xyxy, dtype=np.float32)
+    xywh = np.array([box[0], box[1], box[2] - box[0], box[3] - box[1]], dtype=np.float32)
+    if clip:
+        return clip_xywh_to_cxcywh(xywh, size)
+    limit = np.float32(size)
+    return np.array([xywh[0] + xywh[2] / 2, xywh[1] + xywh[3] / 2, xywh[2], xywh[3]], dtype=np.float32) / limit
+
+
+def rotation_from_degrees(yaw_deg: float, pitch_deg: float, roll_deg: float) -> torch.Tensor:
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` from degrees; built in float64, returned float32 ``[3, 3]``."""
+    yaw, pitch, roll = (math.radians(float(a)) for a in (yaw_deg, pitch_deg, roll_deg))
+    cz, sz = math.cos(yaw), math.sin(yaw)
+    cy, sy = math.cos(pitch), math.sin(pitch)
+    cx, sx = math.cos(roll), math.sin(roll)
+    rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
+    return torch.from_numpy((rz @ ry @ rx).astype(np.float32))
+
+
+def filled_box_mask(box_xyxy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """uint8 {0,1} ``[height, width]`` mask of the pixels whose centres lie inside the pixel xyxy box."""
+    mask = np.zeros((height, width), dtype=np.uint8)
+    x1, y1, x2, y2 = (float(v) for v in box_xyxy)
+    # pixel c covers [c, c+1); its centre c + 0.5 is inside iff x1 <= c + 0.5 < x2
+    c1, r1 = max(0, math.ceil(x1 - 0.5)), max(0, math.ceil(y1 - 0.5))
+    c2, r2 = min(width, math.ceil(x2 - 0.5)), min(height, math.ceil(y2 - 0.5))
+    if c2 > c1 and r2 > r1:
+        mask[r1:r2, c1:c2] = 1
+    return mask

@@ -1,0 +1,192 @@
+"""GeoLocDataModule: loader names per (split, setup), the weighted G->S / D->S mix, per-batch prompt
+types (seeded, worker-independent), mean training box, SynthCity hook, prompts."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import pytest
+import torch
+
+import gageo.synthcity
+from gageo.data.datamodule import GeoLocDataModule, MixedSetupSampler
+from gageo.data.fixtures import write_cmaloc_folder, write_triplets
+from gageo.data.prompts import TrainingCollate, box_prompt_from_cxcywh, box_prompt_from_xywh, draw_prompt_type
+from gageo.data.schema import BATCH_KEYS, META_KEYS, PROMPT_TYPES
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    return write_cmaloc_folder(
+        tmp_path_factory.mktemp("dm"), records_per_split={"train": 12, "val": 4, "test": 4, "unseen_test": 2}, seed=11
+    )
+
+
+def _dm(folder, **kwargs) -> GeoLocDataModule:
+    defaults = dict(image_size=56, batch_size=2, num_workers=0, crop_size=112, raw_satellite_size=280)
+    defaults.update(kwargs)
+    return GeoLocDataModule(folder, **defaults)
+
+
+def test_loader_names_and_eval_batches(folder):
+    dm = _dm(folder)
+    assert dm.val_loader_names == ["seen/d2s", "seen/g2s"]
+    assert dm.test_loader_names == ["seen/d2s", "seen/g2s", "unseen/d2s", "unseen/g2s"]
+    loaders = dm.test_dataloader()
+    assert len(loaders) == len(dm.test_loader_names)
+    for name, loader in zip(dm.test_loader_names, loaders):
+        batch = next(iter(loader))
+        assert "prompt_type" not in batch
+        assert set(batch["setup"]) == {name.split("/")[1]}
+        assert set(batch["meta"]["split"]) == {"test" if name.startswith("seen") else "unseen_test"}
+        for key, (_shape, dtype, _) in BATCH_KEYS.items():
+            if dtype is not None:
+                assert batch[key].dtype == dtype, key
+        assert batch["query_image"].shape[1:] == (3, 56, 56) and batch["prompt_mask"].shape[1:] == (1, 56, 56)
+        assert set(batch["meta"]) == set(META_KEYS)
+        assert dm.loader_prompt_types[name] == PROMPT_TYPES
+
+
+def test_training_mix_weights_drop_last_and_prompt_types(folder):
+    dm = _dm(folder, batch_size=3, train_samples_per_epoch={"d2s": 7, "g2s": 3})
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    assert len(loader) == 10 // 3  # drop_last
+    setups, types = Counter(), []
+    for batch in loader:
+        assert batch["query_image"].shape[0] == 3
+        assert batch["prompt_type"] in PROMPT_TYPES
+        types.append(batch["prompt_type"])
+        setups.update(batch["setup"])
+    assert sum(setups.values()) == 9
+    epoch = list(iter(dm.train_sampler))
+    counts = Counter(dm.train_dataset.records[i].setup for i in epoch)
+    assert counts == {"d2s": 7, "g2s": 3}
+
+
+def test_training_order_and_prompt_types_are_seeded_and_worker_independent(folder):
+    def run(num_workers, seed):
+        dm = _dm(folder, num_workers=num_workers, seed=seed)
+        dm.setup("fit")
+        return [(b["prompt_type"], tuple(b["meta"]["index"])) for b in dm.train_dataloader()]
+
+    reference = run(0, seed=4)
+    assert run(0, seed=4) == reference
+    assert run(2, seed=4) == reference
+    assert run(0, seed=5) != reference
+
+
+def test_sampler_epochs_differ_and_resume(folder):
+    sampler = MixedSetupSampler({"d2s": list(range(6)), "g2s": list(range(6, 10))}, {"d2s": 6, "g2s": 8}, seed=1)
+    first, second = list(sampler), list(sampler)
+    assert first != second and sorted(first) == sorted(second)
+    assert Counter(i >= 6 for i in first) == {False: 6, True: 8}  # g2s oversampled (8 from a pool of 4)
+    sampler.set_epoch(1)
+    assert list(sampler) == second
+    dm = _dm(folder)
+    dm.setup("fit")
+    list(dm.train_sampler)
+    state = dm.state_dict()
+    resumed = _dm(folder)
+    resumed.load_state_dict(state)
+    resumed.setup("fit")
+    assert list(resumed.train_sampler) == list(dm.train_sampler)
+
+
+def test_prompt_type_draw_is_uniform():
+    counts = Counter(draw_prompt_type(0, [f"g2s/train/{i}", f"d2s/train/{i + 1}"]) for i in range(3000))
+    assert set(counts) == set(PROMPT_TYPES)
+    assert all(abs(c / 3000 - 1 / 3) < 0.04 for c in counts.values())
+    collate = TrainingCollate(fixed_prompt_type="mask")
+    sample = {"query_image": torch.zeros(3, 4, 4), "setup": "g2s", "meta": {"index": 0, "split": "train"}}
+    assert collate([sample])["prompt_type"] == "mask"
+    with pytest.raises(ValueError, match="fixed_prompt_type"):
+        TrainingCollate(fixed_prompt_type="scribble")
+
+
+def test_box_prompt_clamp_follows_official_rule():
+    size = 56
+    torch.testing.assert_close(box_prompt_from_xywh([-3.0, 60.0, 0.2, 80.0], size), torch.tensor([0.0, 55.0, 1.0, 56.0]))
+    # normalised cxcywh (0.5, 0.5, 0.25, 0.5) -> x = 0.5*56 - 14/2 = 21, y = 28 - 14 = 14
+    torch.testing.assert_close(box_prompt_from_cxcywh([0.5, 0.5, 0.25, 0.5], size), torch.tensor([21.0, 14.0, 14.0, 28.0]))
+
+
+def test_mean_train_box(folder):
+    dm = _dm(folder, seed=3)
+    mean = dm.mean_train_box()
+    assert mean.shape == (4,) and ((mean > 0) & (mean < 1)).all()
+    dm.setup("fit")
+    generator = torch.Generator().manual_seed(3)
+    ds = dm.train_dataset
+    expected = torch.stack([ds.target_box(i, generator) for i in range(len(ds))]).mean(0)
+    torch.testing.assert_close(mean, expected)
+    # box sizes do not depend on the random window: their mean is the mean record size / crop
+    widths = torch.tensor([r.sate_bbox[2] / 112 for r in ds.records], dtype=torch.float32)
+    assert mean[2].item() == pytest.approx(widths.mean().item(), abs=1e-5)
+
+
+def test_prepare_data_calls_synthcity(folder, monkeypatch):
+    calls = []
+    monkeypatch.setattr(gageo.synthcity, "ensure_dataset", lambda root, settings: calls.append((root, settings)), raising=False)
+    settings = {"seed": 1, "raw_size": 280}
+    dm = _dm(folder, synthcity=settings, raw_satellite_size=None)
+    dm.prepare_data()
+    assert calls == [(folder, settings)]
+    assert dm.raw_satellite_size == 280
+    _dm(folder).prepare_data()  # no settings: nothing generated
+    assert len(calls) == 1
+
+
+def test_loader_options(folder):
+    dm = _dm(folder, num_workers=1, prefetch_factor=3)
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    assert loader.persistent_workers and loader.prefetch_factor == 3 and loader.drop_last
+    assert loader.pin_memory == torch.cuda.is_available()
+    assert not _dm(folder).val_dataloader()[0].drop_last
+
+
+def test_triplet_loader(folder, tmp_path):
+    path = write_triplets(tmp_path / "uni", count=3)
+    dm = _dm(folder, triplets={"unseen": path}, triplet_root=path.parent)
+    assert dm.test_loader_names[-1] == "unseen/g2d"
+    assert dm.loader_prompt_types["unseen/g2d"] == ("point",)
+    batch = next(iter(dm.test_dataloader()[-1]))
+    assert batch["setup"] == ["g2d"] * 2 and "prompt_type" not in batch
+
+
+def test_cvogl_loaders_and_no_baseline_without_training_split(tmp_path):
+    from gageo.data.fixtures import write_cvogl_folder
+
+    root = write_cvogl_folder(tmp_path / "CVOGL", seg_root=tmp_path / "CVOGL-Seg", drone_records=2)
+    dm = GeoLocDataModule(
+        root, image_size=48, batch_size=2, test_splits={}, cvogl={"subsets": ["CVOGL_SVI", "CVOGL_DroneAerial"]}
+    )
+    assert dm.test_loader_names == ["test/g2s", "test/d2s"]
+    assert dm.loader_prompt_types["test/g2s"] == ("point",)
+    batch = next(iter(dm.test_dataloader()[1]))
+    assert batch["setup"] == ["d2s", "d2s"] and "prompt_mask" not in batch
+    assert dm.test_dataloader()[0].dataset.mask_folder == tmp_path / "CVOGL-Seg" / "CVOGL_SVI" / "mask-satellite"
+    assert dm.mean_train_box() is None
+    with pytest.raises(ValueError, match="unknown cvogl setting"):
+        GeoLocDataModule(root, test_splits={}, cvogl={"subset": ["CVOGL_SVI"]}).setup("test")
+
+
+@pytest.mark.parametrize("name", ["synthcity", "cmaloc"])
+def test_hydra_instantiates_the_data_configs(tmp_path, name):
+    """The project's ``conf/data/*.yaml`` build a GeoLocDataModule (OmegaConf nodes as arguments)."""
+    from pathlib import Path
+
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    path = Path(__file__).resolve().parents[1] / "conf" / "data" / f"{name}.yaml"
+    if not path.is_file():
+        pytest.skip(f"{path} not present")
+    cfg = OmegaConf.create({"paths": {"data_dir": str(tmp_path)}, "seed": 0, "data": OmegaConf.load(path)})
+    dm = instantiate(cfg.data)
+    assert isinstance(dm, GeoLocDataModule)
+    assert dm.root == tmp_path / name and dm.image_size == cfg.data.image_size
+    assert dm.test_splits == dict(cfg.data.test_splits)
+    if name == "synthcity":
+        assert dm.crop_size == cfg.data.image_size and dm.synthcity["seed"] == 0
