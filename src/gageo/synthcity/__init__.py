@@ -1,1 +1,15 @@
-"""See the package docstring of each module."""
+"""SynthCity: the embedded procedural cross-view city generator that writes real CMA-Loc-format data.
+
+A city (street layout, extruded buildings, trees; see ``city``) is rendered by a vectorised z-buffer
+rasterizer (``render``) from a nadir orthographic satellite camera and from perspective drone and ground
+cameras (``camera``, which also fixes the rotation convention); ``annotate`` turns instance-id images
+into COCO RLE masks, boxes and points; ``generate`` writes the official CMA-Loc layout and schema plus
+ground -> drone triplets, seeded and fingerprinted so that ``ensure_dataset`` reuses an existing output;
+``preview`` draws a contact sheet. ``python -m gageo.synthcity`` is the command line.
+"""
+
+from gageo.synthcity.generate import SPLIT_FILES, ensure_dataset, generate, is_complete, read_manifest
+from gageo.synthcity.settings import GENERATOR_VERSION, SynthCitySettings
+
+__all__ = ["GENERATOR_VERSION", "SPLIT_FILES", "SynthCitySettings", "ensure_dataset", "generate",
+           "is_complete", "read_manifest"]

@@ -1,0 +1,84 @@
+"""Command line of SynthCity: ``python -m gageo.synthcity [generate|preview|stats] key=value ...``.
+
+* ``generate`` (default): ``out=<folder>`` plus any ``SynthCitySettings`` field as ``key=value``
+  (``cities=8 seed=0 query_size=518 ...``; ``paper=true`` starts from the paper-like sizes). Existing
+  output with the same settings fingerprint is reused unless ``force=true``.
+* ``preview``: ``out=<folder> split=test n=12 file=<png>`` writes a contact sheet (default
+  ``<out>/preview_<split>.png``).
+* ``stats``: prints the manifest statistics of ``out``.
+* ``cvogl``: ``out=<SynthCity folder> dest=<folder>`` writes the optional CVOGL / CVOGL-Seg-style export
+  of the val / test / unseen records (``gageo.synthcity.cvogl_export``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+from gageo.synthcity.generate import ensure_dataset, generate, read_manifest
+from gageo.synthcity.settings import SynthCitySettings
+
+_COMMANDS = ("generate", "preview", "stats", "cvogl")
+
+
+def _parse(argv: list[str]) -> tuple[str, dict[str, str]]:
+    command = "generate"
+    if argv and argv[0] in _COMMANDS:
+        command, argv = argv[0], argv[1:]
+    args = {}
+    for item in argv:
+        if "=" not in item:
+            raise SystemExit(f"synthcity: expected key=value, got {item!r} (commands: {', '.join(_COMMANDS)})")
+        key, value = item.split("=", 1)
+        args[key.lstrip("+").strip()] = value.strip()
+    return command, args
+
+
+def _truthy(value: str) -> bool:
+    return value.lower() in ("1", "true", "yes", "on")
+
+
+def main(argv: list[str] | None = None) -> int:
+    command, args = _parse(list(sys.argv[1:] if argv is None else argv))
+    if "out" not in args:
+        raise SystemExit("synthcity: out=<folder> is required")
+    out = Path(args.pop("out"))
+    if command == "preview":
+        from gageo.synthcity.preview import contact_sheet
+
+        split = args.pop("split", "test")
+        png = contact_sheet(out, args.pop("file", out / f"preview_{split}.png"), split=split,
+                            n=int(args.pop("n", 12)), seed=int(args.pop("seed", 0)))
+        print(png)
+        return 0
+    if command == "cvogl":
+        from gageo.synthcity.cvogl_export import export_cvogl
+
+        if "dest" not in args:
+            raise SystemExit("synthcity cvogl: dest=<folder> is required")
+        print(export_cvogl(out, Path(args.pop("dest"))))
+        return 0
+    if command == "stats":
+        manifest = read_manifest(out)
+        if manifest is None:
+            raise SystemExit(f"synthcity: no SynthCity manifest in {out}")
+        print(json.dumps(manifest.get("stats", {}), indent=1))
+        return 0
+    force = _truthy(args.pop("force", "false"))
+    paper = _truthy(args.pop("paper", "false"))
+    try:
+        base = SynthCitySettings.paper_like().to_dict() if paper else {}
+        settings = SynthCitySettings.from_any(base | args)
+        settings.validate()
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"synthcity: {exc}") from exc
+    t0 = time.perf_counter()
+    (generate if force else ensure_dataset)(out, settings)
+    print(f"{out} ({settings.fingerprint()}) ready in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
