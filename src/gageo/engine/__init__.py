@@ -1,1 +1,29 @@
-"""See the package docstring of each module."""
+"""The engine: Lightning wiring of the pure parts. ``lit_module`` (``GAGeoLitModule``), ``run`` (the
+``train`` / ``evaluate`` jobs behind ``src/train.py`` / ``src/eval.py``, ``load_model``), ``validation``
+(start-up config checks), ``resumable`` (exact mid-epoch resume of the data stream), ``checkpoint_io``
+(atomic checkpoint writes), ``tables`` (results files) and ``report`` (sweep tables and figure).
+Names are imported lazily so that ``import gageo.engine`` stays cheap."""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "GAGeoLitModule": "gageo.engine.lit_module",
+    "NonFiniteError": "gageo.engine.lit_module",
+    "train": "gageo.engine.run",
+    "evaluate": "gageo.engine.run",
+    "load_model": "gageo.engine.run",
+    "ConfigError": "gageo.engine.validation",
+    "validate_config": "gageo.engine.validation",
+    "AtomicCheckpointIO": "gageo.engine.checkpoint_io",
+    "write_report": "gageo.engine.report",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'gageo.engine' has no attribute {name!r}")

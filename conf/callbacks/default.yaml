@@ -1,0 +1,8 @@
+# Callbacks of a training run: best + last checkpoints, rich progress bar and model summary, LR monitor.
+defaults:
+  - model_checkpoint
+  - last_checkpoint
+  - rich_progress_bar
+  - rich_model_summary
+  - lr_monitor
+  - _self_

@@ -1,0 +1,3 @@
+rich_model_summary:
+  _target_: lightning.pytorch.callbacks.RichModelSummary
+  max_depth: 2

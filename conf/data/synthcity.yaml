@@ -1,0 +1,26 @@
+# SynthCity (embedded default): generated on first use into ${paths.data_dir}/synthcity in the CMA-Loc
+# layout and reused afterwards (settings fingerprint). Same reader as real CMA-Loc.
+_target_: gageo.data.datamodule.GeoLocDataModule
+root: ${paths.data_dir}/synthcity
+image_size: 112
+batch_size: 8
+eval_batch_size: 16
+num_workers: 0
+setups: [d2s, g2s]
+train_samples_per_epoch: null
+style: eval
+train_style: crossview
+val_splits: {seen: val}
+test_splits: {seen: test, unseen: unseen_test}
+fixed_prompt_type: null
+seed: ${seed}
+# zero-shot ground->drone triplet JSONs (split name -> path relative to root); null = none
+triplets: null
+triplet_root: null
+# generator settings (gageo.synthcity.SynthCitySettings); the query / crop size follow the model
+synthcity:
+  seed: 0
+  query_size: ${data.image_size}
+  crop_size: ${data.image_size}
+# zero-shot CVOGL / CVOGL-Seg test loaders (see experiment/zeroshot_cvogl); null = none
+cvogl: null

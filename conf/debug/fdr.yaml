@@ -1,0 +1,7 @@
+# @package _global_
+# fast_dev_run: one train / val / test batch; Lightning disables checkpoints and loggers.
+defaults:
+  - default
+
+trainer:
+  fast_dev_run: true

@@ -1,0 +1,3 @@
+# @package model.net
+# Deep supervision off (official `use_deep_supervision: false`): no intermediate heads or projections.
+supervision_layers: []

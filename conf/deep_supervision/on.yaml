@@ -1,0 +1,2 @@
+# @package model.net
+# Deep supervision on: keeps the size preset's supervision_layers.

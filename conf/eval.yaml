@@ -1,0 +1,31 @@
+# Primary config of `python src/eval.py ckpt_path=...`: rebuilds the model from the checkpoint's
+# embedded config and evaluates each split x setup x prompt type (plus the mean-box baseline).
+# Group choices here only matter for what is NOT taken from the checkpoint (data, trainer, logger);
+# `use_checkpoint_config: false` builds the model from these groups instead.
+defaults:
+  - _self_
+  - data: synthcity
+  - model: gageo
+  - backbone: pi3
+  - size: tiny
+  - prompt: all
+  - task_tokens: obj1
+  - deep_supervision: "on"
+  - loss: full
+  - trainer: cpu
+  - logger: csv
+  - paths: default
+  - hydra: default
+  - scale: laptop
+  - optional local: default
+  - debug: null
+
+task_name: eval
+tags: []
+seed: 42
+ckpt_path: ???
+use_checkpoint_config: true
+# data keys taken from the checkpoint's config unless given here (image size must match the model)
+inherit_data_from_checkpoint: true
+validate_config: true
+print_config: false

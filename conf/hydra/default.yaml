@@ -1,0 +1,9 @@
+# Run and sweep folders: outputs/<task_name>/runs/<timestamp> and
+# outputs/<task_name>/multiruns/<timestamp>/<job.num>. No chdir; plain logging (no extra plugins).
+run:
+  dir: outputs/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S}
+sweep:
+  dir: outputs/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
+  subdir: ${hydra.job.num}
+job:
+  chdir: false

@@ -1,0 +1,50 @@
+# GAGeoLitModule and what it receives: the network (`net`), the criterion (`criterion`, from the
+# `loss` group) and a metrics factory. Axis groups (backbone, size, task_tokens, deep_supervision,
+# loss) write into this node. Learning rates are the official three groups (paper values here; the
+# `scale` group sets the laptop values).
+_target_: gageo.engine.lit_module.GAGeoLitModule
+
+net:
+  _target_: gageo.models.build_gageo
+  size: tiny
+  backbone: pi3
+  image_size: ${data.image_size}
+  num_object_tokens: 1
+  supervision_layers: []
+
+metrics:
+  _target_: gageo.metrics.GeoLocMetrics
+  _partial_: true
+  image_size: ${data.image_size}
+
+optimizer:
+  # AdamW over net.param_groups(): backbone / new_tokens / heads
+  lr_backbone: 1.0e-5
+  lr_new_tokens: 5.0e-4
+  lr_heads: 1.0e-4
+  weight_decay: 1.0e-4
+  betas: [0.9, 0.999]
+
+scheduler:
+  # per optimizer step: linear warm-up then cosine to 0 over the true number of optimizer steps
+  warmup_epochs: 5
+
+# validation uses one prompt type (official: point); test runs each of test_prompts
+val_prompt: point
+test_prompts: [point, box, mask]
+# non-finite guard: a non-finite loss or gradient skips the step; this many in a row stop the run
+max_consecutive_nonfinite: 5
+# compile the network in place (keeps state_dict keys)
+compile: false
+
+# official weights (local paths; nothing is downloaded; gageo.models.weights.load_pretrained). null = none.
+#   encoder: DINOv2 checkpoint (or any file holding it); backbone: the variant's official file (pi3
+#   model.safetensors / VGGT model.pt / WorldMirror model.safetensors); sam2: sam2.1_hiera_*.pt;
+#   gageo: a whole GAGeo checkpoint (official mp_rank_00_model_states.pt or converted), loaded last.
+weights:
+  encoder: null
+  backbone: null
+  sam2: null
+  gageo: null
+  load_camera_head: true
+  allow_pickle: false

@@ -1,0 +1,23 @@
+# @package _global_
+# Laptop scale (default): tiny GAGeo on SynthCity on the CPU, sized so that `python src/train.py`
+# finishes in minutes on 2 cores and learns. Learning rates are raised from the paper's because the
+# tiny network is trained from scratch (no pretrained encoder / backbone).
+defaults:
+  - override /size: tiny
+  - override /data: synthcity
+  - override /trainer: cpu
+
+# budget: 6 epochs x 1600 samples (800 per setup) / batch 8 = 1200 optimizer steps
+data:
+  batch_size: 8
+  eval_batch_size: 16
+  train_samples_per_epoch: {d2s: 800, g2s: 800}
+trainer:
+  max_epochs: 6
+model:
+  optimizer:
+    lr_backbone: 1.0e-3
+    lr_new_tokens: 2.0e-3
+    lr_heads: 1.0e-3
+  scheduler:
+    warmup_epochs: 0.5

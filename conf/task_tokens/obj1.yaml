@@ -1,0 +1,3 @@
+# @package model.net
+# Number of object task tokens (box / mask queries) in the reference stream.
+num_object_tokens: 1

@@ -1,0 +1,36 @@
+# Primary config of `python src/train.py`: trains GAGeo, validates every epoch, tests on every split.
+# One group per axis; later entries override earlier ones, and the command line overrides everything.
+# `experiment` is deliberately absent: `python src/train.py +experiment=ablation_loss -m` adds it.
+defaults:
+  - _self_
+  - data: synthcity
+  - model: gageo
+  - backbone: pi3
+  - size: tiny
+  - prompt: all
+  - task_tokens: obj1
+  - deep_supervision: "on"
+  - loss: full
+  - trainer: cpu
+  - callbacks: default
+  - logger: csv
+  - paths: default
+  - hydra: default
+  - scale: laptop
+  - optional local: default
+  - debug: null
+
+task_name: train
+tags: []
+seed: 42
+train: true
+# test the best checkpoint (falls back to the last weights with a warning when none was written)
+test: true
+# resume: path to a checkpoint (typically <run>/checkpoints/last.ckpt); exact continuation
+ckpt_path: null
+# value returned by src/train.py for sweepers (a key of the logged metrics)
+optimized_metric: val/loss
+# check the configuration before building anything (errors name the offending key)
+validate_config: true
+# print the resolved config as a rich tree at start-up
+print_config: true

@@ -1,0 +1,14 @@
+# Data-parallel training (a single run; do not combine with -m sweeps). On GPUs NCCL is used; on a
+# CPU-only machine `accelerator: auto` falls back to CPU processes with the gloo backend.
+# Set `trainer.devices` to the number of processes; `data.batch_size` is per process.
+defaults:
+  - default
+
+accelerator: auto
+devices: 2
+strategy:
+  _target_: lightning.pytorch.strategies.DDPStrategy
+  find_unused_parameters: false
+  start_method: popen
+sync_batchnorm: false
+use_distributed_sampler: true

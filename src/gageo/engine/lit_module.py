@@ -1,0 +1,428 @@
+"""GAGeoLitModule: the Lightning wrapper that trains, validates and tests a built GAGeo network.
+
+It receives a built network (``gageo.models.GAGeo``), a built criterion (``gageo.losses.GAGeoCriterion``)
+and a metrics factory (a callable returning a fresh ``gageo.metrics.GeoLocMetrics``); nothing is built
+from config here. It owns the training loop details of the paper: AdamW over the network's three
+learning-rate groups, a per-step linear warm-up then cosine decay to 0 over the true number of optimizer
+steps, the MoCo masks passed only when the criterion uses the contrastive term, a non-finite guard (a
+non-finite loss or gradient skips the step; too many in a row stop the run naming the batch's sample
+ids), deterministic per-step RNG seeding (so a resumed run draws the same dropout masks), validation per
+setup with one prompt type (``val/d2s/acc50``) and testing on each (split, setup) and each prompt type
+with the encoder features computed once per batch, beside a mean-box baseline row.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from gageo.engine.validation import ConfigError
+from gageo.utils.logging import get_logger
+
+log = get_logger(__name__)
+
+PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
+LR_GROUPS: tuple[str, ...] = ("backbone", "new_tokens", "heads")
+# criterion metric entries worth logging during training (no gradient; official names)
+TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
+MODEL_ROW = "GAGeo"
+BASELINE_ROW = "mean-box"
+
+
+class NonFiniteError(RuntimeError):
+    """Raised when too many consecutive training steps had a non-finite loss or gradient."""
+
+
+class WarmupCosine:
+    """LR multiplier: linear warm-up over ``warmup_steps`` then cosine to 0 at ``total_steps``.
+
+    Same formula as the official recipe (HF ``get_scheduler("cosine")``). A plain object (not a lambda)
+    so that ``LambdaLR.state_dict`` stores it and a resumed run continues on the same curve.
+    """
+
+    def __init__(self, warmup_steps: int, total_steps: int) -> None:
+        self.warmup_steps = int(warmup_steps)
+        self.total_steps = int(total_steps)
+
+    def __call__(self, step: int) -> float:
+        if step < self.warmup_steps:
+            return float(step) / float(max(1, self.warmup_steps))
+        progress = min(1.0, (step - self.warmup_steps) / float(max(1, self.total_steps - self.warmup_steps)))
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
+def setup_of(loader_name: str) -> str:
+    """``"seen/d2s"`` -> ``"d2s"``; ``"d2s"`` -> ``"d2s"``."""
+    return loader_name.rsplit("/", 1)[-1]
+
+
+def split_of(loader_name: str) -> str:
+    """``"seen/d2s"`` -> ``"seen"``; a name without a split is ``"val"``."""
+    return loader_name.rsplit("/", 1)[0] if "/" in loader_name else "val"
+
+
+def box_mask_logits(boxes_cxcywh: Tensor, size: int, scale: float = 20.0) -> Tensor:
+    """Mask logits [B,1,S,S] of filled boxes (normalised cxcywh [B,4]): +scale inside, -scale outside."""
+    coords = (torch.arange(size, device=boxes_cxcywh.device, dtype=torch.float32) + 0.5) / size
+    cx, cy, w, h = boxes_cxcywh.float().unbind(-1)
+    inside_x = (coords[None] >= (cx - w / 2)[:, None]) & (coords[None] <= (cx + w / 2)[:, None])
+    inside_y = (coords[None] >= (cy - h / 2)[:, None]) & (coords[None] <= (cy + h / 2)[:, None])
+    inside = inside_y[:, :, None] & inside_x[:, None, :]
+    return (inside.float() * 2.0 - 1.0)[:, None] * scale
+
+
+def mean_box_outputs(mean_box: Tensor, batch: Mapping[str, Any], image_size: int) -> dict[str, Tensor]:
+    """Network-shaped outputs of the mean-box baseline: the mean training box (filled as its mask),
+    camera at the tile centre, identity rotation. Used for the baseline row of every table."""
+    ref = batch["reference_image"]
+    b = ref.shape[0]
+    box = mean_box.to(ref.device, torch.float32).reshape(1, 4).expand(b, 4)
+    ones = torch.ones(b, 1, device=ref.device)
+    return {
+        "pred_boxes": box[:, None, :].clone(),
+        "class_logits": ones[:, :, None] * 10.0,
+        "bbox_scores": ones.clone(),
+        "mask_logits": box_mask_logits(box, image_size),
+        "iou_pred": ones.clone(),
+        "position": torch.full((b, 2), 0.5, device=ref.device),
+        "rotation_matrix": torch.eye(3, device=ref.device).expand(b, 3, 3).clone(),
+    }
+
+
+class GAGeoLitModule(pl.LightningModule):
+    """Trains / evaluates a GAGeo network with the paper's recipe.
+
+    Args:
+        net: the network; ``forward(inputs) -> outputs``, ``encode``, ``param_groups`` (see contracts §2).
+        criterion: ``criterion(outputs, batch) -> {"loss", terms..., metric entries...}`` with
+            ``uses_contrastive``.
+        metrics: factory returning a fresh ``GeoLocMetrics`` (one per split x setup x prompt).
+        optimizer: ``lr_backbone``, ``lr_new_tokens``, ``lr_heads``, ``weight_decay``, ``betas``.
+        scheduler: ``warmup_epochs`` (may be fractional; converted to optimizer steps).
+        val_prompt: prompt type used in validation (official: point).
+        test_prompts: prompt types evaluated in test.
+        max_consecutive_nonfinite: stop after this many consecutive skipped (non-finite) steps.
+        compile: compile the network in place (keeps state_dict keys).
+        weights: weight-file paths (recorded only; loading happens in ``gageo.engine.run``).
+        seed: base seed of the per-step RNG seeding (dropout etc.).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        criterion: nn.Module,
+        metrics: Callable[[], Any],
+        optimizer: Mapping[str, Any] | None = None,
+        scheduler: Mapping[str, Any] | None = None,
+        val_prompt: str = "point",
+        test_prompts: Sequence[str] = PROMPT_TYPES,
+        max_consecutive_nonfinite: int = 5,
+        compile: bool = False,
+        weights: Mapping[str, Any] | None = None,
+        seed: int = 42,
+    ) -> None:
+        super().__init__()
+        for p in [val_prompt, *test_prompts]:
+            if p not in PROMPT_TYPES:
+                raise ValueError(f"model.val_prompt / model.test_prompts: unknown prompt type {p!r}; "
+                                 f"expected one of {PROMPT_TYPES}")
+        self.net = net
+        self.criterion = criterion
+        self.metrics_factory = metrics
+        self.optimizer_cfg = dict(optimizer or {})
+        self.scheduler_cfg = dict(scheduler or {})
+        self.val_prompt = val_prompt
+        self.test_prompts = tuple(test_prompts)
+        self.max_consecutive_nonfinite = int(max_consecutive_nonfinite)
+        self.compile_net = bool(compile)
+        self.seed = int(seed)
+        self.save_hyperparameters(ignore=["net", "criterion", "metrics"], logger=False)
+
+        # set by gageo.engine.run: the resolved run config, embedded in every checkpoint
+        self.run_config: dict | None = None
+        self.mean_box: Tensor | None = None
+        self.image_size: int | None = None
+        self.val_names: list[str] = []
+        self.test_names: list[str] = []
+        # loader name -> prompt types its batches support (datamodule.loader_prompt_types)
+        self.loader_prompts: dict[str, tuple[str, ...]] = {}
+        self.val_metrics = nn.ModuleDict()
+        self.test_metrics = nn.ModuleDict()
+        # non-finite guard state (saved in checkpoints)
+        self.nonfinite_total = 0
+        self.nonfinite_consecutive = 0
+        self._last_batch_ids: list = []
+        self._step_loss_finite = True
+        self._nonfinite_ids: list = []
+        # results of the last test epoch: list of row dicts (model, split, setup, prompt, metrics...)
+        self.test_rows: list[dict[str, Any]] = []
+        self._val_losses: list[Tensor] = []
+
+    # ------------------------------------------------------------------ set-up
+    def setup(self, stage: str) -> None:
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if dm is not None:
+            if stage in ("fit", "validate"):
+                self.val_names = list(getattr(dm, "val_loader_names", []) or [])
+            if stage == "test":
+                self.test_names = list(getattr(dm, "test_loader_names", []) or [])
+                if hasattr(dm, "mean_train_box"):
+                    try:
+                        self.mean_box = torch.as_tensor(dm.mean_train_box(), dtype=torch.float32)
+                    except (FileNotFoundError, ValueError) as err:  # e.g. an eval-only dataset
+                        log.warning(f"no mean-box baseline row: {err}")
+            self.image_size = int(getattr(dm, "image_size", 0) or 0) or self.image_size
+            self.loader_prompts.update({k: tuple(v) for k, v in (getattr(dm, "loader_prompt_types", {}) or {}).items()})
+        for name in self.val_names:
+            supported = self.loader_prompts.get(name, PROMPT_TYPES)
+            if self.val_prompt not in supported:
+                raise ConfigError(f"model.val_prompt={self.val_prompt!r}: validation loader {name!r} only provides "
+                                  f"{list(supported)} prompts")
+            key = self._key(name)
+            if key not in self.val_metrics:
+                self.val_metrics[key] = self.metrics_factory()
+        if stage == "test":
+            for name in self.test_names:
+                for prompt in self.prompts_for(name):
+                    key = self._key(name, prompt)
+                    if key not in self.test_metrics:
+                        self.test_metrics[key] = self.metrics_factory()
+                if self.mean_box is not None:
+                    key = self._key(name, "baseline")
+                    if key not in self.test_metrics:
+                        self.test_metrics[key] = self.metrics_factory()
+        if self.compile_net and stage == "fit":
+            self.net.compile()
+
+    def prompts_for(self, loader_name: str) -> tuple[str, ...]:
+        """Test prompt types that the loader's batches support (triplets: point only)."""
+        supported = self.loader_prompts.get(loader_name, PROMPT_TYPES)
+        return tuple(p for p in self.test_prompts if p in supported)
+
+    @staticmethod
+    def _key(*parts: str) -> str:
+        # ModuleDict keys cannot contain "."; "/" is fine but keep keys simple
+        return "__".join(p.replace("/", "_") for p in parts)
+
+    # ------------------------------------------------------------------ forward helpers
+    def net_inputs(self, batch: Mapping[str, Any], prompt_type: str, with_contrastive: bool = False,
+                   encoder_features: Any = None) -> dict[str, Any]:
+        """The network's input dict for one prompt type (contracts §2)."""
+        inputs: dict[str, Any] = {
+            "query_image": batch["query_image"],
+            "reference_image": batch["reference_image"],
+            "prompt_type": prompt_type,
+        }
+        for key in ("prompt_point", "prompt_box", "prompt_mask"):
+            if key in batch:
+                inputs[key] = batch[key]
+        if encoder_features is not None:
+            inputs["encoder_features"] = encoder_features
+        if with_contrastive:
+            inputs["contrastive_query_mask"] = batch["prompt_mask"]
+            inputs["contrastive_reference_mask"] = batch["target_mask"]
+        return inputs
+
+    def forward(self, batch: Mapping[str, Any], prompt_type: str = "point") -> dict[str, Any]:
+        return self.net(self.net_inputs(batch, prompt_type))
+
+    @property
+    def uses_contrastive(self) -> bool:
+        return bool(getattr(self.criterion, "uses_contrastive", False))
+
+    # ------------------------------------------------------------------ training
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        # Seed every step from (seed, rank, global step, micro-batch): a run resumed from any checkpoint
+        # draws the same random numbers (dropout) as an uninterrupted one, without RNG bookkeeping.
+        step_seed = (self.seed * 1_000_003 + self.global_rank * 7919 + self.global_step * 104_729
+                     + batch_idx) % (2**63 - 1)
+        torch.manual_seed(step_seed)
+        random.seed(step_seed)
+        np.random.seed(step_seed % (2**32))
+
+    def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
+        prompt_type = batch.get("prompt_type", "point")
+        self._last_batch_ids = list(batch.get("meta", {}).get("id", []))
+        bs = batch["query_image"].shape[0]
+        bad_inputs = [k for k, v in batch.items()
+                      if isinstance(v, Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad_inputs:  # e.g. a corrupt image: never run the network on it (SVDs would raise)
+            loss = torch.full((), float("nan"), device=self.device)
+            what = f"input ({', '.join(bad_inputs)})"
+        else:
+            outputs = self.net(self.net_inputs(batch, prompt_type, with_contrastive=self.uses_contrastive))
+            losses = self.criterion(outputs, batch)
+            loss = losses["loss"]
+            what = "loss"
+        if not torch.isfinite(loss).all():
+            self._step_loss_finite = False
+            self._record_nonfinite(what, float(loss.detach().float().cpu()))
+            # a zero loss connected to every trainable parameter: backward gives zero gradients (DDP-safe)
+            return sum((p.sum() * 0.0 for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
+        else:
+            self._step_loss_finite = True
+            logged = {f"train/{k}": v.detach() for k, v in losses.items()
+                      if isinstance(v, Tensor) and v.numel() == 1
+                      and (k.startswith(("loss_", "inter_")) or k in TRAIN_METRIC_ENTRIES)}
+            self.log_dict(logged, on_step=False, on_epoch=True, batch_size=bs, prog_bar=False)
+            self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, prog_bar=True)
+        return loss
+
+    def _record_nonfinite(self, what: str, value: float) -> None:
+        self.nonfinite_total += 1
+        self.nonfinite_consecutive += 1
+        self._nonfinite_ids.extend(self._last_batch_ids)
+        log.warning(f"non-finite {what} ({value}) at global step {self.global_step}; step skipped "
+                    f"(sample ids {self._last_batch_ids}); {self.nonfinite_consecutive} in a row, "
+                    f"{self.nonfinite_total} in total")
+        if self.nonfinite_consecutive >= self.max_consecutive_nonfinite:
+            raise NonFiniteError(
+                f"{self.nonfinite_consecutive} consecutive training steps had a non-finite {what} "
+                f"(limit model.max_consecutive_nonfinite={self.max_consecutive_nonfinite}); stopping. "
+                f"Sample ids of those batches: {self._nonfinite_ids}"
+            )
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        # runs after backward (and accumulation) and before clipping / the optimizer step
+        finite = torch.ones((), device=self.device)
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                if p.grad is not None and not torch.isfinite(p.grad).all():
+                    finite.zero_()
+                    break
+        if not bool(finite):
+            for group in optimizer.param_groups:
+                for p in group["params"]:
+                    p.grad = None  # AdamW skips parameters without gradient: the step is a no-op
+            if self._step_loss_finite:
+                self._record_nonfinite("gradient", float("nan"))
+        elif self._step_loss_finite:
+            self.nonfinite_consecutive = 0
+            self._nonfinite_ids = []
+        self.log("train/nonfinite_steps", float(self.nonfinite_total), on_step=True, on_epoch=False)
+
+    # ------------------------------------------------------------------ optimizers
+    def configure_optimizers(self) -> dict[str, Any]:
+        cfg = self.optimizer_cfg
+        groups = self.net.param_groups()
+        unknown = set(groups) - set(LR_GROUPS)
+        if unknown:
+            raise ValueError(f"net.param_groups() returned unknown groups {sorted(unknown)}; expected {LR_GROUPS}")
+        param_groups = []
+        for name in LR_GROUPS:
+            params = [p for p in groups.get(name, []) if p.requires_grad]
+            if params:
+                param_groups.append({"params": params, "lr": float(cfg.get(f"lr_{name}", 1e-4)), "name": name})
+        if not param_groups:
+            raise ValueError("the network has no trainable parameters (net.param_groups() is empty)")
+        optimizer = torch.optim.AdamW(
+            param_groups,
+            lr=param_groups[0]["lr"],
+            weight_decay=float(cfg.get("weight_decay", 1e-4)),
+            betas=tuple(cfg.get("betas", (0.9, 0.999))),
+        )
+        total_steps = max(1, int(self.trainer.estimated_stepping_batches))
+        max_epochs = self.trainer.max_epochs if self.trainer.max_epochs and self.trainer.max_epochs > 0 else 1
+        warmup_epochs = float(self.scheduler_cfg.get("warmup_epochs", 0))
+        warmup_steps = min(total_steps - 1, round(total_steps * warmup_epochs / max_epochs)) if warmup_epochs else 0
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(max(0, warmup_steps), total_steps))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
+
+    # ------------------------------------------------------------------ validation
+    def on_validation_epoch_start(self) -> None:
+        self._val_losses = []
+
+    def validation_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
+        name = self.val_names[dataloader_idx] if dataloader_idx < len(self.val_names) else f"val{dataloader_idx}"
+        outputs = self.net(self.net_inputs(batch, self.val_prompt))
+        losses = self.criterion(outputs, batch)
+        bs = batch["query_image"].shape[0]
+        loss = losses["loss"].detach()
+        self._val_losses.append(torch.stack([loss.float() * bs, torch.tensor(float(bs), device=loss.device)]))
+        key = self._key(name)
+        if key not in self.val_metrics:  # a loader the datamodule did not announce in val_loader_names
+            self.val_metrics[key] = self.metrics_factory().to(self.device)
+            if name not in self.val_names:
+                self.val_names.append(name)
+        self.val_metrics[key].update(outputs, batch)
+
+    def on_validation_epoch_end(self) -> None:
+        if self._val_losses:
+            # sample-weighted mean over every validation loader and rank (official: globally reduced)
+            total, count = self.trainer.strategy.reduce(torch.stack(self._val_losses).sum(0), reduce_op="sum")
+            self.log("val/loss", total / count.clamp_min(1.0), prog_bar=True, sync_dist=True)
+        for name in self.val_names:
+            key = self._key(name)
+            if key not in self.val_metrics:
+                continue
+            metric = self.val_metrics[key]
+            if not _has_updates(metric):
+                continue
+            values = metric.compute()
+            # val/d2s/acc50 with one validation split (official); val/<split>/d2s/acc50 with several
+            several = len({split_of(n) for n in self.val_names}) > 1
+            tag = name if several else setup_of(name)
+            for mname, value in values.items():
+                if "/" in mname:  # per-group entries stay in test tables
+                    continue
+                self.log(f"val/{tag}/{mname}", float(value), prog_bar=(mname == "acc50"), sync_dist=True)
+            metric.reset()
+
+    # ------------------------------------------------------------------ test
+    def on_test_epoch_start(self) -> None:
+        for metric in self.test_metrics.values():
+            metric.reset()
+        self.test_rows = []
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
+        name = self.test_names[dataloader_idx] if dataloader_idx < len(self.test_names) else f"test{dataloader_idx}"
+        features = self.net.encode(batch["query_image"], batch["reference_image"]) if hasattr(self.net, "encode") else None
+        for prompt in self.prompts_for(name):
+            outputs = self.net(self.net_inputs(batch, prompt, encoder_features=features))
+            self.test_metrics[self._key(name, prompt)].update(outputs, batch)
+        if self.mean_box is not None:
+            size = int(batch["reference_image"].shape[-1])
+            self.test_metrics[self._key(name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
+
+    def on_test_epoch_end(self) -> None:
+        rows: list[dict[str, Any]] = []
+        for name in self.test_names:
+            split, setup = split_of(name), setup_of(name)
+            entries = [(MODEL_ROW, p, self._key(name, p)) for p in self.prompts_for(name)]
+            if self.mean_box is not None:
+                entries.append((BASELINE_ROW, "-", self._key(name, "baseline")))
+            for model_name, prompt, key in entries:
+                metric = self.test_metrics[key]
+                if not _has_updates(metric):
+                    continue
+                values = {k: float(v) for k, v in metric.compute().items()}
+                rows.append({"model": model_name, "split": split, "setup": setup, "prompt": prompt, "metrics": values})
+                tag = "baseline" if model_name == BASELINE_ROW else prompt
+                for mname, value in values.items():
+                    if "/" not in mname:
+                        self.log(f"test/{split}/{setup}/{tag}/{mname}", value, sync_dist=True)
+        self.test_rows = rows
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        if self.run_config is not None:
+            checkpoint["gageo_config"] = self.run_config
+        checkpoint["gageo_nonfinite"] = {"total": self.nonfinite_total, "consecutive": self.nonfinite_consecutive}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        state = checkpoint.get("gageo_nonfinite", {})
+        self.nonfinite_total = int(state.get("total", 0))
+        self.nonfinite_consecutive = int(state.get("consecutive", 0))
+
+
+def _has_updates(metric: Any) -> bool:
+    """Whether a torchmetrics Metric saw at least one update (compute() on none warns / divides by 0)."""
+    count = getattr(metric, "_update_count", None)
+    return bool(count) if count is not None else True

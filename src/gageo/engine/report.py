@@ -1,0 +1,265 @@
+"""Collect finished runs (a run folder or a Hydra multirun folder) into the paper's tables and figure.
+
+Each run folder written by ``gageo.engine.run`` holds ``status.json`` (running / finished / failed),
+``results.json`` (a ``ResultsTable``), ``metrics.json`` and Hydra's ``.hydra/overrides.yaml``. A run is
+labelled by the overrides that distinguish it from the other runs of the folder (e.g. ``loss=grounding``),
+so every row says which override produced it. Failed and unfinished runs keep their row, marked, with
+the error; a folder without any finished run raises ``NoFinishedRuns``.
+
+Outputs (``<folder>/report/``): ``detection``, ``segmentation`` (every run x split x prompt, the setups
+side by side), ``ablation`` (one row per run: the headline metrics of the seen test with point prompts,
+plus the mean-box baseline), ``zeroshot`` (G->D rows, when present), each as Markdown and CSV, and
+``ablation.png`` (mAcc and Acc@50 per run and setup; the task-token / backbone ablation figure).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+STATUS_FILE = "status.json"
+RESULTS_FILE = "results.json"
+ABLATION_COLUMNS = (("macc", "mAcc", True), ("acc50", "Acc@50", True), ("mask_miou", "mIoU", True),
+                    ("rot_err", "RotErr°", False), ("pos_err", "PosErr px", False))
+SETUP_TITLES = {"d2s": "D→S", "g2s": "G→S", "g2d": "G→D"}
+
+
+class NoFinishedRuns(RuntimeError):
+    """The folder holds no finished run."""
+
+
+@dataclass
+class RunRecord:
+    """One run folder: where it is, its status, its overrides and (when finished) its results rows."""
+
+    path: Path
+    status: str
+    overrides: list[str] = field(default_factory=list)
+    error: str | None = None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    label: str = ""
+
+    @property
+    def finished(self) -> bool:
+        return self.status == "finished" and bool(self.rows)
+
+
+def _read_overrides(run: Path, status: dict) -> list[str]:
+    path = run / ".hydra" / "overrides.yaml"
+    if path.is_file():
+        from omegaconf import OmegaConf
+
+        return [str(x) for x in OmegaConf.load(path)]
+    return [str(x) for x in status.get("overrides", [])]
+
+
+def read_run(run: Path) -> RunRecord:
+    """Read one run folder (status, overrides, results); never raises on a broken run."""
+    status: dict[str, Any] = {}
+    if (run / STATUS_FILE).is_file():
+        try:
+            status = json.loads((run / STATUS_FILE).read_text())
+        except json.JSONDecodeError as err:
+            status = {"status": "unreadable", "error": f"status.json: {err}"}
+    state = status.get("status", "unfinished")
+    if state == "running":
+        state = "unfinished"  # killed, or still running
+    record = RunRecord(path=run, status=state, overrides=_read_overrides(run, status), error=status.get("error"))
+    results = run / RESULTS_FILE
+    if results.is_file():
+        try:
+            record.rows = json.loads(results.read_text()).get("rows", [])
+        except json.JSONDecodeError as err:
+            record.status, record.error = "unreadable", f"results.json: {err}"
+    elif state == "finished":
+        record.status, record.error = "no results", "finished without results.json (test: false?)"
+    return record
+
+
+def find_runs(folder: str | Path) -> list[RunRecord]:
+    """Run folders in ``folder``: itself if it is a run, else every job sub-folder (multirun), sorted."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: no such folder")
+    if (folder / STATUS_FILE).is_file() or (folder / ".hydra").is_dir():
+        candidates = [folder]
+    else:
+        candidates = sorted((p for p in folder.iterdir() if p.is_dir() and ((p / ".hydra").is_dir()
+                            or (p / STATUS_FILE).is_file())), key=lambda p: (len(p.name), p.name))
+    runs = [read_run(p) for p in candidates]
+    _label(runs)
+    return runs
+
+
+def _label(runs: Sequence[RunRecord]) -> None:
+    """Label each run by its distinguishing overrides (all of them for a single run)."""
+    sets = [set(r.overrides) for r in runs]
+    common = set.intersection(*sets) if len(sets) > 1 else set()
+    for run in runs:
+        own = [o for o in run.overrides if o not in common]
+        run.label = " ".join(own) if own else (run.path.name if len(runs) > 1 else "(defaults)")
+
+
+def _fmt(value: Any, percent: bool) -> str:
+    if value is None or (isinstance(value, float) and value != value):
+        return "–"
+    return f"{100 * value:.2f}" if percent else f"{value:.2f}"
+
+
+def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> tuple[str, str]:
+    md = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    md += ["| " + " | ".join(str(x) for x in line) + " |" for line in lines]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(lines)
+    return "\n".join(md) + "\n", buf.getvalue()
+
+
+def _setups(runs: Sequence[RunRecord], exclude: Sequence[str] = ()) -> list[str]:
+    present = {row["setup"] for r in runs for row in r.rows if row["setup"] not in exclude}
+    return [s for s in ("d2s", "g2s", "g2d") if s in present] + sorted(present - {"d2s", "g2s", "g2d"})
+
+
+def layout_table(runs: Sequence[RunRecord], columns: Sequence[tuple[str, str, bool]],
+                 exclude_setups: Sequence[str] = ("g2d",)) -> tuple[list[str], list[list[str]]]:
+    """One line per (run, model, split, prompt), setups side by side; failed runs get a marked line."""
+    setups = _setups(runs, exclude_setups)
+    header = ["run", "model", "split", "prompt"] + [f"{SETUP_TITLES.get(s, s)} {t}" for s in setups for _, t, _ in columns]
+    lines: list[list[str]] = []
+    for run in runs:
+        if not run.finished:
+            lines.append([run.label, f"**{run.status.upper()}**", run.error or "", ""] + ["–"] * (len(header) - 4))
+            continue
+        grouped: dict[tuple[str, str, str], list[str]] = {}
+        for row in run.rows:
+            if row["setup"] not in setups or row["split"] not in ("seen", "unseen"):
+                continue
+            line = grouped.setdefault((row["model"], row["split"], row["prompt"]),
+                                      [run.label, row["model"], row["split"], row["prompt"]] + ["–"] * (len(header) - 4))
+            offset = 4 + setups.index(row["setup"]) * len(columns)
+            for i, (key, _, percent) in enumerate(columns):
+                line[offset + i] = _fmt(row["metrics"].get(key), percent)
+        lines.extend(grouped.values())
+    return header, lines
+
+
+def ablation_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point") -> tuple[list[str], list[list[str]]]:
+    """One line per run (+ the mean-box baseline of the first finished run): headline metrics per setup."""
+    setups = _setups(runs, ("g2d",))
+    header = ["run", "status"] + [f"{SETUP_TITLES.get(s, s)} {t}" for s in setups for _, t, _ in ABLATION_COLUMNS]
+    lines: list[list[str]] = []
+    baseline: list[str] | None = None
+    for run in runs:
+        line = [run.label, run.status if not run.finished else "finished"] + ["–"] * (len(header) - 2)
+        if not run.finished:
+            line[1] = f"**{run.status.upper()}**" + (f": {run.error}" if run.error else "")
+        for row in run.rows:
+            if row["split"] != split or row["setup"] not in setups:
+                continue
+            is_base = row["model"] != "GAGeo"
+            if not is_base and row["prompt"] != prompt:
+                continue
+            target = line
+            if is_base:
+                if baseline is None:
+                    baseline = ["mean-box baseline", "reference"] + ["–"] * (len(header) - 2)
+                target = baseline if baseline[0] == "mean-box baseline" and run is _first_finished(runs) else None
+                if target is None:
+                    continue
+            offset = 2 + setups.index(row["setup"]) * len(ABLATION_COLUMNS)
+            for i, (key, _, percent) in enumerate(ABLATION_COLUMNS):
+                target[offset + i] = _fmt(row["metrics"].get(key), percent)
+        lines.append(line)
+    if baseline is not None:
+        lines.append(baseline)
+    return header, lines
+
+
+def _first_finished(runs: Sequence[RunRecord]) -> RunRecord | None:
+    return next((r for r in runs if r.finished), None)
+
+
+def zeroshot_table(runs: Sequence[RunRecord]) -> tuple[list[str], list[list[str]]] | None:
+    """Zero-shot rows: ground->drone triplets (setup g2d) and CVOGL (splits other than seen / unseen)."""
+    rows = [(run, row) for run in runs for row in run.rows
+            if row["setup"] == "g2d" or row["split"] not in ("seen", "unseen")]
+    if not rows:
+        return None
+    header = ["run", "model", "split", "setup", "prompt", "mAcc", "Acc@50", "mIoU"]
+    lines = [[run.label, row["model"], row["split"], SETUP_TITLES.get(row["setup"], row["setup"]), row["prompt"],
+              _fmt(row["metrics"].get("macc"), True), _fmt(row["metrics"].get("acc50"), True),
+              _fmt(row["metrics"].get("mask_miou"), True)] for run, row in rows]
+    return header, lines
+
+
+def ablation_figure(runs: Sequence[RunRecord], path: Path, split: str = "seen", prompt: str = "point") -> Path | None:
+    """Bar chart: mAcc and Acc@50 (seen test, point prompt) per run and setup; failed runs marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    setups = _setups(runs, ("g2d",))
+    if not setups:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(4 + 1.2 * len(runs), 3.6), squeeze=False)
+    width = 0.8 / len(setups)
+    for ax, (key, title) in zip(axes[0], (("macc", "mAcc (%)"), ("acc50", "Acc@50 (%)"))):
+        for j, setup in enumerate(setups):
+            values = []
+            for run in runs:
+                match = [row for row in run.rows if row["model"] == "GAGeo" and row["split"] == split
+                         and row["setup"] == setup and row["prompt"] == prompt]
+                values.append(100 * match[0]["metrics"].get(key, 0.0) if match else 0.0)
+            xs = [i + (j - (len(setups) - 1) / 2) * width for i in range(len(runs))]
+            ax.bar(xs, values, width=width, label=SETUP_TITLES.get(setup, setup))
+        ax.set_xticks(range(len(runs)))
+        ax.set_xticklabels([r.label if r.finished else f"{r.label}\n[{r.status}]" for r in runs],
+                           rotation=20, ha="right", fontsize=8)
+        ax.set_title(f"{title}, {split} test, {prompt} prompt", fontsize=9)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[str, Path]:
+    """Write the tables and the figure for ``folder``; returns the written paths."""
+    from gageo.metrics.results import LAYOUTS
+
+    runs = find_runs(folder)
+    if not runs:
+        raise NoFinishedRuns(f"{folder}: no run folders found (expected status.json or .hydra/ in it or its sub-folders)")
+    if not any(r.finished for r in runs):
+        states = ", ".join(f"{r.path.name}: {r.status}" for r in runs)
+        raise NoFinishedRuns(f"{folder}: none of the {len(runs)} runs finished with results ({states})")
+    out = Path(out_dir) if out_dir is not None else Path(folder) / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    tables = {
+        "detection": layout_table(runs, [(k, t, p) for k, t, p, _ in LAYOUTS["detection"]]),
+        "segmentation": layout_table(runs, [(k, t, p) for k, t, p, _ in LAYOUTS["segmentation"]]),
+        "ablation": ablation_table(runs),
+    }
+    zeroshot = zeroshot_table(runs)
+    if zeroshot is not None:
+        tables["zeroshot"] = zeroshot
+    for name, (header, lines) in tables.items():
+        md, text = _table(header, lines)
+        (out / f"{name}.md").write_text(f"## {name}\n\nsource: {Path(folder).resolve()}\n\n" + md)
+        (out / f"{name}.csv").write_text(text)
+        written[f"{name}.md"], written[f"{name}.csv"] = out / f"{name}.md", out / f"{name}.csv"
+    figure = ablation_figure(runs, out / "ablation.png")
+    if figure is not None:
+        written["ablation.png"] = figure
+    summary = {"runs": [{"path": str(r.path), "label": r.label, "status": r.status, "error": r.error} for r in runs]}
+    (out / "runs.json").write_text(json.dumps(summary, indent=2))
+    written["runs.json"] = out / "runs.json"
+    return written

@@ -1,0 +1,90 @@
+"""report.py: collects run folders into the paper's tables and the figure, labels rows by override,
+marks failed / unfinished jobs, and fails clearly on a folder without finished runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gageo.engine.report import NoFinishedRuns, find_runs, write_report
+from gageo.engine.tables import write_tables
+from report import main as report_main
+
+METRICS = {"macc": 0.4, "acc50": 0.6, "acc75": 0.3, "mask_miou": 0.5, "mdice": 0.6, "aae": 10.0, "me": 2.0,
+           "rot_err": 5.0, "pos_err": 7.0, "count": 4}
+
+
+def _job(folder: Path, num: int, overrides: list[str], status: str, acc50: float | None = None,
+         error: str | None = None) -> Path:
+    job = folder / str(num)
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    (job / "status.json").write_text(json.dumps({"status": status, "error": error}))
+    if acc50 is not None:
+        rows = []
+        for split in ("seen", "unseen"):
+            for setup in ("d2s", "g2s"):
+                for prompt in ("point", "box", "mask"):
+                    rows.append({"model": "GAGeo", "split": split, "setup": setup, "prompt": prompt,
+                                 "metrics": {**METRICS, "acc50": acc50}})
+                rows.append({"model": "mean-box", "split": split, "setup": setup, "prompt": "-",
+                             "metrics": {**METRICS, "acc50": 0.05}})
+        write_tables(rows, job, show=False)
+    return job
+
+
+def test_report_of_a_sweep_marks_failed_and_unfinished(tmp_path):
+    sweep = tmp_path / "multirun"
+    _job(sweep, 0, ["+experiment=ablation_loss", "loss=grounding"], "finished", acc50=0.25)
+    _job(sweep, 1, ["+experiment=ablation_loss", "loss=full"], "finished", acc50=0.75)
+    _job(sweep, 2, ["+experiment=ablation_loss", "loss=contrastive"], "failed", error="RuntimeError: boom")
+    _job(sweep, 3, ["+experiment=ablation_loss", "loss=deep_supervision"], "running")
+    runs = find_runs(sweep)
+    assert [r.label for r in runs] == ["loss=grounding", "loss=full", "loss=contrastive", "loss=deep_supervision"]
+    assert [r.status for r in runs] == ["finished", "finished", "failed", "unfinished"]
+
+    written = write_report(sweep)
+    for name in ("detection", "segmentation", "ablation"):
+        assert written[f"{name}.md"].is_file() and written[f"{name}.csv"].is_file()
+    assert written["ablation.png"].stat().st_size > 1000
+    ablation = written["ablation.md"].read_text()
+    assert "loss=grounding" in ablation and "loss=full" in ablation
+    assert "**FAILED**: RuntimeError: boom" in ablation and "**UNFINISHED**" in ablation
+    assert "mean-box baseline" in ablation
+    lines = {line.split(",")[0]: line for line in written["ablation.csv"].read_text().splitlines()}
+    assert ",25.00," in lines["loss=grounding"] and ",75.00," in lines["loss=full"]  # Acc@50 in percent
+    detection = written["detection.md"].read_text()
+    assert detection.count("loss=full") == 2 * 4  # seen / unseen x (3 prompts + baseline)
+
+
+def test_report_cli_fails_clearly_without_finished_runs(tmp_path, capsys):
+    sweep = tmp_path / "multirun"
+    _job(sweep, 0, ["loss=full"], "failed", error="ValueError: x")
+    assert report_main([str(sweep)]) == 2
+    assert "none of the 1 runs finished" in capsys.readouterr().err
+    with pytest.raises(NoFinishedRuns):
+        write_report(sweep)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert report_main([str(empty)]) == 2
+
+
+def test_report_of_a_single_run(tmp_path, capsys):
+    run = _job(tmp_path, 0, ["trainer.max_epochs=1"], "finished", acc50=0.5)
+    assert report_main([str(run)]) == 0
+    assert "trainer.max_epochs=1" in (run / "report" / "ablation.md").read_text()
+
+
+def test_zero_shot_rows_get_their_own_table(tmp_path):
+    run = tmp_path / "0"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "overrides.yaml").write_text("- +experiment=zeroshot_g2d\n")
+    (run / "status.json").write_text(json.dumps({"status": "finished"}))
+    write_tables([{"model": "GAGeo", "split": "seen", "setup": "g2d", "prompt": "point", "metrics": METRICS},
+                  {"model": "GAGeo", "split": "test", "setup": "g2s", "prompt": "point", "metrics": METRICS}],
+                 run, show=False)
+    written = write_report(run)
+    zeroshot = written["zeroshot.md"].read_text()
+    assert "G→D" in zeroshot and "| test | G→S |" in zeroshot and "40.00" in zeroshot

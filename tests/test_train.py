@@ -1,0 +1,244 @@
+"""Training through ``gageo.engine.run.train`` on a tiny generated SynthCity set with the real network,
+criterion, metrics and datamodule: fast_dev_run, the training loss falls, the run folder has its
+config / checkpoints / tables, and the non-finite guard skips, counts and finally stops on NaN batches."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from gageo.engine.lit_module import NonFiniteError
+from gageo.engine.run import build_datamodule, build_lit_module, build_trainer, train
+from gageo.utils.config import compose_config
+from gageo.utils.testing import tiny_dataset, tiny_overrides
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    torch.set_num_threads(1)
+    return tiny_dataset(tmp_path_factory.mktemp("synthcity_tiny"))
+
+
+def test_fast_dev_run_writes_a_complete_run_folder(data_root, tmp_path):
+    cfg = compose_config("train", [*tiny_overrides(data_root), "debug=fdr"], output_dir=tmp_path)
+    metrics = train(cfg)
+    assert json.loads((tmp_path / "status.json").read_text())["status"] == "finished"
+    assert (tmp_path / "config_resolved.yaml").is_file()
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    keys = {(r["model"], r["split"], r["prompt"]) for r in rows}
+    for split in ("seen", "unseen"):
+        assert {("GAGeo", split, p) for p in ("point", "box", "mask")} | {("mean-box", split, "-")} <= keys
+    assert {r["setup"] for r in rows} == {"d2s", "g2s"}
+    assert "|" in (tmp_path / "results.md").read_text() and (tmp_path / "results.csv").read_text().startswith("model,")
+    assert metrics["test/seen/d2s/point/count"] > 0 and "test/unseen/g2s/baseline/acc50" in metrics
+    assert torch.isfinite(torch.tensor(metrics["train/loss"]))
+
+
+def test_training_loss_falls(data_root, tmp_path):
+    cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), "debug=overfit",
+                                   "trainer.max_epochs=12", "trainer.overfit_batches=2",
+                                   "model.scheduler.warmup_epochs=0", "logger=csv"], output_dir=tmp_path)
+    train(cfg)
+    with open(next(tmp_path.glob("csv/*/metrics.csv"))) as fh:
+        losses = [float(r["train/loss_epoch"]) for r in csv.DictReader(fh) if r.get("train/loss_epoch")]
+    assert len(losses) == 12
+    assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
+
+
+class PoisonBatches:
+    """Training collate wrapper that turns the query images of chosen batches into NaN."""
+
+    def __init__(self, collate, poisoned: set[int]):
+        self.collate, self.poisoned, self.calls = collate, poisoned, 0
+
+    def __call__(self, samples):
+        batch = self.collate(samples)
+        if self.calls in self.poisoned:
+            batch["query_image"] = torch.full_like(batch["query_image"], float("nan"))
+        self.calls += 1
+        return batch
+
+
+def _fit_with_poison(data_root, tmp_path, poisoned, extra=()):
+    cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), "debug=limit", "trainer.max_epochs=1",
+                                   "trainer.limit_train_batches=6", "trainer.limit_val_batches=0",
+                                   "logger=none", "model.max_consecutive_nonfinite=3", *extra],
+                         output_dir=tmp_path)
+    torch.manual_seed(0)
+    dm = build_datamodule(cfg)
+    model = build_lit_module(cfg.model, seed=cfg.seed)
+    original = dm.train_dataloader
+
+    def poisoned_loader():
+        loader = original()
+        loader.collate_fn = PoisonBatches(loader.collate_fn, poisoned)
+        return loader
+
+    dm.train_dataloader = poisoned_loader
+    trainer = build_trainer(cfg)
+    return model, trainer, dm
+
+
+def test_nonfinite_input_skips_the_step_and_counts_it(data_root, tmp_path):
+    model, trainer, dm = _fit_with_poison(data_root, tmp_path, {1, 2})
+    trainer.fit(model, datamodule=dm)
+    assert model.nonfinite_total == 2 and model.nonfinite_consecutive == 0
+    assert trainer.global_step == 6  # skipped steps still count as steps of the schedule
+    for name, p in model.net.named_parameters():
+        assert torch.isfinite(p).all(), f"{name} became non-finite"
+
+
+def test_nonfinite_loss_skips_the_step(data_root, tmp_path):
+    model, trainer, dm = _fit_with_poison(data_root, tmp_path, set(), extra=["trainer.limit_train_batches=3"])
+    criterion, calls = model.criterion, {"n": 0}
+
+    class NaNOnSecondCall(torch.nn.Module):
+        uses_contrastive = criterion.uses_contrastive
+
+        def forward(self, outputs, batch):
+            losses = criterion(outputs, batch)
+            calls["n"] += 1
+            if calls["n"] == 2:
+                losses["loss"] = losses["loss"] * float("nan")
+            return losses
+
+    model.criterion = NaNOnSecondCall()
+    trainer.fit(model, datamodule=dm)
+    assert model.nonfinite_total == 1 and trainer.global_step == 3
+    assert all(torch.isfinite(p).all() for p in model.net.parameters())
+
+
+def test_too_many_nonfinite_steps_stop_with_sample_ids(data_root, tmp_path):
+    model, trainer, dm = _fit_with_poison(data_root, tmp_path, {0, 1, 2, 3, 4, 5})
+    with pytest.raises(NonFiniteError, match=r"3 consecutive training steps had a non-finite input.*Sample ids"):
+        trainer.fit(model, datamodule=dm)
+    assert model.nonfinite_total == 3
+
+
+def test_nonfinite_gradient_skips_the_update(data_root, tmp_path):
+    model, trainer, dm = _fit_with_poison(data_root, tmp_path, set(), extra=["trainer.limit_train_batches=2"])
+    param = next(p for p in model.net.parameters() if p.requires_grad)
+    calls = {"n": 0}
+
+    def nan_on_first(grad):
+        calls["n"] += 1
+        return torch.full_like(grad, float("nan")) if calls["n"] == 1 else grad
+
+    param.register_hook(nan_on_first)
+    start = param.detach().clone()
+    snapshots = []
+    from lightning.pytorch import Callback
+
+    class Record(Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            snapshots.append(param.detach().clone())
+
+    trainer.callbacks.append(Record())
+    trainer.fit(model, datamodule=dm)
+    assert model.nonfinite_total == 1
+    assert torch.equal(snapshots[0], start), "the step with a NaN gradient must not change the weights"
+    assert not torch.equal(snapshots[1], start) and torch.isfinite(snapshots[1]).all()
+
+
+@pytest.mark.slow
+def test_ddp_on_cpu_with_gloo(data_root, tmp_path):
+    """`trainer=ddp` on a CPU-only machine: two gloo processes, one run folder, finished status."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(repo / "src")}
+    proc = subprocess.run([sys.executable, str(repo / "src" / "train.py"), *tiny_overrides(data_root, batch_size=2),
+                           "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu", "debug=fdr",
+                           f"hydra.run.dir={tmp_path}"], env=env, cwd=repo, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "distributed_backend=gloo" in proc.stderr + proc.stdout
+    assert json.loads((tmp_path / "status.json").read_text())["status"] == "finished"
+    assert (tmp_path / "results.json").is_file()
+
+
+def test_warmup_cosine_schedule_per_optimizer_step():
+    from gageo.engine.lit_module import WarmupCosine
+
+    f = WarmupCosine(warmup_steps=10, total_steps=110)
+    assert f(0) == 0.0 and f(5) == pytest.approx(0.5) and f(10) == pytest.approx(1.0)
+    assert f(60) == pytest.approx(0.5) and f(110) == pytest.approx(0.0) and f(200) == 0.0
+    assert all(f(s) >= f(s + 1) for s in range(10, 110))
+
+
+def test_optimizer_groups_and_schedule_length(data_root, tmp_path):
+    """AdamW with the three official LR groups; the schedule spans the true number of optimizer steps
+    (epochs x batches / accumulation), with warm-up measured in epochs of those steps."""
+    cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), "logger=none", "test=false",
+                                   "trainer.max_epochs=2", "trainer.limit_train_batches=4", "trainer.limit_val_batches=0",
+                                   "trainer.accumulate_grad_batches=2", "model.scheduler.warmup_epochs=1",
+                                   "model.optimizer.lr_backbone=1e-3", "model.optimizer.lr_new_tokens=2e-3",
+                                   "model.optimizer.lr_heads=3e-3"], output_dir=tmp_path)
+    dm = build_datamodule(cfg)
+    model = build_lit_module(cfg.model, seed=cfg.seed)
+    trainer = build_trainer(cfg)
+    trainer.fit(model, datamodule=dm)
+    optimizer = trainer.optimizers[0]
+    assert isinstance(optimizer, torch.optim.AdamW)
+    groups = {g["name"]: g for g in optimizer.param_groups}
+    assert set(groups) == {"backbone", "new_tokens", "heads"}
+    assert {k: g["initial_lr"] for k, g in groups.items()} == {"backbone": 1e-3, "new_tokens": 2e-3, "heads": 3e-3}
+    assert all(g["weight_decay"] == 1e-4 for g in groups.values())
+    scheduler = trainer.lr_scheduler_configs[0].scheduler
+    assert trainer.global_step == 4  # 2 epochs x 4 batches / accumulation 2
+    assert scheduler.lr_lambdas[0].total_steps == 4 and scheduler.lr_lambdas[0].warmup_steps == 2
+    assert groups["heads"]["lr"] == pytest.approx(0.0)  # cosine reached 0 at the last step
+
+
+def test_contrastive_masks_only_when_the_criterion_uses_them(data_root, tmp_path):
+    seen = []
+    for loss in ("full", "deep_supervision"):
+        cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), f"loss={loss}", "debug=fdr"],
+                             output_dir=tmp_path / loss)
+        model = build_lit_module(cfg.model, seed=cfg.seed)
+        forward = model.net.forward
+
+        def spy(inputs, *args, _forward=forward, _model=model, _loss=loss, **kwargs):
+            if _model.training:
+                seen.append((_loss, "contrastive_query_mask" in inputs and "contrastive_reference_mask" in inputs))
+            return _forward(inputs, *args, **kwargs)
+
+        model.net.forward = spy
+        trainer = build_trainer(cfg)
+        trainer.fit(model, datamodule=build_datamodule(cfg))
+    assert ("full", True) in seen and ("deep_supervision", False) in seen
+    assert ("full", False) not in seen and ("deep_supervision", True) not in seen
+
+
+def test_in_place_compile_keeps_state_dict_keys(tmp_path):
+    cfg = compose_config("train", ["model.compile=true"], output_dir=tmp_path)
+    model = build_lit_module(cfg.model, seed=cfg.seed)
+    keys = list(model.state_dict())
+    model.net.compile()  # what setup("fit") does with model.compile=true (compilation itself is lazy)
+    assert list(model.state_dict()) == keys and not any("_orig_mod" in k for k in keys)
+
+
+def test_configured_weights_are_loaded(tmp_path):
+    """model.weights.encoder: the encoder part of a weights file fills backbone.encoder strictly."""
+    from safetensors.torch import save_file
+
+    from gageo.models import build_gageo
+
+    torch.manual_seed(1)
+    source = build_gageo("tiny")
+    path = tmp_path / "weights.safetensors"
+    save_file({k: v.contiguous() for k, v in source.state_dict().items()}, str(path))
+    torch.manual_seed(2)
+    cfg = compose_config("train", [f"model.weights.encoder={path}"], output_dir=tmp_path)
+    model = build_lit_module(cfg.model, seed=cfg.seed)
+    loaded = model.net.state_dict()
+    encoder_keys = [k for k in loaded if k.startswith("backbone.encoder.")]
+    assert encoder_keys
+    assert all(torch.equal(loaded[k], source.state_dict()[k]) for k in encoder_keys)
+    other = next(k for k in loaded if k.startswith("bbox_head."))
+    assert not torch.equal(loaded[other], source.state_dict()[other])  # only the encoder was loaded
