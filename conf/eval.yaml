@@ -13,6 +13,7 @@ defaults:
   - deep_supervision: "on"
   - loss: full
   - trainer: cpu
+  - callbacks: eval
   - logger: csv
   - paths: default
   - hydra: default
@@ -25,6 +26,8 @@ tags: []
 seed: 42
 ckpt_path: ???
 use_checkpoint_config: true
+# checkpoints load without unpickling arbitrary objects; set true only for a checkpoint you trust
+allow_pickle: false
 # data keys taken from the checkpoint's config unless given here (image size must match the model)
 inherit_data_from_checkpoint: true
 validate_config: true

@@ -293,3 +293,23 @@ def test_small_preset_runs_for_real():
     assert torch.isfinite(out["pred_boxes"]).all() and out["reference_features"].shape[-1] == 2 * model.embed_dim
     assert model.backbone.decoder[-1].attn.qkv.weight.grad is not None
     assert all(p.grad is None for p in model.backbone.encoder.parameters())  # frozen at this size
+
+
+def test_activation_checkpointing_gives_the_same_loss_and_gradients():
+    torch.manual_seed(0)
+    plain = build_gageo("tiny", image_size=S_TINY, contrastive=False).train()
+    recomputed = build_gageo("tiny", image_size=S_TINY, contrastive=False, activation_checkpointing=True).train()
+    recomputed.load_state_dict(plain.state_dict())
+    inputs = {**_batch(2), "prompt_type": "mask"}
+    grads = []
+    for net in (plain, recomputed):
+        net.zero_grad(set_to_none=True)
+        out = net(inputs)
+        loss = sum(v.float().mean() for entry in [out, *out["aux_outputs"]] for v in entry.values()
+                   if isinstance(v, torch.Tensor) and v.is_floating_point() and v.requires_grad and v.numel())
+        loss.backward()
+        grads.append((loss.detach(), {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}))
+    torch.testing.assert_close(grads[0][0], grads[1][0], rtol=0, atol=0)
+    assert grads[0][1].keys() == grads[1][1].keys()
+    for name in grads[0][1]:
+        torch.testing.assert_close(grads[0][1][name], grads[1][1][name], rtol=1e-5, atol=1e-7, msg=name)

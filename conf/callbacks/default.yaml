@@ -1,8 +1,10 @@
-# Callbacks of a training run: best + last checkpoints, rich progress bar and model summary, LR monitor.
+# Callbacks of a training run: best + last checkpoints, rich progress bar and model summary, LR monitor,
+# qualitative grids after the test phase.
 defaults:
   - model_checkpoint
   - last_checkpoint
   - rich_progress_bar
   - rich_model_summary
   - lr_monitor
+  - qualitative_grid
   - _self_

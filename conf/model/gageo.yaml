@@ -11,6 +11,8 @@ net:
   image_size: ${data.image_size}
   num_object_tokens: 1
   supervision_layers: []
+  # recompute decoder blocks in the backward pass (paper-scale training memory for compute)
+  activation_checkpointing: false
 
 metrics:
   _target_: gageo.metrics.GeoLocMetrics

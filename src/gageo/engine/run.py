@@ -272,7 +272,9 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     ckpt_path = Path(str(cfg.ckpt_path))
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"ckpt_path: no checkpoint file at {ckpt_path}")
-    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    # Safe by default: a checkpoint is tensors, dicts and plain values; only `allow_pickle=true` (for a
+    # checkpoint you trust that holds other Python objects) unpickles arbitrary objects.
+    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=not cfg.get("allow_pickle", False))
     if cfg.get("use_checkpoint_config", True):
         cfg = merge_checkpoint_config(cfg, checkpoint, ckpt_path)
     if cfg.get("validate_config", True):
@@ -290,7 +292,8 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     model = build_lit_module(cfg.model, seed=int(cfg.seed))
     model.run_config = resolved_config(cfg)
     loggers = instantiate_children(cfg.get("logger"), "logger")
-    trainer = build_trainer(cfg, [], loggers)
+    callbacks = instantiate_children(cfg.get("callbacks"), "callbacks")
+    trainer = build_trainer(cfg, callbacks, loggers)
     model.load_state_dict(checkpoint["state_dict"], strict=True)
     trainer.test(model=model, datamodule=datamodule, verbose=False)
     metrics = _to_float_dict(trainer.callback_metrics)
@@ -335,9 +338,12 @@ def _explicit_data_overrides(cfg: DictConfig) -> dict[str, Any]:
     return keys
 
 
-def load_model(ckpt_path: str | Path, map_location: str | torch.device = "cpu") -> GAGeoLitModule:
-    """Rebuild a trained GAGeoLitModule from a checkpoint's embedded config (for notebooks / scripts)."""
-    checkpoint = torch.load(ckpt_path, map_location=map_location, weights_only=False)
+def load_model(ckpt_path: str | Path, map_location: str | torch.device = "cpu",
+               allow_pickle: bool = False) -> GAGeoLitModule:
+    """Rebuild a trained GAGeoLitModule from a checkpoint's embedded config (for notebooks / scripts).
+
+    The file is read with ``torch.load(weights_only=True)`` unless ``allow_pickle`` (trusted files only)."""
+    checkpoint = torch.load(ckpt_path, map_location=map_location, weights_only=not allow_pickle)
     embedded = checkpoint.get("gageo_config")
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config'")

@@ -35,7 +35,7 @@ def cpu_supports_bf16() -> bool:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
-def _backbone_pair_layers(size: str, depth_override) -> int | None:
+def _backbone_pair_layers(size: str, depth_override, backbone: str = "pi3") -> int | None:
     """Number of (frame, global) pair-layers of the backbone of a size preset (depth / 2)."""
     depth = depth_override
     if depth is None:
@@ -44,7 +44,7 @@ def _backbone_pair_layers(size: str, depth_override) -> int | None:
         except ImportError:
             return None
         try:
-            depth = preset_kwargs(size)["depth"]
+            depth = preset_kwargs(size, backbone)["depth"]
         except (ValueError, KeyError):
             raise ConfigError(f"model.net.size={size!r} is not a known size preset") from None
     return int(depth) // 2
@@ -69,7 +69,7 @@ def validate_config(cfg: DictConfig, stage: str = "fit") -> None:
 
     layers = list(net.get("supervision_layers", []) or []) if net else []
     if layers:
-        pairs = _backbone_pair_layers(str(net.get("size", "tiny")), net.get("depth"))
+        pairs = _backbone_pair_layers(str(net.get("size", "tiny")), net.get("depth"), str(net.get("backbone", "pi3")))
         if pairs is not None:
             bad = [layer for layer in layers if not 0 <= int(layer) < pairs]
             if bad:

@@ -115,7 +115,9 @@ class GAGeo(nn.Module):
     ``pre_backbone``), ``use_global_attn_mask``, MoCo ``contrastive`` / ``contrastive_proj_dim`` /
     ``contrastive_queue_size`` / ``contrastive_momentum`` / ``contrastive_temperature`` /
     ``contrastive_all_gather``, freezing ``freeze_encoder`` / ``freeze_prompt_encoder`` (SAM parts; default
-    = ``freeze_encoder``), the quirk flags of ``QUIRKS``, and ``backbone_kwargs`` (extra variant arguments).
+    = ``freeze_encoder``), the quirk flags of ``QUIRKS``, ``activation_checkpointing`` (recompute decoder
+    blocks in the backward pass: paper-scale training memory for compute), and ``backbone_kwargs`` (extra
+    variant arguments).
 
     ``forward(inputs, return_aux=None) -> dict``. Inputs (S x S query pixels for prompts):
 
@@ -174,6 +176,7 @@ class GAGeo(nn.Module):
         official_camera_positions: bool = True,
         official_mask_resize: bool = True,
         official_contrastive_eval_update: bool = True,
+        activation_checkpointing: bool = False,
         backbone_kwargs: dict | None = None,
     ) -> None:
         super().__init__()
@@ -205,6 +208,7 @@ class GAGeo(nn.Module):
             mask_inject_mode=mask_inject_mode, use_global_attn_mask=use_global_attn_mask,
             freeze_encoder=freeze_encoder, **(backbone_kwargs or {}),
         )
+        self.backbone.activation_checkpointing = activation_checkpointing
         self.prompt_encoder = PromptEncoder(
             embed_dim, (self.grid, self.grid), (image_size, image_size), mask_in_chans=mask_in_chans,
             sam_embed_dim=sam_embed_dim, mask_resize_antialias=not official_mask_resize,

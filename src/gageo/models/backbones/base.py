@@ -55,10 +55,22 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from gageo.models.layers import patch_positions
+
 __all__ = ["GeoBackbone", "directional_keep_mask", "IMAGENET_MEAN", "IMAGENET_STD"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def _recomputed(block: nn.Module):
+    """``block`` called through non-reentrant activation checkpointing."""
+    from torch.utils.checkpoint import checkpoint
+
+    def run(*args, **kwargs):
+        return checkpoint(block, *args, use_reentrant=False, **kwargs)
+
+    return run
 
 
 def directional_keep_mask(
@@ -97,6 +109,8 @@ class GeoBackbone(nn.Module):
     """
 
     MASK_INJECT_MODES: tuple[str, ...] = ("global_kv", "global_qkv", "pre_backbone")
+    # Recompute each decoder block in the backward pass instead of keeping its activations (set by GAGeo).
+    activation_checkpointing: bool = False
 
     embed_dim: int
     encoder_dim: int
@@ -121,6 +135,118 @@ class GeoBackbone(nn.Module):
         task_tokens: Tensor | None = None,
     ) -> dict:
         raise NotImplementedError
+
+    # ------------------------------------------------------------------ shared decoder loop
+    def block_pair(self, pair: int) -> tuple[nn.Module, nn.Module]:
+        """The (frame, global) blocks of pair-layer ``pair``; each variant names them its own way."""
+        raise NotImplementedError
+
+    def decode(
+        self,
+        ref_view: Tensor,
+        qry_view: Tensor,
+        task_tokens: Tensor,
+        prompt_tokens: Tensor,
+        prompt_positions: Tensor,
+        dense_kv: Tensor | None,
+        return_layers: Sequence[int],
+    ) -> dict:
+        """The alternating-attention decoder shared by every variant, on per-view token sequences
+        ``[special | patches]`` [B,N_special+P²,C] (reference, query). Returns the ``forward`` output dict.
+
+        Frame blocks see ``[reference view | task tokens]`` and ``[query view | prompt tokens]`` (full
+        attention, one batched call when both streams have the same length); global blocks see
+        ``[reference | query | task | prompt]`` with the directional keep-mask and the dense mask-prompt
+        embedding as selected by ``mask_inject_mode``. Positions, the mask and the dense K/V offsets are
+        built once per forward.
+        """
+        b, n_view, c = ref_view.shape
+        n_special = self.num_special_tokens
+        n_patch = n_view - n_special
+        grid = int(round(n_patch**0.5))
+        n_prompt, n_task = prompt_tokens.shape[1], task_tokens.shape[1]
+        device = ref_view.device
+        missing = [layer for layer in return_layers if str(layer) not in self.intermediate_projs]
+        if missing:
+            raise ValueError(f"no intermediate projection for layers {missing}; built for {list(self.intermediate_projs)}")
+        if dense_kv is not None and self.mask_inject_mode == "pre_backbone":
+            qry_view = torch.cat([qry_view[:, :n_special], qry_view[:, n_special:] + dense_kv], dim=1)
+
+        # Special and task tokens at RoPE position (0, 0), patches (row + 1, col + 1).
+        zeros = torch.zeros(1, n_special, 2, dtype=torch.int64, device=device)
+        view_pos = torch.cat([zeros, patch_positions(grid, grid, offset=1, device=device)[None]], dim=1)
+        view_pos = view_pos.expand(b, -1, -1)
+        task_pos = torch.zeros(b, n_task, 2, dtype=torch.int64, device=device)
+        prompt_positions = prompt_positions.to(device=device, dtype=torch.int64)
+        ref_stream_pos = torch.cat([view_pos, task_pos], dim=1)
+        qry_stream_pos = torch.cat([view_pos, prompt_positions], dim=1)
+        global_pos = torch.cat([view_pos, view_pos, task_pos, prompt_positions], dim=1)
+        keep = None
+        if n_prompt > 0 and self.use_global_attn_mask:
+            keep = directional_keep_mask(n_view, n_view, n_task, n_prompt, device=device)
+        dense_full = None
+        if dense_kv is not None and self.mask_inject_mode in ("global_kv", "global_qkv"):
+            start = n_view + n_special
+            dense_full = torch.cat(
+                [ref_view.new_zeros(b, start, c), dense_kv.to(ref_view.dtype),
+                 ref_view.new_zeros(b, n_task + n_prompt, c)],
+                dim=1,
+            )
+        same_length = n_task == n_prompt
+        frame_pos = torch.cat([ref_stream_pos, qry_stream_pos], dim=0) if same_length else None
+
+        tasks, prompts = task_tokens, prompt_tokens
+        intermediates: dict[int, dict[str, Tensor]] = {}
+        wanted = set(return_layers)
+        last_frame = (ref_view, qry_view)
+        recompute = self.activation_checkpointing and torch.is_grad_enabled()
+        for pair in range(self.num_pair_layers):
+            frame_block, global_block = self.block_pair(pair)
+            if recompute:
+                frame_block, global_block = _recomputed(frame_block), _recomputed(global_block)
+            ref_stream = torch.cat([ref_view, tasks], dim=1)
+            qry_stream = torch.cat([qry_view, prompts], dim=1)
+            if same_length:  # one batched call when both streams have the same length
+                out = frame_block(torch.cat([ref_stream, qry_stream], dim=0), frame_pos)
+                ref_stream, qry_stream = out[:b], out[b:]
+            else:
+                ref_stream = frame_block(ref_stream, ref_stream_pos)
+                qry_stream = frame_block(qry_stream, qry_stream_pos)
+            ref_view, tasks = ref_stream[:, :n_view], ref_stream[:, n_view:]
+            qry_view, prompts = qry_stream[:, :n_view], qry_stream[:, n_view:]
+            last_frame = (ref_view, qry_view)
+
+            x = torch.cat([ref_view, qry_view, tasks, prompts], dim=1)
+            if dense_full is None:
+                x = global_block(x, global_pos, attn_mask=keep)
+            elif self.mask_inject_mode == "global_kv":
+                x = global_block(x, global_pos, attn_mask=keep, kv_input=x + dense_full)
+            else:  # global_qkv: the embedding enters the tokens (and so Q and the residual) of global blocks
+                x = global_block(x + dense_full, global_pos, attn_mask=keep)
+            ref_view, qry_view = x[:, :n_view], x[:, n_view : 2 * n_view]
+            tasks, prompts = x[:, 2 * n_view : 2 * n_view + n_task], x[:, 2 * n_view + n_task :]
+
+            if pair in wanted:
+                proj = self.intermediate_projs[str(pair)]
+                ref_proj, qry_proj = proj(ref_view), proj(qry_view)
+                intermediates[pair] = {
+                    "task_tokens": proj(tasks),
+                    "reference_patches": ref_proj[:, n_special:],
+                    "query_patches": qry_proj[:, n_special:],
+                    "reference_view": ref_proj,
+                    "query_view": qry_proj,
+                }
+
+        features = torch.stack(
+            [torch.cat([last_frame[0], ref_view], dim=-1), torch.cat([last_frame[1], qry_view], dim=-1)], dim=1
+        )
+        return {
+            "reference_features": features[:, 0, n_special:],
+            "query_features": features[:, 1, n_special:],
+            "features_with_special": features,
+            "task_tokens": self.final_proj(tasks),
+            "intermediates": intermediates,
+        }
 
     def grid_size(self, image_size: int) -> int:
         """Patches per side P for a square image of side ``image_size``."""

@@ -24,9 +24,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from gageo.models.backbones.base import IMAGENET_MEAN, IMAGENET_STD, GeoBackbone, directional_keep_mask
+from gageo.models.backbones.base import IMAGENET_MEAN, IMAGENET_STD, GeoBackbone
 from gageo.models.encoder import DinoV2Encoder
-from gageo.models.layers import Block, RoPE2D, patch_positions
+from gageo.models.layers import Block, RoPE2D
 
 __all__ = ["VGGTBackbone", "BACKBONE_CLASS", "VGGT_PAIR_LAYERS"]
 
@@ -148,94 +148,18 @@ class VGGTBackbone(GeoBackbone):
         ref, qry = encoder_features["reference_tokens"], encoder_features["query_tokens"]
         if self.encoder_proj is not None:
             ref, qry = self.encoder_proj(ref), self.encoder_proj(qry)
-        b, n_patch, c = ref.shape
+        b, n_patch, _ = ref.shape
         grid = DinoV2Encoder.grid_from_tokens(n_patch)
         ref, qry = self.patch_tokens(ref, qry, priors)
-        n_special = self.num_special_tokens
-        n_view = n_special + n_patch
-        n_prompt = prompt_tokens.shape[1]
         if task_tokens is None:
             task_tokens = self.learnable_queries.expand(b, -1, -1)
-        n_task = task_tokens.shape[1]
-        device = ref.device
-        missing = [layer for layer in return_layers if str(layer) not in self.intermediate_projs]
-        if missing:
-            raise ValueError(f"no intermediate projection for layers {missing}; built for {list(self.intermediate_projs)}")
-
         ref_special, qry_special = self.special_tokens(b, priors, grid)
         ref_view = torch.cat([ref_special.to(ref.dtype), ref], dim=1)
         qry_view = torch.cat([qry_special.to(ref.dtype), qry], dim=1)
-        if dense_kv is not None and self.mask_inject_mode == "pre_backbone":
-            qry_view = torch.cat([qry_view[:, :n_special], qry_view[:, n_special:] + dense_kv], dim=1)
+        return self.decode(ref_view, qry_view, task_tokens, prompt_tokens, prompt_positions, dense_kv, return_layers)
 
-        # Positions and masks are built once per forward: special and task tokens at (0, 0), patches +1.
-        zeros = torch.zeros(1, n_special, 2, dtype=torch.int64, device=device)
-        view_pos = torch.cat([zeros, patch_positions(grid, grid, offset=1, device=device)[None]], dim=1)
-        view_pos = view_pos.expand(b, -1, -1)
-        task_pos = torch.zeros(b, n_task, 2, dtype=torch.int64, device=device)
-        prompt_positions = prompt_positions.to(device=device, dtype=torch.int64)
-        ref_stream_pos = torch.cat([view_pos, task_pos], dim=1)
-        qry_stream_pos = torch.cat([view_pos, prompt_positions], dim=1)
-        global_pos = torch.cat([view_pos, view_pos, task_pos, prompt_positions], dim=1)
-        keep = None
-        if n_prompt > 0 and self.use_global_attn_mask:
-            keep = directional_keep_mask(n_view, n_view, n_task, n_prompt, device=device)
-        dense_full = None
-        if dense_kv is not None and self.mask_inject_mode in ("global_kv", "global_qkv"):
-            start = n_view + n_special
-            dense_full = torch.cat(
-                [ref.new_zeros(b, start, c), dense_kv.to(ref.dtype), ref.new_zeros(b, n_task + n_prompt, c)],
-                dim=1,
-            )
-        same_length = n_task == n_prompt
-        frame_pos = torch.cat([ref_stream_pos, qry_stream_pos], dim=0) if same_length else None
-
-        tasks, prompts = task_tokens, prompt_tokens
-        intermediates: dict[int, dict[str, Tensor]] = {}
-        wanted = set(return_layers)
-        last_frame = (ref_view, qry_view)
-        for pair in range(self.num_pair_layers):
-            frame_block, global_block = self.frame_blocks[pair], self.global_blocks[pair]
-            ref_stream = torch.cat([ref_view, tasks], dim=1)
-            qry_stream = torch.cat([qry_view, prompts], dim=1)
-            if same_length:  # one batched call when both streams have the same length
-                out = frame_block(torch.cat([ref_stream, qry_stream], dim=0), frame_pos)
-                ref_stream, qry_stream = out[:b], out[b:]
-            else:
-                ref_stream = frame_block(ref_stream, ref_stream_pos)
-                qry_stream = frame_block(qry_stream, qry_stream_pos)
-            ref_view, tasks = ref_stream[:, :n_view], ref_stream[:, n_view:]
-            qry_view, prompts = qry_stream[:, :n_view], qry_stream[:, n_view:]
-            last_frame = (ref_view, qry_view)
-
-            x = torch.cat([ref_view, qry_view, tasks, prompts], dim=1)
-            if dense_full is None:
-                x = global_block(x, global_pos, attn_mask=keep)
-            elif self.mask_inject_mode == "global_kv":
-                x = global_block(x, global_pos, attn_mask=keep, kv_input=x + dense_full)
-            else:  # global_qkv: the embedding enters the tokens (and so Q and the residual) of global blocks
-                x = global_block(x + dense_full, global_pos, attn_mask=keep)
-            ref_view, qry_view = x[:, :n_view], x[:, n_view : 2 * n_view]
-            tasks, prompts = x[:, 2 * n_view : 2 * n_view + n_task], x[:, 2 * n_view + n_task :]
-
-            if pair in wanted:
-                proj = self.intermediate_projs[str(pair)]
-                intermediates[pair] = {
-                    "task_tokens": proj(tasks),
-                    "reference_patches": proj(ref_view[:, n_special:]),
-                    "query_patches": proj(qry_view[:, n_special:]),
-                }
-
-        features = torch.stack(
-            [torch.cat([last_frame[0], ref_view], dim=-1), torch.cat([last_frame[1], qry_view], dim=-1)], dim=1
-        )
-        return {
-            "reference_features": features[:, 0, n_special:],
-            "query_features": features[:, 1, n_special:],
-            "features_with_special": features,
-            "task_tokens": self.final_proj(tasks),
-            "intermediates": intermediates,
-        }
+    def block_pair(self, pair: int) -> tuple[nn.Module, nn.Module]:
+        return self.frame_blocks[pair], self.global_blocks[pair]
 
 
 BACKBONE_CLASS = VGGTBackbone
