@@ -54,18 +54,39 @@ def test_failing_job_is_reported_and_the_sweep_goes_on(data_root, tmp_path):
     assert "1 of 2 runs did not finish" in report.stderr
 
 
+SWEEPS = {
+    "ablation_task_tokens": ("task_tokens", ["obj1", "obj2", "obj4"]),
+    "ablation_loss": ("loss", ["grounding", "deep_supervision", "contrastive", "full"]),
+    "ablation_backbone": ("backbone", ["pi3", "vggt", "worldmirror"]),
+}
+
+
 @pytest.mark.slow
-def test_task_token_ablation_sweep_then_report(data_root, tmp_path):
+@pytest.mark.parametrize("experiment", list(SWEEPS))
+def test_experiment_sweep_then_report(experiment, data_root, tmp_path):
+    """Each experiment's own sweep, with debug limits, then report.py: one row per sweep point, finite
+    metrics, and the ablation figure."""
+    axis, options = SWEEPS[experiment]
     sweep = tmp_path / "multirun"
-    proc = _sweep(["+experiment=ablation_task_tokens", *tiny_overrides(data_root), "debug=limit",
+    proc = _sweep([f"+experiment={experiment}", *tiny_overrides(data_root), "debug=limit",
                    "trainer.max_epochs=1", f"hydra.sweep.dir={sweep}"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     jobs = sorted(p.name for p in sweep.iterdir() if p.is_dir() and p.name.isdigit())
-    assert jobs == ["0", "1", "2"]
+    assert jobs == [str(i) for i in range(len(options))]
+    for job in jobs:
+        assert json.loads((sweep / job / "status.json").read_text())["status"] == "finished"
     report = _report(sweep)
     assert report.returncode == 0, report.stderr
     ablation = (sweep / "report" / "ablation.md").read_text()
-    for option in ("task_tokens=obj1", "task_tokens=obj2", "task_tokens=obj4"):
-        assert option in ablation
+    for option in options:
+        assert f"{axis}={option}" in ablation
+    import csv
+
+    header, *rows = list(csv.reader((sweep / "report" / "detection.csv").read_text().splitlines()))
+    labels = {row[0] for row in rows}
+    assert len(labels) == len(options), labels  # one labelled row group per sweep point
+    for row in rows:  # every metric of every row is a finite number ("–" marks a missing value)
+        values = [float(v) for v in row[4:]]
+        assert all(v == v and abs(v) != float("inf") for v in values), row
     assert (sweep / "report" / "ablation.png").stat().st_size > 1000
-    assert (sweep / "report" / "detection.csv").is_file() and (sweep / "report" / "segmentation.md").is_file()
+    assert (sweep / "report" / "segmentation.md").is_file()

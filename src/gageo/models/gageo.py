@@ -177,6 +177,7 @@ class GAGeo(nn.Module):
         official_mask_resize: bool = True,
         official_contrastive_eval_update: bool = True,
         activation_checkpointing: bool = False,
+        decoder_layerscale_init: float = 0.01,
         backbone_kwargs: dict | None = None,
     ) -> None:
         super().__init__()
@@ -206,7 +207,7 @@ class GAGeo(nn.Module):
             pos_embed_grid=pos_embed_grid, num_object_tokens=num_object_tokens,
             num_position_tokens=num_position_tokens, supervision_layers=layers,
             mask_inject_mode=mask_inject_mode, use_global_attn_mask=use_global_attn_mask,
-            freeze_encoder=freeze_encoder, **(backbone_kwargs or {}),
+            freeze_encoder=freeze_encoder, layerscale_init=decoder_layerscale_init, **(backbone_kwargs or {}),
         )
         self.backbone.activation_checkpointing = activation_checkpointing
         self.prompt_encoder = PromptEncoder(

@@ -13,6 +13,12 @@ decoder widths differ). ``tiny`` is the CPU default: 112 px (8 x 8 patches), tra
 | base  | 768/12/12  | 768/24/12  | [3,7,11]   | 512/5/12  | 1536 | 256/8192   | yes |
 | large | 1024/24/16 | 1024/36/16 | [4,11,17]  | 512/5/16  | 2048 | 256/16384  | yes |
 
+Decoder LayerScale starts at π³'s 0.01 only at ``large``, where the decoder is initialised from π³'s
+weights; ``tiny`` / ``small`` / ``base`` decoders are trained from scratch (no official weights exist at
+those sizes), and at 0.01 their residual branches stay near zero for thousands of steps: the task tokens
+then barely depend on the input and the box head predicts the mean box (measured on ``tiny``), so they
+start at 1.0 as the DINOv2 encoder does.
+
 All presets: patch 14, DINOv2 ``pos_embed`` stored for a 37 x 37 grid (interpolated to the image grid),
 5 decoder registers, Qb = Qh = 1 task tokens, SAM prompt width 256 with ``mask_in_chans`` 16.
 """
@@ -27,17 +33,17 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(
         encoder_dim=64, encoder_depth=2, encoder_heads=4, embed_dim=96, depth=8, num_heads=4,
         supervision_layers=(1, 2, 3), camera_out_dim=64, camera_depth=2, camera_heads=1,
-        contrastive_proj_dim=32, contrastive_queue_size=256, freeze_encoder=False,
+        contrastive_proj_dim=32, contrastive_queue_size=256, freeze_encoder=False, decoder_layerscale_init=1.0,
     ),
     "small": dict(
         encoder_dim=384, encoder_depth=12, encoder_heads=6, embed_dim=384, depth=24, num_heads=6,
         supervision_layers=(3, 7, 11), camera_out_dim=256, camera_depth=5, camera_heads=6,
-        contrastive_proj_dim=128, contrastive_queue_size=4096, freeze_encoder=True,
+        contrastive_proj_dim=128, contrastive_queue_size=4096, freeze_encoder=True, decoder_layerscale_init=1.0,
     ),
     "base": dict(
         encoder_dim=768, encoder_depth=12, encoder_heads=12, embed_dim=768, depth=24, num_heads=12,
         supervision_layers=(3, 7, 11), camera_out_dim=512, camera_depth=5, camera_heads=12,
-        contrastive_proj_dim=256, contrastive_queue_size=8192, freeze_encoder=True,
+        contrastive_proj_dim=256, contrastive_queue_size=8192, freeze_encoder=True, decoder_layerscale_init=1.0,
     ),
     "large": dict(
         encoder_dim=1024, encoder_depth=24, encoder_heads=16, embed_dim=1024, depth=36, num_heads=16,

@@ -51,6 +51,7 @@ class Pi3Backbone(GeoBackbone):
         use_global_attn_mask: bool = True,
         rope_base: float = 100.0,
         mlp_ratio: float = 4.0,
+        layerscale_init: float = 0.01,
         freeze_encoder: bool = True,
     ) -> None:
         super().__init__()
@@ -78,7 +79,7 @@ class Pi3Backbone(GeoBackbone):
         self.encoder_proj = nn.Linear(encoder_dim, embed_dim) if encoder_dim != embed_dim else None
         self.rope = RoPE2D(rope_base)
         self.decoder = nn.ModuleList(
-            Block(embed_dim, num_heads, mlp_ratio=mlp_ratio, init_values=0.01, qk_norm=True, rope=self.rope)
+            Block(embed_dim, num_heads, mlp_ratio=mlp_ratio, init_values=layerscale_init, qk_norm=True, rope=self.rope)
             for _ in range(depth)
         )
         self.register_token = nn.Parameter(torch.randn(1, 1, num_register_tokens, embed_dim) * 1e-6)

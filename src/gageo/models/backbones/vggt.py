@@ -59,6 +59,7 @@ class VGGTBackbone(GeoBackbone):
         use_global_attn_mask: bool = True,
         rope_base: float = 100.0,
         mlp_ratio: float = 4.0,
+        layerscale_init: float = 0.01,
         norm_eps: float = 1e-5,
         freeze_encoder: bool = True,
     ) -> None:
@@ -89,7 +90,7 @@ class VGGTBackbone(GeoBackbone):
         self.rope = RoPE2D(rope_base)
 
         def block() -> Block:
-            return Block(embed_dim, num_heads, mlp_ratio=mlp_ratio, init_values=0.01, qk_norm=True,
+            return Block(embed_dim, num_heads, mlp_ratio=mlp_ratio, init_values=layerscale_init, qk_norm=True,
                          norm_eps=norm_eps, rope=self.rope)
 
         self.frame_blocks = nn.ModuleList(block() for _ in range(pairs))

@@ -109,6 +109,7 @@ class WorldMirrorBackbone(VGGTBackbone):
         use_global_attn_mask: bool = True,
         rope_base: float = 100.0,
         mlp_ratio: float = 4.0,
+        layerscale_init: float = 0.01,
         norm_eps: float = 1e-5,
         freeze_encoder: bool = True,
         priors: bool = True,
@@ -120,7 +121,7 @@ class WorldMirrorBackbone(VGGTBackbone):
             num_object_tokens=num_object_tokens, num_position_tokens=num_position_tokens,
             supervision_layers=supervision_layers, mask_inject_mode=mask_inject_mode,
             use_global_attn_mask=use_global_attn_mask, rope_base=rope_base, mlp_ratio=mlp_ratio,
-            norm_eps=norm_eps, freeze_encoder=freeze_encoder,
+            layerscale_init=layerscale_init, norm_eps=norm_eps, freeze_encoder=freeze_encoder,
         )
         self.priors = priors
         if priors:
