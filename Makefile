@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 # A machine without an NVIDIA GPU gets the CPU build of torch from PyTorch's CPU index (small, fast
-# set-up; pip's local find-links are still honoured, so offline mirrors work); a GPU machine gets the
+# set-up; pip's find-links are still honoured, so local wheel folders work); a GPU machine gets the
 # default (CUDA) build from PyPI. Override with `make setup TORCH_SPEC=...`.
 TORCH_SPEC ?= torch>=2.4
 HAS_GPU := $(shell command -v nvidia-smi >/dev/null 2>&1 && echo yes)
@@ -18,7 +18,8 @@ $(BIN)/.installed: pyproject.toml
 ifeq ($(HAS_GPU),yes)
 	$(BIN)/pip install -q "$(TORCH_SPEC)"
 else
-	PIP_CONFIG_FILE=/dev/null $(BIN)/pip install -q --retries 0 --timeout 15 \
+	# torch alone from the CPU index (its own dependencies come from PyPI with the project below)
+	PIP_CONFIG_FILE=/dev/null $(BIN)/pip install -q --no-deps --retries 0 --timeout 15 \
 		--index-url https://download.pytorch.org/whl/cpu "$(TORCH_SPEC)" || $(BIN)/pip install -q "$(TORCH_SPEC)"
 endif
 	$(BIN)/pip install -q -e ".[dev,tensorboard]"
