@@ -76,8 +76,11 @@ def predictor(trained_ckpt) -> Predictor:
 
 
 def _resized_copy(src: Path, dst: Path, size: tuple[int, int]) -> Path:
+    """An enlarged copy by pixel replication: at integer factors the predictor's bilinear resize back to
+    the model size reproduces the original pixels exactly, so a network that depends on every pixel still
+    sees the same input and only the coordinate mapping is under test."""
     image = cv2.imread(str(src), cv2.IMREAD_COLOR)
-    cv2.imwrite(str(dst), cv2.resize(image, size, interpolation=cv2.INTER_LINEAR))
+    cv2.imwrite(str(dst), cv2.resize(image, size, interpolation=cv2.INTER_NEAREST))
     return dst
 
 
@@ -136,7 +139,7 @@ def test_resized_copy_maps_back_to_the_same_original_box(predictor, pairs, tmp_p
     pair = pairs[1]
     base = predictor.predict([make_request(pair["query"], pair["reference"], box=pair["box"])])[0]
     # the same pair, both images enlarged anisotropically; prompt given in the enlarged query's pixels
-    qs, rs = (1.75, 1.5), (2.0, 1.25)
+    qs, rs = (3.0, 2.0), (2.0, 3.0)
     query = _resized_copy(pair["query"], tmp_path / "q.png", (round(112 * qs[0]), round(112 * qs[1])))
     reference = _resized_copy(pair["reference"], tmp_path / "r.png", (round(112 * rs[0]), round(112 * rs[1])))
     box = [pair["box"][0] * qs[0], pair["box"][1] * qs[1], pair["box"][2] * qs[0], pair["box"][3] * qs[1]]

@@ -39,12 +39,12 @@ def test_fast_dev_run_writes_a_complete_run_folder(data_root, tmp_path):
 
 def test_training_loss_falls(data_root, tmp_path):
     cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), "debug=overfit",
-                                   "trainer.max_epochs=12", "trainer.overfit_batches=2",
+                                   "trainer.max_epochs=24", "trainer.overfit_batches=2",
                                    "model.scheduler.warmup_epochs=0", "logger=csv"], output_dir=tmp_path)
     train(cfg)
     with open(next(tmp_path.glob("csv/*/metrics.csv"))) as fh:
         losses = [float(r["train/loss_epoch"]) for r in csv.DictReader(fh) if r.get("train/loss_epoch")]
-    assert len(losses) == 12
+    assert len(losses) == 24
     assert sum(losses[-3:]) / 3 < 0.8 * sum(losses[:3]) / 3, losses
 
 

@@ -1,5 +1,5 @@
-# Callbacks of an evaluation run (src/eval.py): progress bar and the qualitative grids.
+# Callbacks of an evaluation run (src/eval.py): the qualitative grids (the Trainer's own progress bar
+# shows unless trainer.enable_progress_bar=false).
 defaults:
-  - rich_progress_bar
   - qualitative_grid
   - _self_

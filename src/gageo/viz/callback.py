@@ -97,7 +97,11 @@ class QualitativeGridCallback(pl.Callback):
     def _collect(self, stage: str, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                  dataloader_idx: int) -> None:
         name = self._loader_name(pl_module, stage, dataloader_idx)
+        # only the prompt types this loader's batches carry (triplet / CVOGL loaders: point only)
+        supported = (getattr(pl_module, "loader_prompts", None) or {}).get(name)
         for prompt in self._prompts(pl_module, stage):
+            if supported is not None and prompt not in supported:
+                continue
             rows = self._rows.setdefault((name, prompt), [])
             missing = self.num_samples - len(rows)
             if missing <= 0:
