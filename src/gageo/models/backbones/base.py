@@ -121,9 +121,32 @@ class GeoBackbone(nn.Module):
     mask_inject_mode: str
     freeze_encoder: bool
 
+    # ------------------------------------------------------------------ shared parts
+    def _init_task_parts(self, embed_dim: int, supervision_layers: Sequence[int], freeze_encoder: bool) -> None:
+        """Task tokens, the width-2C projections and the ImageNet buffers every variant has (created in
+        the official order, after the decoder blocks and special tokens); freezes the encoder if asked."""
+        self.learnable_queries = nn.Parameter(torch.randn(1, self.num_task_tokens, embed_dim) * 0.02)
+        self.intermediate_projs = nn.ModuleDict(
+            {str(layer): nn.Linear(embed_dim, 2 * embed_dim) for layer in sorted(set(supervision_layers))}
+        )
+        self.final_proj = nn.Linear(embed_dim, 2 * embed_dim)
+        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1))
+        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1))
+        if freeze_encoder:
+            self.encoder.requires_grad_(False)
+
     def encode(self, reference_image: Tensor, query_image: Tensor) -> dict[str, Tensor]:
         """Encoder patch tokens of both views: ``reference_tokens``, ``query_tokens`` [B,P²,C_enc]."""
-        raise NotImplementedError
+        if reference_image.shape != query_image.shape:
+            raise ValueError(
+                f"reference_image {tuple(reference_image.shape)} and query_image {tuple(query_image.shape)} differ"
+            )
+        b = reference_image.shape[0]
+        images = torch.cat([reference_image, query_image], dim=0).to(self.image_mean.dtype)
+        images = (images - self.image_mean) / self.image_std
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_encoder):
+            tokens = self.encoder(images)
+        return {"reference_tokens": tokens[:b], "query_tokens": tokens[b:]}
 
     def forward(
         self,

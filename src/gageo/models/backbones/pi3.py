@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from gageo.models.backbones.base import IMAGENET_MEAN, IMAGENET_STD, GeoBackbone
+from gageo.models.backbones.base import GeoBackbone
 from gageo.models.encoder import DinoV2Encoder
 from gageo.models.layers import Block, RoPE2D
 
@@ -83,28 +83,7 @@ class Pi3Backbone(GeoBackbone):
             for _ in range(depth)
         )
         self.register_token = nn.Parameter(torch.randn(1, 1, num_register_tokens, embed_dim) * 1e-6)
-        self.learnable_queries = nn.Parameter(torch.randn(1, self.num_task_tokens, embed_dim) * 0.02)
-        self.intermediate_projs = nn.ModuleDict(
-            {str(layer): nn.Linear(embed_dim, 2 * embed_dim) for layer in sorted(set(supervision_layers))}
-        )
-        self.final_proj = nn.Linear(embed_dim, 2 * embed_dim)
-        self.register_buffer("image_mean", torch.tensor(IMAGENET_MEAN).reshape(1, 3, 1, 1))
-        self.register_buffer("image_std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1))
-        if freeze_encoder:
-            self.encoder.requires_grad_(False)
-
-    # ------------------------------------------------------------------ encoder
-    def encode(self, reference_image: Tensor, query_image: Tensor) -> dict[str, Tensor]:
-        if reference_image.shape != query_image.shape:
-            raise ValueError(
-                f"reference_image {tuple(reference_image.shape)} and query_image {tuple(query_image.shape)} differ"
-            )
-        b = reference_image.shape[0]
-        images = torch.cat([reference_image, query_image], dim=0).to(self.image_mean.dtype)
-        images = (images - self.image_mean) / self.image_std
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_encoder):
-            tokens = self.encoder(images)
-        return {"reference_tokens": tokens[:b], "query_tokens": tokens[b:]}
+        self._init_task_parts(embed_dim, supervision_layers, freeze_encoder)
 
     # ------------------------------------------------------------------ decoder
     def forward(
