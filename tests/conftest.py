@@ -19,7 +19,7 @@ REFERENCE_DIR = Path(os.environ.get("GAGEO_REFERENCE_DIR", REPO_ROOT.parent / "s
 def reference_dir() -> Path:
     """The official reference folder; skips the test where it is absent."""
     if not (REFERENCE_DIR / "vectors" / "README.md").is_file():
-        pytest.skip(f"official reference data not found at {REFERENCE_DIR} (set GAGEO_REFERENCE_DIR)")
+        pytest.skip(reason=f"official reference data not found at {REFERENCE_DIR} (set GAGEO_REFERENCE_DIR)")
     return REFERENCE_DIR
 
 

@@ -170,7 +170,7 @@ def test_trainer_instantiates(trainer, tmp_path):
     cfg = compose_config("train", [f"trainer={trainer}"], output_dir=tmp_path)
     reason = _trainer_available(cfg)
     if reason:
-        pytest.skip(f"trainer={trainer} composes; instantiation {reason}")
+        pytest.skip(reason=f"trainer={trainer} composes; instantiation {reason}")
     built = build_trainer(cfg)
     assert built.max_epochs == cfg.trainer.max_epochs
 
@@ -182,7 +182,7 @@ def test_logger_instantiates(logger, tmp_path):
     cfg = compose_config("train", [f"logger={logger}"], output_dir=tmp_path)
     needs = {"tensorboard": "tensorboard", "wandb": "wandb"}.get(logger)
     if needs and importlib.util.find_spec(needs) is None:
-        pytest.skip(f"logger={logger} composes; instantiation needs the {needs} package")
+        pytest.skip(reason=f"logger={logger} composes; instantiation needs the {needs} package")
     built = instantiate_children(cfg.logger, "logger")
     assert len(built) == (0 if logger == "none" else 1)
 
@@ -190,6 +190,6 @@ def test_logger_instantiates(logger, tmp_path):
 def test_slurm_launcher_composes(tmp_path):
     if importlib.util.find_spec("hydra_plugins") is None or \
             importlib.util.find_spec("hydra_plugins.hydra_submitit_launcher") is None:
-        pytest.skip("hydra-submitit-launcher (optional extra `submitit`) is not installed")
+        pytest.skip(reason="hydra-submitit-launcher (optional extra `submitit`) is not installed")
     cfg = compose_config("train", ["hydra/launcher=slurm"], output_dir=tmp_path)
     assert "submitit" in cfg.hydra.launcher._target_

@@ -182,7 +182,7 @@ def test_hydra_instantiates_the_data_configs(tmp_path, name):
 
     path = Path(__file__).resolve().parents[1] / "conf" / "data" / f"{name}.yaml"
     if not path.is_file():
-        pytest.skip(f"{path} not present")
+        pytest.skip(reason=f"{path} not present")
     cfg = OmegaConf.create({"paths": {"data_dir": str(tmp_path)}, "seed": 0, "data": OmegaConf.load(path)})
     dm = instantiate(cfg.data)
     assert isinstance(dm, GeoLocDataModule)

@@ -8,10 +8,6 @@ import torch
 
 from gageo.data.datamodule import GeoLocDataModule
 
-synthcity = pytest.importorskip("gageo.synthcity")
-if not hasattr(synthcity, "ensure_dataset"):
-    pytest.skip("gageo.synthcity.ensure_dataset not available yet", allow_module_level=True)
-
 SETTINGS = {
     "cities": 1,
     "unseen_cities": 1,

@@ -79,7 +79,7 @@ def _free_port() -> int:
 
 def test_ddp_sync_equals_single_process(tmp_path):
     if not dist.is_available() or not dist.is_gloo_available():
-        pytest.skip("torch.distributed with gloo is not available")
+        pytest.skip(reason="torch.distributed with gloo is not available")
     mp.spawn(_worker, args=(2, _free_port(), str(tmp_path)), nprocs=2, join=True)
     single = GeoLocMetrics(SIZE)
     for index in range(NUM_BATCHES):
