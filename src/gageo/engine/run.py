@@ -204,17 +204,23 @@ def _save_run_metrics(out_dir: Path, metrics: Mapping[str, float]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- jobs
-@task_wrapper
-def train(cfg: DictConfig) -> dict[str, float]:
-    """Train (and test) as configured; returns every logged metric as floats."""
+def _start_run(cfg: DictConfig, stage: str) -> Path:
+    """What every run does first: validate the config, print it, save it resolved, seed; returns the run folder."""
     if cfg.get("validate_config", True):
-        validate_config(cfg)
+        validate_config(cfg, stage=stage)
     out_dir = output_dir_of(cfg)
     if cfg.get("print_config", False):
         print_config_tree(cfg)
     if _is_rank_zero():
         (out_dir / CONFIG_FILE).write_text(OmegaConf.to_yaml(resolved_config(cfg)))
     pl.seed_everything(int(cfg.seed), workers=True)
+    return out_dir
+
+
+@task_wrapper
+def train(cfg: DictConfig) -> dict[str, float]:
+    """Train (and test) as configured; returns every logged metric as floats."""
+    out_dir = _start_run(cfg, stage="fit")
 
     datamodule = build_datamodule(cfg)
     model = build_lit_module(cfg.model, seed=int(cfg.seed))
@@ -277,14 +283,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=not cfg.get("allow_pickle", False))
     if cfg.get("use_checkpoint_config", True):
         cfg = merge_checkpoint_config(cfg, checkpoint, ckpt_path)
-    if cfg.get("validate_config", True):
-        validate_config(cfg, stage="test")
-    out_dir = output_dir_of(cfg)
-    if cfg.get("print_config", False):
-        print_config_tree(cfg)
-    if _is_rank_zero():
-        (out_dir / CONFIG_FILE).write_text(OmegaConf.to_yaml(resolved_config(cfg)))
-    pl.seed_everything(int(cfg.seed), workers=True)
+    out_dir = _start_run(cfg, stage="test")
 
     datamodule = build_datamodule(cfg)
     with open_dict(cfg):

@@ -122,6 +122,33 @@ class GeoBackbone(nn.Module):
     freeze_encoder: bool
 
     # ------------------------------------------------------------------ shared parts
+    def _init_layout(self, *, depth: int, supervision_layers: Sequence[int], mask_inject_mode: str,
+                     embed_dim: int, encoder_dim: int, patch_size: int, num_special_tokens: int,
+                     num_object_tokens: int, num_position_tokens: int, use_global_attn_mask: bool,
+                     freeze_encoder: bool) -> int:
+        """Check the layout arguments every variant takes and set the interface attributes; returns the
+        number of pair-layers."""
+        if depth % 2:
+            raise ValueError(f"decoder depth must be even (frame + global pairs), got {depth}")
+        if mask_inject_mode not in self.MASK_INJECT_MODES:
+            raise ValueError(f"mask_inject_mode must be one of {self.MASK_INJECT_MODES}, got {mask_inject_mode!r}")
+        pairs = depth // 2
+        for layer in supervision_layers:
+            if not 0 <= layer < pairs:
+                raise ValueError(f"supervision layer {layer} outside [0, {pairs - 1}] for depth {depth}")
+        self.embed_dim = embed_dim
+        self.encoder_dim = encoder_dim
+        self.patch_size = patch_size
+        self.num_special_tokens = num_special_tokens
+        self.num_pair_layers = pairs
+        self.num_object_tokens = num_object_tokens
+        self.num_position_tokens = num_position_tokens
+        self.num_task_tokens = num_object_tokens + num_position_tokens
+        self.mask_inject_mode = mask_inject_mode
+        self.use_global_attn_mask = use_global_attn_mask
+        self.freeze_encoder = freeze_encoder
+        return pairs
+
     def _init_task_parts(self, embed_dim: int, supervision_layers: Sequence[int], freeze_encoder: bool) -> None:
         """Task tokens, the width-2C projections and the ImageNet buffers every variant has (created in
         the official order, after the decoder blocks and special tokens); freezes the encoder if asked."""

@@ -55,25 +55,12 @@ class Pi3Backbone(GeoBackbone):
         freeze_encoder: bool = True,
     ) -> None:
         super().__init__()
-        if depth % 2:
-            raise ValueError(f"decoder depth must be even (frame + global pairs), got {depth}")
-        if mask_inject_mode not in self.MASK_INJECT_MODES:
-            raise ValueError(f"mask_inject_mode must be one of {self.MASK_INJECT_MODES}, got {mask_inject_mode!r}")
-        pairs = depth // 2
-        for layer in supervision_layers:
-            if not 0 <= layer < pairs:
-                raise ValueError(f"supervision layer {layer} outside [0, {pairs - 1}] for depth {depth}")
-        self.embed_dim = embed_dim
-        self.encoder_dim = encoder_dim
-        self.patch_size = patch_size
-        self.num_special_tokens = num_register_tokens
-        self.num_pair_layers = pairs
-        self.num_object_tokens = num_object_tokens
-        self.num_position_tokens = num_position_tokens
-        self.num_task_tokens = num_object_tokens + num_position_tokens
-        self.mask_inject_mode = mask_inject_mode
-        self.use_global_attn_mask = use_global_attn_mask
-        self.freeze_encoder = freeze_encoder
+        self._init_layout(
+            depth=depth, supervision_layers=supervision_layers, mask_inject_mode=mask_inject_mode,
+            embed_dim=embed_dim, encoder_dim=encoder_dim, patch_size=patch_size, num_special_tokens=num_register_tokens,
+            num_object_tokens=num_object_tokens, num_position_tokens=num_position_tokens,
+            use_global_attn_mask=use_global_attn_mask, freeze_encoder=freeze_encoder,
+        )
 
         self.encoder = DinoV2Encoder(encoder_dim, encoder_depth, encoder_heads, patch_size, pos_embed_grid)
         self.encoder_proj = nn.Linear(encoder_dim, embed_dim) if encoder_dim != embed_dim else None
