@@ -190,3 +190,19 @@ def test_hydra_instantiates_the_data_configs(tmp_path, name):
     assert dm.test_splits == dict(cfg.data.test_splits)
     if name == "synthcity":
         assert dm.crop_size == cfg.data.image_size and dm.synthcity["seed"] == 0
+
+
+@pytest.mark.parametrize("length,world", [(13, 2), (12, 2), (7, 3), (2, 4), (0, 2)])
+def test_eval_shard_sampler_visits_every_sample_once(length, world):
+    """DDP evaluation shards: each index on exactly one rank, no padding repeats, lengths differ by <= 1;
+    a DistributedSampler subclass, so Lightning keeps it instead of substituting its padding sampler."""
+    from torch.utils.data.distributed import DistributedSampler
+
+    from gageo.data.datamodule import EvalShardSampler
+
+    dataset = list(range(length))
+    shards = [list(EvalShardSampler(dataset, num_replicas=world, rank=r)) for r in range(world)]
+    assert sorted(i for shard in shards for i in shard) == dataset
+    assert [len(EvalShardSampler(dataset, num_replicas=world, rank=r)) for r in range(world)] == [len(s) for s in shards]
+    assert max(map(len, shards)) - min(map(len, shards)) <= 1
+    assert isinstance(EvalShardSampler(dataset, num_replicas=world, rank=0), DistributedSampler)

@@ -144,8 +144,13 @@ def test_nonfinite_gradient_skips_the_update(data_root, tmp_path):
 
 
 @pytest.mark.slow
-def test_ddp_on_cpu_with_gloo(data_root, tmp_path):
-    """`trainer=ddp` on a CPU-only machine: two gloo processes, one run folder, finished status."""
+def test_ddp_training_and_evaluation_equal_single_process_evaluation(data_root, tmp_path):
+    """`trainer=ddp` on a CPU-only machine: two gloo processes train a few steps and test the checkpoint;
+    every test metric equals a single-process `src/eval.py` of the same checkpoint.
+
+    Both sides evaluate one sample per forward with one thread, so each sample's outputs are bitwise the
+    same; what may differ is the order of the float64 sums across the two shards (relative 1e-12). Counts
+    are compared exactly: a padded sharding (Lightning's default) would evaluate repeated samples."""
     import os
     import subprocess
     import sys
@@ -153,13 +158,45 @@ def test_ddp_on_cpu_with_gloo(data_root, tmp_path):
 
     repo = Path(__file__).resolve().parents[1]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(repo / "src")}
-    proc = subprocess.run([sys.executable, str(repo / "src" / "train.py"), *tiny_overrides(data_root, batch_size=2),
-                           "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu", "debug=fdr",
-                           f"hydra.run.dir={tmp_path}"], env=env, cwd=repo, capture_output=True, text=True, timeout=600)
+    common = [*tiny_overrides(data_root, batch_size=2), "data.eval_batch_size=1"]
+    ddp_dir, single_dir = tmp_path / "ddp", tmp_path / "single"
+    proc = subprocess.run([sys.executable, str(repo / "src" / "train.py"), *common,
+                           "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu", "trainer.max_epochs=1",
+                           "++trainer.limit_train_batches=3", "++trainer.limit_val_batches=2",
+                           f"hydra.run.dir={ddp_dir}"], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "distributed_backend=gloo" in proc.stderr + proc.stdout
-    assert json.loads((tmp_path / "status.json").read_text())["status"] == "finished"
-    assert (tmp_path / "results.json").is_file()
+    assert json.loads((ddp_dir / "status.json").read_text())["status"] == "finished"
+    checkpoints = sorted(p for p in (ddp_dir / "checkpoints").glob("*.ckpt") if p.name != "last.ckpt")
+    assert len(checkpoints) == 1, checkpoints  # one epoch: the tested (best) checkpoint
+
+    proc = subprocess.run([sys.executable, str(repo / "src" / "eval.py"), f"ckpt_path={checkpoints[0]}",
+                           f"data.root={Path(data_root).as_posix()}", "data.eval_batch_size=1", "trainer=cpu",
+                           "callbacks=none", "logger=none", "+trainer.enable_progress_bar=false",
+                           f"hydra.run.dir={single_dir}"], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+    def rows(folder):
+        table = json.loads((folder / "results.json").read_text())["rows"]
+        return {(r["model"], r["split"], r["setup"], r["prompt"]): r["metrics"] for r in table}
+
+    ddp, single = rows(ddp_dir), rows(single_dir)
+    assert set(ddp) == set(single) and len(ddp) >= 16  # seen / unseen x d2s / g2s x 3 prompts + baseline
+    for key, expected in single.items():
+        got = ddp[key]
+        assert set(got) == set(expected), key
+        for name, value in expected.items():
+            if name == "count" or name.endswith("/count"):
+                assert got[name] == value, (key, name, got[name], value)
+            else:
+                assert got[name] == pytest.approx(value, rel=1e-12, abs=1e-12, nan_ok=True), (key, name)
+    # the counts are the whole test splits, each sample once
+    dm = build_datamodule(compose_config("train", tiny_overrides(data_root), output_dir=tmp_path / "dm"))
+    dm.setup("test")
+    sizes = {name: len(loader.dataset) for name, loader in zip(dm.test_loader_names, dm.test_dataloader())}
+    assert any(n % 2 == 1 for n in sizes.values()), sizes  # uneven shards: padding would repeat a sample
+    for (_model, split, setup, prompt), metrics in single.items():
+        assert metrics["count"] == sizes[f"{split}/{setup}"], (split, setup, prompt)
 
 
 def test_warmup_cosine_schedule_per_optimizer_step():

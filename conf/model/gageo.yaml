@@ -13,6 +13,9 @@ net:
   supervision_layers: []
   # recompute decoder blocks in the backward pass (paper-scale training memory for compute)
   activation_checkpointing: false
+  # under DDP: enqueue the MoCo keys of all processes (official GAGEO_CONTRASTIVE_ALL_GATHER) instead of
+  # each process's own
+  contrastive_all_gather: false
 
 metrics:
   _target_: gageo.metrics.GeoLocMetrics

@@ -8,7 +8,9 @@ accelerator: auto
 devices: 2
 strategy:
   _target_: lightning.pytorch.strategies.DDPStrategy
-  find_unused_parameters: false
+  # a batch uses one prompt type, so the other prompt embeddings (and, per loss config, some heads) get
+  # no gradient in that step; DDP must detect them or it stops at the second step
+  find_unused_parameters: true
   start_method: popen
 sync_batchnorm: false
 use_distributed_sampler: true

@@ -13,7 +13,8 @@ loaders (``cvogl`` settings; named ``<split>/<setup>``, e.g. ``test/g2s`` for ``
 point only; their batches carry no box / mask prompt).
 
 Batch size is **per device**: under DDP each rank gets ``batch_size`` samples per step (global batch =
-``batch_size x devices x accumulate_grad_batches``); Lightning shards the training sampler across ranks.
+``batch_size x devices x accumulate_grad_batches``); Lightning shards the training sampler across ranks,
+and evaluation loaders are sharded by ``EvalShardSampler`` (each sample once, no padding).
 Worker seeding: crop offsets use torch's RNG, which DataLoader seeds per worker from its generator
 (``seed``), and the prompt type is a hash of ``seed`` and the batch's sample ids, so both are
 reproducible and independent of the number of workers. All records are validated in ``setup``, in the
@@ -30,6 +31,7 @@ from typing import Any
 import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, Subset
+from torch.utils.data.distributed import DistributedSampler
 
 from gageo.data.cmaloc import CMALocDataset
 from gageo.data.prompts import TrainingCollate, evaluation_collate
@@ -84,6 +86,32 @@ class MixedSetupSampler(Sampler[int]):
             chosen.extend(picks)
         order = torch.randperm(len(chosen), generator=generator).tolist()
         return iter([chosen[i] for i in order])
+
+
+class EvalShardSampler(DistributedSampler):
+    """Evaluation sharding without padding: rank ``r`` of ``W`` gets indices ``r, r + W, r + 2W, ...``.
+
+    Every sample is evaluated exactly once across ranks (shards differ in length by at most one), so
+    metrics summed over ranks equal the single-process metrics. Lightning's default for evaluation under
+    DDP pads the shards by repeating samples, which biases the metrics; being a ``DistributedSampler``
+    subclass, this one is kept by Lightning instead of being replaced.
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int | None = None, rank: int | None = None) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False, drop_last=False)
+        self.indices = list(range(self.rank, len(dataset), self.num_replicas))  # type: ignore[arg-type]
+        self.num_samples = len(self.indices)
+        self.total_size = len(dataset)  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def _distributed_world() -> int:
+    return torch.distributed.get_world_size() if torch.distributed.is_available() and torch.distributed.is_initialized() else 1
 
 
 class GeoLocDataModule(L.LightningDataModule):
@@ -392,10 +420,13 @@ class GeoLocDataModule(L.LightningDataModule):
         )
 
     def _eval_loaders(self, datasets: Mapping[str, Dataset]) -> list[DataLoader]:
+        # under DDP every sample is evaluated once (no padded repeats): metrics equal a single process's
+        sharded = _distributed_world() > 1
         return [
             DataLoader(
                 dataset,
                 batch_size=self.eval_batch_size,
+                sampler=EvalShardSampler(dataset) if sharded else None,
                 shuffle=False,
                 drop_last=False,
                 collate_fn=evaluation_collate,

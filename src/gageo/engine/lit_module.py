@@ -354,16 +354,17 @@ class GAGeoLitModule(pl.LightningModule):
         self.val_metrics[key].update(outputs, batch)
 
     def on_validation_epoch_end(self) -> None:
-        if self._val_losses:
-            # sample-weighted mean over every validation loader and rank (official: globally reduced)
-            total, count = self.trainer.strategy.reduce(torch.stack(self._val_losses).sum(0), reduce_op="sum")
-            self.log("val/loss", total / count.clamp_min(1.0), prog_bar=True, sync_dist=True)
-        for name in self.val_names:
-            key = self._key(name)
-            if key not in self.val_metrics:
-                continue
-            metric = self.val_metrics[key]
-            if not _has_updates(metric):
+        # sample-weighted mean over every validation loader and rank (official: globally reduced); a rank
+        # whose shards were empty still joins the reduction
+        local = torch.stack(self._val_losses).sum(0) if self._val_losses else torch.zeros(2, device=self.device)
+        total, count = self.trainer.strategy.reduce(local, reduce_op="sum")
+        if count > 0:
+            self.log("val/loss", total / count, prog_bar=True, sync_dist=True)
+        names = [n for n in self.val_names if self._key(n) in self.val_metrics]
+        updated = self._updated_on_any_rank([self.val_metrics[self._key(n)] for n in names])
+        for name, has_updates in zip(names, updated):
+            metric = self.val_metrics[self._key(name)]
+            if not has_updates:
                 continue
             values = metric.compute()
             # val/d2s/acc50 with one validation split (official); val/<split>/d2s/acc50 with several
@@ -398,9 +399,10 @@ class GAGeoLitModule(pl.LightningModule):
             entries = [(MODEL_ROW, p, self._key(name, p)) for p in self.prompts_for(name)]
             if self.mean_box is not None:
                 entries.append((BASELINE_ROW, "-", self._key(name, "baseline")))
-            for model_name, prompt, key in entries:
+            updated = self._updated_on_any_rank([self.test_metrics[key] for _, _, key in entries])
+            for (model_name, prompt, key), has_updates in zip(entries, updated):
                 metric = self.test_metrics[key]
-                if not _has_updates(metric):
+                if not has_updates:
                     continue
                 values = {k: float(v) for k, v in metric.compute().items()}
                 rows.append({"model": model_name, "split": split, "setup": setup, "prompt": prompt, "metrics": values})
@@ -409,6 +411,16 @@ class GAGeoLitModule(pl.LightningModule):
                     if "/" not in mname:
                         self.log(f"test/{split}/{setup}/{tag}/{mname}", value, sync_dist=True)
         self.test_rows = rows
+
+    def _updated_on_any_rank(self, metrics: Sequence[Any]) -> list[bool]:
+        """Whether each metric saw an update on any rank. ``compute()`` synchronises across ranks, so all
+        ranks must take the same decision even when uneven evaluation shards leave one rank without a
+        batch of some loader: one all-reduce of the per-process update counts."""
+        counts = torch.tensor([_update_count(m) for m in metrics], dtype=torch.int64, device=self.device)
+        trainer = self._trainer
+        if trainer is not None and trainer.world_size > 1 and len(metrics) > 0:
+            counts = trainer.strategy.reduce(counts, reduce_op="sum")
+        return [bool(c > 0) for c in counts.tolist()]
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -422,7 +434,7 @@ class GAGeoLitModule(pl.LightningModule):
         self.nonfinite_consecutive = int(state.get("consecutive", 0))
 
 
-def _has_updates(metric: Any) -> bool:
-    """Whether a torchmetrics Metric saw at least one update (compute() on none warns / divides by 0)."""
+def _update_count(metric: Any) -> int:
+    """How many updates a torchmetrics Metric saw in this process (1 for objects that do not count)."""
     count = getattr(metric, "_update_count", None)
-    return bool(count) if count is not None else True
+    return int(count) if count is not None else 1

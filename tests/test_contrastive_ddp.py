@@ -1,0 +1,78 @@
+"""The MoCo queue under 2-process CPU DDP (gloo): per process by default, all-gathered by option.
+
+Each rank enqueues keys from its own inputs. With ``all_gather=True`` both ranks' queues must hold the
+keys of both ranks in rank order (and stay identical); without it each queue holds its own keys only.
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from gageo.models.heads.contrastive import ContrastiveHead
+
+DIM, PROJ, QUEUE, BATCH, GRID = 8, 4, 16, 3, 4
+
+
+def _inputs(rank: int):
+    gen = torch.Generator().manual_seed(100 + rank)
+    features = torch.randn(2, BATCH, GRID * GRID, DIM, generator=gen)
+    masks = (torch.rand(2, BATCH, 1, 8, 8, generator=gen) > 0.3).float()
+    return features[0], features[1], masks[0], masks[1]
+
+
+def _head(all_gather: bool) -> ContrastiveHead:
+    torch.manual_seed(0)  # the same initial weights and queue on every rank (DDP broadcasts them too)
+    return ContrastiveHead(DIM, PROJ, QUEUE, momentum=0.9, all_gather=all_gather)
+
+
+def _worker(rank: int, world: int, port: int, out_dir: str, all_gather: bool) -> None:
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        head = _head(all_gather)
+        head(*_inputs(rank))
+        torch.save({"queue": head.queue.clone(), "ptr": int(head.queue_ptr)}, Path(out_dir) / f"rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _keys_alone(rank: int) -> torch.Tensor:
+    """The keys rank ``rank`` enqueues: the single-process queue slots written by one call."""
+    head = _head(False)
+    head(*_inputs(rank))
+    return head.queue[:, :BATCH].clone()
+
+
+@pytest.mark.parametrize("all_gather", [False, True])
+def test_moco_queue_per_process_or_all_gathered(tmp_path, all_gather):
+    if not dist.is_available() or not dist.is_gloo_available():
+        pytest.skip(reason="torch.distributed with gloo is not available")
+    mp.spawn(_worker, args=(2, _free_port(), str(tmp_path), all_gather), nprocs=2, join=True)
+    initial = _head(False).queue
+    saved = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
+    keys = [_keys_alone(r) for r in (0, 1)]
+    assert not torch.allclose(keys[0], keys[1])
+    for rank, state in enumerate(saved):
+        if all_gather:
+            assert state["ptr"] == 2 * BATCH
+            torch.testing.assert_close(state["queue"][:, :BATCH], keys[0], rtol=0, atol=1e-6)
+            torch.testing.assert_close(state["queue"][:, BATCH:2 * BATCH], keys[1], rtol=0, atol=1e-6)
+            torch.testing.assert_close(state["queue"][:, 2 * BATCH:], initial[:, 2 * BATCH:], rtol=0, atol=0)
+        else:
+            assert state["ptr"] == BATCH
+            torch.testing.assert_close(state["queue"][:, :BATCH], keys[rank], rtol=0, atol=1e-6)
+            torch.testing.assert_close(state["queue"][:, BATCH:], initial[:, BATCH:], rtol=0, atol=0)
+    if all_gather:
+        assert torch.equal(saved[0]["queue"], saved[1]["queue"])
