@@ -69,6 +69,25 @@ def test_axis_groups_write_into_the_model(tmp_path):
     assert cfg.trainer.max_epochs == 1
     on = compose_config("train", ["size=large"], output_dir=tmp_path)
     assert list(on.model.net.supervision_layers) == list(on.model.criterion.supervision_layers) == [4, 11, 17]
+    chosen = compose_config("train", ["size=large", "model.net.supervision_layers=[2,9]"], output_dir=tmp_path)
+    assert list(chosen.model.net.supervision_layers) == list(chosen.model.criterion.supervision_layers) == [2, 9]
+
+
+@pytest.mark.parametrize("size", ["tiny", "small", "base", "large"])
+@pytest.mark.parametrize("backbone", ["pi3", "vggt", "worldmirror"])
+def test_size_configs_take_the_supervision_layers_of_the_preset(tmp_path, size, backbone):
+    """The config and ``build_gageo`` agree for every size and backbone (VGGT / WorldMirror at large have 24
+    pair-layers: [5, 15, 23]); the criterion follows the network."""
+    from gageo.models.presets import preset_kwargs
+
+    cfg = compose_config("train", [f"size={size}", f"backbone={backbone}"], output_dir=tmp_path)
+    expected = list(preset_kwargs(size, backbone)["supervision_layers"])
+    assert list(cfg.model.net.supervision_layers) == list(cfg.model.criterion.supervision_layers) == expected
+    if size == "large":
+        assert expected == ([4, 11, 17] if backbone == "pi3" else [5, 15, 23])
+    resolved = OmegaConf.masked_copy(cfg, [key for key in cfg if key != "hydra"])
+    OmegaConf.resolve(resolved)  # in place, as `--cfg job --resolve` does
+    assert list(resolved.model.net.supervision_layers) == expected
 
 
 def test_scale_sets_the_recipe_and_cli_wins(tmp_path):

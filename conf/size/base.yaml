@@ -1,4 +1,4 @@
 # @package model.net
-# Size preset; supervision_layers are pair-layer indices in [0, depth/2 - 1].
+# Size preset; supervision_layers (pair-layer indices in [0, depth/2 - 1]) come from the preset.
 size: base
-supervision_layers: [3, 7, 11]
+supervision_layers: ${gageo_preset:supervision_layers,${.size},${.backbone}}

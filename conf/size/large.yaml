@@ -1,4 +1,5 @@
 # @package model.net
-# Official checkpoint layout (18 pair-layers); official deep-supervision layers.
+# Official checkpoint layout (pi3: 18 pair-layers, official deep-supervision layers [4, 11, 17]; VGGT /
+# WorldMirror: 24 pair-layers, [5, 15, 23] at the same relative depths), read from the preset.
 size: large
-supervision_layers: [4, 11, 17]
+supervision_layers: ${gageo_preset:supervision_layers,${.size},${.backbone}}

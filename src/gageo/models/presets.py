@@ -70,3 +70,13 @@ def preset_kwargs(size: str, backbone: str = "pi3") -> dict[str, Any]:
     kwargs = dict(PRESETS[size])
     kwargs.update(BACKBONE_PRESETS.get((size, backbone), {}))
     return kwargs
+
+
+def preset_value(name: str, size: str, backbone: str = "pi3") -> Any:
+    """One constructor argument of preset ``size`` for ``backbone`` (configs read it through the
+    ``gageo_preset`` resolver, so the YAML files and ``build_gageo`` never disagree)."""
+    kwargs = preset_kwargs(size, backbone)
+    if name not in kwargs:
+        raise KeyError(f"GAGeo preset {size!r} ({backbone}) has no argument {name!r}; it has {sorted(kwargs)}")
+    value = kwargs[name]
+    return list(value) if isinstance(value, tuple) else value

@@ -3,6 +3,8 @@
 ``compose_config("train", ["backbone=vggt"], output_dir=tmp)`` returns the composed config with the
 ``hydra`` node, registers it as the current HydraConfig (so ``${hydra:...}`` interpolations resolve) and
 points the run folder at ``output_dir``. ``config_groups()`` lists every group and its options.
+``register_resolvers()`` adds the project's OmegaConf resolver (``${gageo_preset:NAME,SIZE,BACKBONE}``: a
+value of ``gageo.models.presets``); the entry points and ``compose_config`` call it.
 """
 
 from __future__ import annotations
@@ -13,14 +15,30 @@ from pathlib import Path
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 CONF_DIR = Path(__file__).resolve().parents[3] / "conf"
+
+
+def _preset(name: str, size: str, backbone: str = "pi3"):
+    from gageo.models.presets import preset_value
+
+    value = preset_value(str(name), str(size), str(backbone))
+    # a container, so that in-place OmegaConf.resolve (and `--cfg job --resolve`) accepts a list
+    return OmegaConf.create(value) if isinstance(value, (list, dict)) else value
+
+
+def register_resolvers() -> None:
+    """Register ``gageo_preset`` (idempotent): ``${gageo_preset:supervision_layers,${.size},${.backbone}}``
+    is the preset's value for that size and backbone variant."""
+    if not OmegaConf.has_resolver("gageo_preset"):
+        OmegaConf.register_new_resolver("gageo_preset", _preset)
 
 
 def compose_config(config_name: str = "train", overrides: Sequence[str] = (),
                    output_dir: str | Path | None = None, conf_dir: str | Path = CONF_DIR) -> DictConfig:
     """Compose ``conf/<config_name>.yaml`` with ``overrides``; set HydraConfig; optional run folder."""
+    register_resolvers()
     overrides = list(overrides)
     if output_dir is not None:
         overrides.append(f"hydra.run.dir={Path(output_dir).as_posix()}")
