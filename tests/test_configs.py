@@ -212,3 +212,21 @@ def test_slurm_launcher_composes(tmp_path):
         pytest.skip(reason="hydra-submitit-launcher (optional extra `submitit`) is not installed")
     cfg = compose_config("train", ["hydra/launcher=slurm"], output_dir=tmp_path)
     assert "submitit" in cfg.hydra.launcher._target_
+
+
+def test_importing_the_engine_registers_the_preset_resolver():
+    """A launcher's worker (submitit) only imports gageo.engine.run to unpickle the task; the size presets'
+    ``${gageo_preset:...}`` must resolve there too."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import gageo.engine.run; from omegaconf import OmegaConf; "
+            "c = OmegaConf.create({'size': 'large', 'backbone': 'vggt', "
+            "'layers': '${gageo_preset:supervision_layers,${size},${backbone}}'}); print(list(c.layers))")
+    src = Path(__file__).resolve().parents[1] / "src"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(src)})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[5, 15, 23]"

@@ -30,11 +30,15 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from gageo.engine.lit_module import GAGeoLitModule
 from gageo.engine.resumable import ExactResumeCallback, wrap_train_dataloader
 from gageo.engine.validation import validate_config
+from gageo.utils.config import register_resolvers
 from gageo.utils.instantiate import instantiate_children
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
 
 log = get_logger(__name__)
+# the size presets' ${gageo_preset:...}; here too because a launcher's worker process (submitit) imports
+# this module to unpickle the task but never runs the entry point's module body
+register_resolvers()
 
 STATUS_FILE = "status.json"
 METRICS_FILE = "metrics.json"
