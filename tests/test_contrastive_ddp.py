@@ -6,7 +6,6 @@ keys of both ranks in rank order (and stay identical); without it each queue hol
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import pytest
@@ -15,6 +14,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from gageo.models.heads.contrastive import ContrastiveHead
+from gageo.utils.testing import free_port
 
 DIM, PROJ, QUEUE, BATCH, GRID = 8, 4, 16, 3, 4
 
@@ -42,12 +42,6 @@ def _worker(rank: int, world: int, port: int, out_dir: str, all_gather: bool) ->
         dist.destroy_process_group()
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def _keys_alone(rank: int) -> torch.Tensor:
     """The keys rank ``rank`` enqueues: the single-process queue slots written by one call."""
     head = _head(False)
@@ -59,7 +53,7 @@ def _keys_alone(rank: int) -> torch.Tensor:
 def test_moco_queue_per_process_or_all_gathered(tmp_path, all_gather):
     if not dist.is_available() or not dist.is_gloo_available():
         pytest.skip(reason="torch.distributed with gloo is not available")
-    mp.spawn(_worker, args=(2, _free_port(), str(tmp_path), all_gather), nprocs=2, join=True)
+    mp.spawn(_worker, args=(2, free_port(), str(tmp_path), all_gather), nprocs=2, join=True)
     initial = _head(False).queue
     saved = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
     keys = [_keys_alone(r) for r in (0, 1)]

@@ -3,6 +3,7 @@ seconds to generate) and the overrides that point a composed run config at it wi
 
 from __future__ import annotations
 
+import socket
 from pathlib import Path
 
 # Small enough to generate in a few seconds on one core; both setups in every split.
@@ -26,3 +27,10 @@ def tiny_overrides(root: str | Path, batch_size: int = 4, callbacks: str = "plai
             "data.train_samples_per_epoch=null",
             *settings, "print_config=false", f"callbacks={callbacks}",
             "+trainer.enable_progress_bar=false", "+trainer.enable_model_summary=false"]
+
+
+def free_port() -> int:
+    """A free TCP port on the loopback interface (``init_method`` of multi-process gloo tests)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
