@@ -11,9 +11,6 @@ import hydra
 from omegaconf import DictConfig
 
 from gageo.engine.run import evaluate
-from gageo.utils.config import register_resolvers
-
-register_resolvers()  # ${gageo_preset:...} in the size presets
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="eval")

@@ -12,9 +12,6 @@ import hydra
 from omegaconf import DictConfig
 
 from gageo.engine.run import metric_value, train
-from gageo.utils.config import register_resolvers
-
-register_resolvers()  # ${gageo_preset:...} in the size presets
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="train")
