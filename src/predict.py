@@ -14,9 +14,6 @@ from omegaconf import DictConfig
 
 from gageo.inference.cli import run_predict
 from gageo.inference.errors import PredictError
-from gageo.utils.config import register_resolvers
-
-register_resolvers()  # ${gageo_preset:...} in the size presets
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="predict")

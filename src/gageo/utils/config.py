@@ -4,7 +4,7 @@
 ``hydra`` node, registers it as the current HydraConfig (so ``${hydra:...}`` interpolations resolve) and
 points the run folder at ``output_dir``. ``config_groups()`` lists every group and its options.
 ``register_resolvers()`` adds the project's OmegaConf resolver (``${gageo_preset:NAME,SIZE,BACKBONE}``: a
-value of ``gageo.models.presets``); importing ``gageo.engine.run``, ``src/predict.py`` and ``compose_config`` call it.
+value of ``gageo.models.presets``); importing ``gageo.engine.run`` and ``compose_config`` call it.
 """
 
 from __future__ import annotations
