@@ -48,7 +48,7 @@ def test_loader_names_and_eval_batches(folder):
 
 
 def test_training_mix_weights_drop_last_and_prompt_types(folder):
-    dm = _dm(folder, batch_size=3, train_samples_per_epoch={"d2s": 7, "g2s": 3})
+    dm = _dm(folder, batch_size=3, train_samples_per_epoch={"d2s": 7, "g2s": 3}, prompt_draw="batch")
     dm.setup("fit")
     loader = dm.train_dataloader()
     assert len(loader) == 10 // 3  # drop_last
@@ -66,7 +66,7 @@ def test_training_mix_weights_drop_last_and_prompt_types(folder):
 
 def test_training_order_and_prompt_types_are_seeded_and_worker_independent(folder):
     def run(num_workers, seed):
-        dm = _dm(folder, num_workers=num_workers, seed=seed)
+        dm = _dm(folder, num_workers=num_workers, seed=seed, prompt_draw="batch")
         dm.setup("fit")
         return [(b["prompt_type"], tuple(b["meta"]["index"])) for b in dm.train_dataloader()]
 
@@ -102,6 +102,12 @@ def test_prompt_type_draw_is_uniform():
     assert collate([sample])["prompt_type"] == "mask"
     with pytest.raises(ValueError, match="fixed_prompt_type"):
         TrainingCollate(fixed_prompt_type="scribble")
+    # official default: the type is left to the engine's per-step draw (the same on every rank)
+    assert "prompt_type" not in TrainingCollate(seed=3)([sample])
+    assert TrainingCollate(seed=3, draw="batch")([sample])["prompt_type"] in PROMPT_TYPES
+    assert TrainingCollate(seed=3, fixed_prompt_type="box", draw="step")([sample])["prompt_type"] == "box"
+    with pytest.raises(ValueError, match="prompt_draw"):
+        TrainingCollate(draw="epoch")
 
 
 def test_box_prompt_clamp_follows_official_rule():

@@ -15,6 +15,8 @@ raw_satellite_size: 1280
 val_splits: {seen: val}
 test_splits: {seen: test, unseen: unseen_test}
 fixed_prompt_type: null
+# training prompt type per step, shared by the DDP ranks (official), or per batch from its samples: step | batch
+prompt_draw: step
 seed: ${seed}
 triplets: null
 triplet_root: null

@@ -13,6 +13,8 @@ train_style: crossview
 val_splits: {seen: val}
 test_splits: {seen: test, unseen: unseen_test}
 fixed_prompt_type: null
+# training prompt type per step, shared by the DDP ranks (official), or per batch from its samples: step | batch
+prompt_draw: step
 seed: ${seed}
 # zero-shot ground->drone triplet JSONs (split name -> path relative to root); null = none
 triplets: null

@@ -37,6 +37,12 @@ scheduler:
 # validation uses one prompt type (official: point); test runs each of test_prompts
 val_prompt: point
 test_prompts: [point, box, mask]
+# test / eval phase precision: 32-true (official evaluate_cmaloc.py: float32 weights, no autocast,
+# whatever the training precision) | trainer (under the trainer's precision, e.g. bf16-mixed)
+test_precision: 32-true
+# official quirk: LR schedule length floor(batches per epoch / accumulation) x epochs (the cosine goes on
+# past it); false: the true number of optimizer steps, clamped at 0
+official_schedule_length: true
 # non-finite guard: a non-finite loss or gradient skips the step; this many in a row stop the run
 max_consecutive_nonfinite: 5
 # compile the network in place (keeps state_dict keys)

@@ -134,6 +134,8 @@ class GeoLocDataModule(L.LightningDataModule):
             SynthCity's ``raw_size`` when ``synthcity`` is given, else the official 1280).
         on_bad_record: ``raise`` | ``skip``; image_check: ``decode`` | ``header`` | ``none``.
         fixed_prompt_type: train with one prompt type only (default: one drawn per batch).
+        prompt_draw: ``step`` (official: the engine draws the type per step, the same on every rank) |
+            ``batch`` (drawn in the collate from the batch's sample identities, per rank).
         seed: sampler / prompt-draw / worker seed.
         synthcity: SynthCity settings (mapping); when given, ``prepare_data`` generates / reuses the
             dataset at ``root`` with ``gageo.synthcity.ensure_dataset``.
@@ -171,6 +173,7 @@ class GeoLocDataModule(L.LightningDataModule):
         image_check: str = "decode",
         box_tolerance: float = 0.1,
         fixed_prompt_type: str | None = None,
+        prompt_draw: str = "step",
         seed: int = 0,
         synthcity: Mapping[str, Any] | None = None,
         triplets: Mapping[str, str | Path] | None = None,
@@ -213,6 +216,7 @@ class GeoLocDataModule(L.LightningDataModule):
         if fixed_prompt_type is not None and fixed_prompt_type not in PROMPT_TYPES:
             raise ValueError(f"fixed_prompt_type must be one of {PROMPT_TYPES}, got {fixed_prompt_type!r}")
         self.fixed_prompt_type = fixed_prompt_type
+        self.prompt_draw = prompt_draw
         self.seed = int(seed)
         self.triplets = {k: Path(v) for k, v in triplets.items()} if triplets else {}
         self.triplet_root = Path(triplet_root) if triplet_root is not None else self.root
@@ -414,7 +418,8 @@ class GeoLocDataModule(L.LightningDataModule):
             batch_size=self.batch_size,
             sampler=self.train_sampler,
             drop_last=True,
-            collate_fn=TrainingCollate(seed=self.seed, fixed_prompt_type=self.fixed_prompt_type),
+            collate_fn=TrainingCollate(seed=self.seed, fixed_prompt_type=self.fixed_prompt_type,
+                                       draw=self.prompt_draw),
             generator=torch.Generator().manual_seed(self.seed),
             **self._loader_kwargs(),
         )

@@ -4,11 +4,21 @@ It receives a built network (``gageo.models.GAGeo``), a built criterion (``gageo
 and a metrics factory (a callable returning a fresh ``gageo.metrics.GeoLocMetrics``); nothing is built
 from config here. It owns the training loop details of the paper: AdamW over the network's three
 learning-rate groups, a per-step linear warm-up then cosine decay to 0 over the true number of optimizer
-steps, the MoCo masks passed only when the criterion uses the contrastive term, a non-finite guard (a
+steps, one training prompt type per micro-batch drawn from (seed, global step) so that every DDP rank
+uses the same type at each step (the official ``random`` draw after ``set_seed(42)`` in every process),
+the MoCo masks passed only when the criterion uses the contrastive term, a non-finite guard (a
 non-finite loss or gradient skips the step; too many in a row stop the run naming the batch's sample
 ids), deterministic per-step RNG seeding (so a resumed run draws the same dropout masks), validation per
 setup with one prompt type (``val/d2s/acc50``) and testing on each (split, setup) and each prompt type
 with the encoder features computed once per batch, beside a mean-box baseline row.
+
+Validation follows the official ``train.py``: the forward runs under the trainer's precision (autocast,
+as ``accelerator.autocast()``), returns the deep-supervision outputs and receives the contrastive masks,
+so ``val/loss`` is the full criterion (final + weighted intermediate + contrastive terms), and the MoCo
+head updates its key encoder and queue on validation batches (the network's
+``official_contrastive_eval_update`` quirk). The test phase follows ``evaluate_cmaloc.py``: float32
+weights and no autocast (``test_precision="32-true"``) whatever the training precision;
+``test_precision="trainer"`` evaluates under the trainer's precision instead.
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from gageo.data.prompts import draw_prompt_type
 from gageo.engine.validation import ConfigError
 from gageo.utils.logging import get_logger
 
@@ -30,6 +41,7 @@ log = get_logger(__name__)
 
 PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
 LR_GROUPS: tuple[str, ...] = ("backbone", "new_tokens", "heads")
+TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
 # criterion metric entries worth logging during training (no gradient; official names)
 TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
 MODEL_ROW = "GAGeo"
@@ -44,17 +56,22 @@ class WarmupCosine:
     """LR multiplier: linear warm-up over ``warmup_steps`` then cosine to 0 at ``total_steps``.
 
     Same formula as the official recipe (HF ``get_scheduler("cosine")``). A plain object (not a lambda)
-    so that ``LambdaLR.state_dict`` stores it and a resumed run continues on the same curve.
+    so that ``LambdaLR.state_dict`` stores it and a resumed run continues on the same curve. Past
+    ``total_steps`` the multiplier stays 0 with ``clamp``; without it the cosine goes on (HF's formula,
+    which rises again: what the official run does in the steps its floor-based schedule length misses).
     """
 
-    def __init__(self, warmup_steps: int, total_steps: int) -> None:
+    def __init__(self, warmup_steps: int, total_steps: int, clamp: bool = True) -> None:
         self.warmup_steps = int(warmup_steps)
         self.total_steps = int(total_steps)
+        self.clamp = bool(clamp)
 
     def __call__(self, step: int) -> float:
         if step < self.warmup_steps:
             return float(step) / float(max(1, self.warmup_steps))
-        progress = min(1.0, (step - self.warmup_steps) / float(max(1, self.total_steps - self.warmup_steps)))
+        progress = (step - self.warmup_steps) / float(max(1, self.total_steps - self.warmup_steps))
+        if self.clamp:
+            progress = min(1.0, progress)
         return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
@@ -111,7 +128,14 @@ class GAGeoLitModule(pl.LightningModule):
         max_consecutive_nonfinite: stop after this many consecutive skipped (non-finite) steps.
         compile: compile the network in place (keeps state_dict keys).
         weights: weight-file paths (recorded only; loading happens in ``gageo.engine.run``).
-        seed: base seed of the per-step RNG seeding (dropout etc.).
+        seed: base seed of the per-step RNG seeding (dropout etc.) and of the per-step prompt-type draw.
+        test_precision: ``"32-true"`` (official ``evaluate_cmaloc.py``: float32 weights, no autocast) or
+            ``"trainer"`` (evaluate under the trainer's precision, e.g. bf16-mixed autocast).
+        official_schedule_length: official quirk (default True): the LR schedule spans
+            floor(batches per epoch / accumulation) x epochs optimizer steps, as the official
+            ``steps_per_epoch = len(loader) // accumulation``, and the cosine goes on past that length
+            (the epoch-end flush of a partial accumulation is an extra step, as with Accelerate). False:
+            the true number of optimizer steps (Lightning's ``estimated_stepping_batches``), clamped at 0.
     """
 
     def __init__(
@@ -127,8 +151,12 @@ class GAGeoLitModule(pl.LightningModule):
         compile: bool = False,
         weights: Mapping[str, Any] | None = None,
         seed: int = 42,
+        test_precision: str = "32-true",
+        official_schedule_length: bool = True,
     ) -> None:
         super().__init__()
+        if test_precision not in TEST_PRECISIONS:
+            raise ValueError(f"model.test_precision: {test_precision!r} is not one of {TEST_PRECISIONS}")
         for p in [val_prompt, *test_prompts]:
             if p not in PROMPT_TYPES:
                 raise ValueError(f"model.val_prompt / model.test_prompts: unknown prompt type {p!r}; "
@@ -143,6 +171,8 @@ class GAGeoLitModule(pl.LightningModule):
         self.max_consecutive_nonfinite = int(max_consecutive_nonfinite)
         self.compile_net = bool(compile)
         self.seed = int(seed)
+        self.test_precision = test_precision
+        self.official_schedule_length = bool(official_schedule_length)
         self.save_hyperparameters(ignore=["net", "criterion", "metrics"], logger=False)
 
         # set by gageo.engine.run: the resolved run config, embedded in every checkpoint
@@ -164,6 +194,7 @@ class GAGeoLitModule(pl.LightningModule):
         # results of the last test epoch: list of row dicts (model, split, setup, prompt, metrics...)
         self.test_rows: list[dict[str, Any]] = []
         self._val_losses: list[Tensor] = []
+        self._test_precision_logged = False
 
     # ------------------------------------------------------------------ set-up
     def setup(self, stage: str) -> None:
@@ -247,8 +278,16 @@ class GAGeoLitModule(pl.LightningModule):
         random.seed(step_seed)
         np.random.seed(step_seed % (2**32))
 
+    def step_prompt_type(self, batch_idx: int) -> str:
+        """The training prompt type of this micro-batch: a uniform draw from (seed, optimizer step,
+        micro-batch within the accumulation), the same on every rank and on a resumed run."""
+        accumulation = int(getattr(self._trainer, "accumulate_grad_batches", 1) or 1) if self._trainer else 1
+        return draw_prompt_type(self.seed, [f"step/{self.global_step}/{batch_idx % accumulation}"])
+
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
-        prompt_type = batch.get("prompt_type", "point")
+        # a fixed type (prompt=point|box|mask) or a per-batch draw (data.prompt_draw=batch) comes with the
+        # batch; otherwise the type is drawn per step, shared by the ranks (official)
+        prompt_type = batch.get("prompt_type") or self.step_prompt_type(batch_idx)
         self._last_batch_ids = list(batch.get("meta", {}).get("id", []))
         bs = batch["query_image"].shape[0]
         bad_inputs = [k for k, v in batch.items()
@@ -328,12 +367,26 @@ class GAGeoLitModule(pl.LightningModule):
             weight_decay=float(cfg.get("weight_decay", 1e-4)),
             betas=tuple(cfg.get("betas", (0.9, 0.999))),
         )
-        total_steps = max(1, int(self.trainer.estimated_stepping_batches))
-        max_epochs = self.trainer.max_epochs if self.trainer.max_epochs and self.trainer.max_epochs > 0 else 1
-        warmup_epochs = float(self.scheduler_cfg.get("warmup_epochs", 0))
-        warmup_steps = min(total_steps - 1, round(total_steps * warmup_epochs / max_epochs)) if warmup_epochs else 0
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(max(0, warmup_steps), total_steps))
+        warmup_steps, total_steps, clamp = self.schedule_steps()
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(warmup_steps, total_steps, clamp))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
+
+    def schedule_steps(self) -> tuple[int, int, bool]:
+        """(warm-up steps, schedule length, clamp) of the LR schedule for this trainer."""
+        trainer = self.trainer
+        estimated = max(1, int(trainer.estimated_stepping_batches))  # also sets up the train dataloader
+        by_epochs = trainer.max_epochs is not None and trainer.max_epochs > 0 and trainer.max_steps in (None, -1)
+        max_epochs = trainer.max_epochs if by_epochs else 1
+        warmup_epochs = float(self.scheduler_cfg.get("warmup_epochs", 0))
+        batches = trainer.num_training_batches
+        if self.official_schedule_length and by_epochs and math.isfinite(batches):
+            steps_per_epoch = max(1, int(batches) // max(1, int(trainer.accumulate_grad_batches)))
+            total_steps = steps_per_epoch * max_epochs
+            warmup_steps = round(steps_per_epoch * warmup_epochs)
+            return max(0, min(total_steps - 1, warmup_steps)), total_steps, False
+        total_steps = estimated
+        warmup_steps = min(total_steps - 1, round(total_steps * warmup_epochs / max_epochs)) if warmup_epochs else 0
+        return max(0, warmup_steps), total_steps, True
 
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
@@ -341,7 +394,10 @@ class GAGeoLitModule(pl.LightningModule):
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
         name = self.val_names[dataloader_idx] if dataloader_idx < len(self.val_names) else f"val{dataloader_idx}"
-        outputs = self.net(self.net_inputs(batch, self.val_prompt))
+        # official validate(): the intermediate outputs and the contrastive masks too, so val/loss is the
+        # full training objective (and the MoCo head updates on these batches, as the official head does)
+        inputs = self.net_inputs(batch, self.val_prompt, with_contrastive=self.uses_contrastive)
+        outputs = self.net(inputs, return_aux=True)
         losses = self.criterion(outputs, batch)
         bs = batch["query_image"].shape[0]
         loss = losses["loss"].detach()
@@ -381,12 +437,33 @@ class GAGeoLitModule(pl.LightningModule):
         for metric in self.test_metrics.values():
             metric.reset()
         self.test_rows = []
+        self._test_precision_logged = False
+        if self.test_precision == "32-true":
+            low = sorted({str(p.dtype) for p in self.net.parameters() if p.dtype != torch.float32})
+            if low:  # e.g. bf16 weights of a DeepSpeed run: the official evaluator runs a float32 model
+                log.info(f"test phase: casting the network from {low} to float32 (test_precision=32-true)")
+                self.net.float()
 
     def test_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
+        if self.test_precision == "trainer":
+            self._test_step(batch, dataloader_idx)
+            return
+        # float32 and no autocast, as the official evaluator, inside the trainer's precision context
+        batch = {k: v.float() if isinstance(v, Tensor) and v.is_floating_point() else v for k, v in batch.items()}
+        with torch.autocast(self.device.type, enabled=False):
+            self._test_step(batch, dataloader_idx)
+
+    def _test_step(self, batch: Mapping[str, Any], dataloader_idx: int) -> None:
         name = self.test_names[dataloader_idx] if dataloader_idx < len(self.test_names) else f"test{dataloader_idx}"
         features = self.net.encode(batch["query_image"], batch["reference_image"]) if hasattr(self.net, "encode") else None
         for prompt in self.prompts_for(name):
             outputs = self.net(self.net_inputs(batch, prompt, encoder_features=features))
+            if not self._test_precision_logged:
+                self._test_precision_logged = True
+                weights = sorted({str(p.dtype).removeprefix("torch.") for p in self.net.parameters()})
+                log.info(f"test forward: autocast={torch.is_autocast_enabled(self.device.type)}, "
+                         f"weights {'/'.join(weights)}, boxes {str(outputs['pred_boxes'].dtype).removeprefix('torch.')} "
+                         f"(test_precision={self.test_precision})")
             self.test_metrics[self._key(name, prompt)].update(outputs, batch)
         if self.mean_box is not None:
             size = int(batch["reference_image"].shape[-1])

@@ -158,6 +158,8 @@ def build_lit_module(model_cfg: DictConfig, seed: int = 42) -> GAGeoLitModule:
         compile=bool(model_cfg.get("compile", False)),
         weights=_plain(model_cfg.get("weights")),
         seed=seed,
+        test_precision=str(model_cfg.get("test_precision", "32-true")),
+        official_schedule_length=bool(model_cfg.get("official_schedule_length", True)),
     )
 
 

@@ -59,8 +59,13 @@ METRIC_NAMES: tuple[str, ...] = (*REPORTED, "count")
 
 
 def _numpy(value) -> np.ndarray:
+    """A host array; reduced-precision floats (bf16 / fp16 outputs of an autocast forward, which numpy
+    cannot hold) become float32, the precision of every metric rule."""
     if isinstance(value, Tensor):
-        return value.detach().to("cpu").numpy()
+        value = value.detach()
+        if value.is_floating_point() and value.dtype not in (torch.float32, torch.float64):
+            value = value.float()
+        return value.to("cpu").numpy()
     return np.asarray(value)
 
 

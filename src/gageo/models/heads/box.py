@@ -22,6 +22,7 @@ class BoxHead(nn.Module):
         self.class_embed = nn.Linear(in_dim, 1)
 
     def forward(self, object_tokens: Tensor) -> dict[str, Tensor]:
-        boxes = torch.sigmoid(self.bbox_embed(object_tokens))
+        # the sigmoid in float32: under bf16 autocast a bf16 box would sit on 2^-9 steps (1-2 px at 518)
+        boxes = torch.sigmoid(self.bbox_embed(object_tokens).float())
         logits = self.class_embed(object_tokens)
         return {"pred_boxes": boxes, "class_logits": logits, "bbox_scores": torch.sigmoid(logits).squeeze(-1)}
