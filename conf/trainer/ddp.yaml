@@ -11,6 +11,9 @@ strategy:
   # a batch uses one prompt type, so the other prompt embeddings (and, per loss config, some heads) get
   # no gradient in that step; DDP must detect them or it stops at the second step
   find_unused_parameters: true
+  # official train_ddp.py: each rank keeps its own buffers (the MoCo queue and pointer); the default True
+  # would overwrite every rank's queue with rank 0's at each forward
+  broadcast_buffers: false
   start_method: popen
 sync_batchnorm: false
 use_distributed_sampler: true
