@@ -38,17 +38,29 @@ PRIOR_NAMES: tuple[str, ...] = ("pose", "intrinsics", "depth")
 _PRIOR_WIDTH = {"pose": 7, "intrinsics": 4}
 
 
-def normalize_depth_prior(depth: Tensor, low: float = 0.01, high: float = 0.99) -> Tensor:
-    """Per-image depth normalisation: the ``low`` / ``high`` quantiles of the positive values map to 0 / 1,
-    clamped to [0, 1]; non-positive (invalid) pixels become 0. ``depth`` [..., H, W]."""
-    flat = depth.flatten(-2).float()
+def normalize_depth_prior(
+    depth: Tensor, low: float = 0.01, high: float = 0.99, eps: float = 1e-6, min_count: int = 100
+) -> Tensor:
+    """Per-image depth normalisation as WorldMirror's ``normalize_depth``; ``depth`` [..., H, W].
+
+    NaN -> 0 and +inf -> 1e6 first. The ``low`` / ``high`` quantiles of the positive (valid) values map to
+    0 / 1 (their min / max when there are at most ``min_count`` of them; every pixel when none is
+    positive; ``hi = lo + 1`` when they coincide); the division is by ``(hi - lo) + max(eps, eps * |hi -
+    lo|)``, then the result is clamped to [0, 1], so non-positive pixels become 0. Matches the official
+    outputs exactly up to float rounding (``tests/test_backbone_official_vectors.py``).
+    """
+    flat = torch.nan_to_num(depth.flatten(-2).float(), nan=0.0, posinf=1e6, neginf=0.0)
     valid = flat > 0
-    masked = torch.where(valid, flat, torch.full_like(flat, float("nan")))
+    used = valid | ~valid.any(dim=-1, keepdim=True)  # every pixel when none is positive
+    masked = torch.where(used, flat, torch.full_like(flat, float("nan")))
     q = torch.nanquantile(masked, torch.tensor([low, high], device=depth.device), dim=-1, keepdim=True)
-    q = torch.nan_to_num(q, nan=0.0)
-    lo, hi = q[0], q[1]
-    out = ((flat - lo) / (hi - lo).clamp_min(1e-6)).clamp(0, 1)
-    return torch.where(valid, out, torch.zeros_like(out)).reshape(depth.shape).to(depth.dtype)
+    few = used.sum(dim=-1, keepdim=True) <= min_count
+    lo = torch.where(few, torch.where(used, flat, torch.full_like(flat, float("inf"))).amin(-1, keepdim=True), q[0])
+    hi = torch.where(few, torch.where(used, flat, torch.full_like(flat, -float("inf"))).amax(-1, keepdim=True), q[1])
+    hi = torch.where(hi == lo, lo + 1, hi)
+    span = hi - lo
+    out = ((flat - lo) / (span + (span.abs() * eps).clamp_min(eps))).clamp(0, 1)
+    return out.reshape(depth.shape).to(depth.dtype)
 
 
 def _matrix_to_quaternion_xyzw(rot: Tensor) -> Tensor:
@@ -71,9 +83,10 @@ def pose_prior_vector(camera_to_world: Tensor, padding: float = 0.1) -> Tensor:
     """WorldMirror-style pose prior [B,V,7] = ``[t (3), quaternion xyzw (4)]`` from c2w poses [B,V,4,4].
 
     The camera centres of each sample are shifted and scaled (one scale, the largest per-axis range) into
-    the unit cube with ``padding`` on each side, centred at 0.5. This follows the description in
-    ``research/backbones.md`` §3.3 (min / max for <= 10 views); the exact padding convention of the official
-    ``normalize_poses`` is not verified.
+    the unit cube with ``padding`` on each side, centred at 0.5, as the official ``normalize_poses`` +
+    ``extrinsics_to_vector`` do for up to 10 views (checked against their outputs to ~1e-6 in
+    ``tests/test_backbone_official_vectors.py``). With more than 10 views the official code takes the 5 / 95 %
+    quantiles of the centres instead of min / max; GAGeo always has 2 views.
     """
     if camera_to_world.ndim != 4 or camera_to_world.shape[-2:] != (4, 4):
         raise ValueError(f"camera_to_world must be [B,V,4,4], got {tuple(camera_to_world.shape)}")
