@@ -177,7 +177,7 @@ def _trainer_available(cfg) -> str | None:
     accel = cfg.trainer.accelerator
     if accel == "gpu" and not torch.cuda.is_available():
         return "needs a CUDA GPU"
-    if str(cfg.trainer.get("strategy")).startswith("deepspeed") and importlib.util.find_spec("deepspeed") is None:
+    if "deepspeed" in str(cfg.trainer.get("strategy")).lower() and importlib.util.find_spec("deepspeed") is None:
         return "needs the deepspeed package"
     return None
 

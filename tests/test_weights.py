@@ -182,20 +182,24 @@ def test_missing_unexpected_and_mismatched_keys_fail_without_touching_the_model(
     missing_key = "bbox_head.class_embed.bias"
     del state[missing_key]
     state["bbox_head.extra.weight"] = torch.ones(3)
-    state["heatmap_head.query_to_weight.weight"] = torch.ones(1, 7)
+    # a file tensor one wider than the model's (both shapes taken from the model under test)
+    wrong_key = "heatmap_head.query_to_weight.weight"
+    model_shape = tuple(model.state_dict()[wrong_key].shape)
+    file_shape = (*model_shape[:-1], model_shape[-1] + 1)
+    state[wrong_key] = torch.ones(file_shape)
     save_file(state, str(tmp_path / "model.safetensors"))
 
     with pytest.raises(WeightsError) as err:
         load_gageo_checkpoint(model, tmp_path)
     text = str(err.value)
     assert "FAILED" in text and missing_key in text and "bbox_head.extra.weight" in text
-    assert "heatmap_head.query_to_weight.weight: (1, 7) vs (1, 128)" in text
+    assert f"{wrong_key}: {file_shape} vs {model_shape}" in text
     assert all(torch.equal(model.state_dict()[k], v) for k, v in before.items())
 
     report = load_gageo_checkpoint(model, tmp_path, strict=False, dry_run=True)
     assert report.missing == [missing_key]
     assert report.unexpected == ["bbox_head.extra.weight"]
-    assert report.mismatched == [("heatmap_head.query_to_weight.weight", (1, 7), (1, 128))]
+    assert report.mismatched == [(wrong_key, file_shape, model_shape)]
 
 
 def test_allow_lists_turn_failures_into_reported_drops(tmp_path, tiny_state):
@@ -429,6 +433,146 @@ def test_gageo_manifest_settings_rebuild_the_official_large_network(reference_di
     report = load_mapped_state_dict(convert.build_network_for_settings(settings), canonical,
                                     key_map=None, scope=None, dry_run=True)
     assert report.ok and len(report.loaded) == len(gageo) - 936
+
+
+# the task-token split: (1, Qb + Qh, D) learnable queries, and no other shape depends on Qb / Qh
+TOKEN_SPLITS = [(1, 1), (2, 1), (2, 2), (4, 1), (3, 1)]
+
+
+def tiny_gageo(n_object: int, n_position: int, device: str = "cpu"):
+    from gageo.models import build_gageo
+
+    with torch.device(device):
+        return build_gageo("tiny", num_object_tokens=n_object, num_position_tokens=n_position)
+
+
+def n_task_other(n_object: int, n_position: int) -> int:
+    """Another valid number of object tokens for the same token count."""
+    return n_object - 1 if n_object > 1 else n_object + 1
+
+
+def official_run_config(n_object: int, n_position: int) -> str:
+    """The model part of an official ``config.yaml`` (as ``train.py`` writes it to its output_dir)."""
+    return (f"model:\n  decoder_size: large\n  num_bbox_mask_queries: {n_object}\n"
+            f"  num_heatmap_queries: {n_position}\n  num_learnable_tokens: 2\n  use_deep_supervision: true\n")
+
+
+@pytest.mark.parametrize(("n_object", "n_position"), TOKEN_SPLITS, ids=[f"{b}+{h}" for b, h in TOKEN_SPLITS])
+def test_task_token_split_comes_from_the_caller_or_config_not_the_weights(n_object, n_position):
+    state = tiny_gageo(n_object, n_position, "meta").state_dict()
+    n_task = n_object + n_position
+    assert tuple(state["backbone.learnable_queries"].shape[:2]) == (1, n_task)
+    # every other split of the same token count has exactly the same keys and shapes
+    shapes = {k: tuple(v.shape) for k, v in state.items()}
+    for other in range(1, n_task):
+        alt = tiny_gageo(other, n_task - other, "meta").state_dict()
+        assert {k: tuple(v.shape) for k, v in alt.items()} == shapes
+
+    def split_of(settings):
+        kw = settings["gageo_kwargs"]
+        assert (settings["task_tokens"]["num_object_tokens"], settings["task_tokens"]["num_position_tokens"]) == (
+            kw["num_object_tokens"], kw["num_position_tokens"])
+        return kw["num_object_tokens"], kw["num_position_tokens"]
+
+    if n_task == 2:  # both kinds need a token: 1 + 1 is the only reading
+        settings = weights.infer_gageo_settings(state)
+        assert split_of(settings) == (1, 1) and "weights" in settings["task_tokens"]["from"]
+    else:
+        with pytest.raises(WeightsError, match=rf"ckpt\.pt: .*holds {n_task} task tokens.*num_object_tokens=Qb"):
+            weights.infer_gageo_settings(state, source="ckpt.pt")
+    given = [dict(num_object_tokens=n_object, num_position_tokens=n_position),
+             dict(num_object_tokens=n_object), dict(num_position_tokens=n_position),
+             dict(run_config={"model": {"num_bbox_mask_queries": n_object, "num_heatmap_queries": n_position}}),
+             dict(run_config={"model": {"net": {"num_object_tokens": n_object,
+                                                "num_position_tokens": n_position}}})]
+    for kwargs in given:
+        settings = weights.infer_gageo_settings(state, **kwargs)
+        assert split_of(settings) == (n_object, n_position), kwargs
+        net = convert.build_network_for_settings(settings)
+        assert (net.num_object_tokens, net.num_position_tokens) == (n_object, n_position)
+        report = load_mapped_state_dict(net, state, key_map=None, scope=None, dry_run=True)
+        assert report.ok and len(report.loaded) == len(state)
+    with pytest.raises(WeightsError, match=f"{n_object + 1} object .* does not fit.*{n_task} task tokens"):
+        weights.infer_gageo_settings(state, num_object_tokens=n_object + 1, num_position_tokens=n_position)
+
+
+@pytest.mark.parametrize(("model_cfg", "split"), [
+    ({"num_bbox_mask_queries": 3, "num_heatmap_queries": 1}, (3, 1)),
+    ({"num_heatmap_queries": 3}, (1, 3)),  # train.py: a missing num_bbox_mask_queries means 1
+    ({"num_bbox_mask_queries": None, "num_learnable_tokens": 4}, (3, 1)),  # the model's legacy rule
+    ({"num_bbox_mask_queries": None, "num_learnable_tokens": 4, "num_heatmap_queries": 2}, (2, 2)),
+    ({"net": {"num_object_tokens": 2, "num_position_tokens": 2}}, (2, 2)),  # gageo's resolved config
+    ({"decoder_size": "large"}, None),  # names no split
+])
+def test_task_token_split_from_config_reads_the_official_keys(tmp_path, model_cfg, split):
+    assert weights.task_token_split_from_config({"model": model_cfg}) == split
+    file = tmp_path / "config.yaml"
+    file.write_text(json.dumps({"model": model_cfg}))  # JSON is YAML
+    assert weights.task_token_split_from_config(file) == split
+
+
+@pytest.mark.parametrize(("n_object", "n_position"), [(2, 2), (3, 1)], ids=["2+2", "3+1"])
+def test_official_run_config_beside_the_checkpoint_fixes_the_split(tmp_path, n_object, n_position):
+    from gageo.inference.errors import CheckpointMismatchError
+    from gageo.inference.loading import load_network
+    from gageo.models.presets import preset_kwargs
+
+    torch.manual_seed(0)
+    net = tiny_gageo(n_object, n_position).eval()
+    state = net.state_dict()
+    # the official output layout: <output_dir>/config.yaml, <output_dir>/<tag>/pytorch_model/mp_rank_00_...
+    out = tmp_path / "runs" / "gageo"
+    (out / "best" / "pytorch_model").mkdir(parents=True)
+    torch.save({"module": state}, out / "best" / "pytorch_model" / "mp_rank_00_model_states.pt")
+
+    # without the config (nor a split given) a checkpoint with more than 2 task tokens is refused
+    with pytest.raises(CheckpointMismatchError, match=r"mp_rank_00_model_states\.pt: .*4 task tokens.*"
+                                                      r"\+net\.num_object_tokens=Qb.*config\.yaml"):
+        load_network(out / "best")
+    with pytest.raises(WeightsError, match="4 task tokens"):
+        weights.convert_gageo_checkpoint(out / "best", tmp_path / "no_config")
+    # a split given by the caller is enough
+    # what the weights cannot tell besides the split (infer_gageo_settings' `undetermined`)
+    preset = preset_kwargs("tiny", "pi3")
+    size = {"image_size": net.image_size, "encoder_heads": preset["encoder_heads"],
+            "camera_heads": preset["camera_heads"]}
+    given = load_network(out / "best", {"num_position_tokens": n_position, **size})
+    assert (given.net.num_object_tokens, given.net.num_position_tokens) == (n_object, n_position)
+
+    # a config that disagrees with the weights is refused, naming it
+    (out / "config.yaml").write_text(official_run_config(1, 1))
+    with pytest.raises(CheckpointMismatchError, match=r"run config .*config\.yaml.*1 object \+ 1 position"):
+        load_network(out / "best")
+
+    (out / "config.yaml").write_text(official_run_config(n_object, n_position))
+    assert weights.find_official_run_config(out / "best") == out / "config.yaml"
+    loaded = load_network(out / "best", size)
+    assert loaded.kind == "official"
+    assert (loaded.net.num_object_tokens, loaded.net.num_position_tokens) == (n_object, n_position)
+    dst = tmp_path / "converted"
+    settings = weights.convert_gageo_checkpoint(out / "best", dst,
+                                                model_factory=convert.build_network_for_settings)
+    assert settings["task_tokens"] == {"num_object_tokens": n_object, "num_position_tokens": n_position,
+                                       "from": f"run config {out / 'config.yaml'}"}
+    written = json.loads((dst / "gageo_config.json").read_text())["gageo_kwargs"]
+    assert (written["num_object_tokens"], written["num_position_tokens"]) == (n_object, n_position)
+    converted = load_network(dst, size)
+    assert converted.kind == "converted" and converted.net.num_object_tokens == n_object
+
+    # the split changes the outputs, so a wrong guess would not be a harmless relabelling
+    s = net.image_size
+    inputs = {"query_image": torch.rand(1, 3, s, s), "reference_image": torch.rand(1, 3, s, s),
+              "prompt_type": "point", "prompt_point": torch.tensor([[s * 0.4, s * 0.6]])}
+    wrong = load_network(out / "best", {"num_object_tokens": n_task_other(n_object, n_position), **size})
+    with torch.no_grad():
+        ref = net(inputs)
+        for candidate in (loaded, given, converted):
+            out_c = candidate.net(inputs)
+            for key in ("pred_boxes", "heatmap_logits", "position"):
+                torch.testing.assert_close(out_c[key], ref[key], msg=lambda m, k=key: f"{k}: {m}")
+        out_w = wrong.net(inputs)
+    assert out_w["pred_boxes"].shape != ref["pred_boxes"].shape or not torch.allclose(
+        out_w["heatmap_logits"], ref["heatmap_logits"])
 
 
 def test_load_mapped_state_dict_rejects_two_keys_onto_one(tiny_state):

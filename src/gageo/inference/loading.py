@@ -10,7 +10,10 @@ Three kinds are recognised, in this order:
   ``gageo.models.weights.load_gageo_checkpoint``;
 * an **official GAGeo checkpoint** (``mp_rank_00_model_states.pt``, ``pytorch_model.bin``,
   ``model.safetensors`` or a folder holding one): the settings are read off the weights
-  (``infer_gageo_settings``), then loaded the same way.
+  (``infer_gageo_settings``), then loaded the same way. The weights do not tell how the task tokens split
+  into object / position tokens: ``net_overrides`` ``num_object_tokens`` / ``num_position_tokens`` give it,
+  else the official run's ``config.yaml`` beside the checkpoint; a checkpoint with 2 task tokens (the
+  released one) can only be 1 + 1, any other count without either is refused with what to pass.
 
 ``net_overrides`` (plain ``GAGeo`` / ``build_gageo`` arguments, e.g. ``image_size``) win over what the
 checkpoint says; weights that then do not fit raise ``CheckpointMismatchError`` listing the offending keys.
@@ -122,6 +125,7 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     from gageo.models.weights import (
         CONVERTED_CONFIG_NAME,
         WeightsError,
+        find_official_run_config,
         infer_gageo_settings,
         load_gageo_checkpoint,
         read_gageo_checkpoint,
@@ -129,7 +133,8 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
 
     config_file = (path if path.is_dir() else path.parent) / CONVERTED_CONFIG_NAME
     try:
-        state, _ = read_gageo_checkpoint(path if already_read is None else already_read, allow_pickle=allow_pickle)
+        state, notes = read_gageo_checkpoint(path if already_read is None else already_read,
+                                             allow_pickle=allow_pickle)
     except WeightsError as err:
         raise CheckpointMismatchError(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
     if config_file.is_file():
@@ -137,10 +142,16 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
         described = str(config_file)
     else:
         kind, described = "official", "the settings inferred from its weights"
+        # the task-token split is not in the weights: the overrides, else the official run's config.yaml
+        split = {k: overrides[k] for k in ("num_object_tokens", "num_position_tokens") if k in overrides}
+        run_config = None if split else find_official_run_config(path)
+        if run_config is not None:
+            described += f" and {run_config}"
         try:
-            settings = infer_gageo_settings(state)
+            file = path if already_read is not None else notes[0].removeprefix("file ")  # the resolved file
+            settings = infer_gageo_settings(state, **split, run_config=run_config, source=file)
         except WeightsError as err:
-            raise CheckpointMismatchError(f"{path}: {err}") from err
+            raise CheckpointMismatchError(str(err)) from err
     kwargs = dict(settings.get("gageo_kwargs") or {})
     if not kwargs:
         raise CheckpointMismatchError(f"{described}: no 'gageo_kwargs' (network settings)")
