@@ -2,7 +2,7 @@
 ``outputs/benchmarks/``. Then the tables are concatenated into ``outputs/benchmarks/ALL.md``.
 
     python benchmarks/run_all.py            # everything (the large 518 forward takes a few minutes)
-    python benchmarks/run_all.py --quick    # skip the large 518 cases
+    python benchmarks/run_all.py --quick    # skip the large 518 cases; data set-up on 500 records
 """
 
 from __future__ import annotations
@@ -15,7 +15,10 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "outputs" / "benchmarks"
-SCRIPTS = ["bench_matmul.py", "bench_model.py", "bench_train_step.py", "bench_dataloader.py", "bench_synthcity.py"]
+SCRIPTS = [
+    "bench_matmul.py", "bench_model.py", "bench_train_step.py", "bench_dataloader.py", "bench_data_setup.py",
+    "bench_synthcity.py",
+]
 
 
 def main() -> None:
@@ -27,6 +30,8 @@ def main() -> None:
         cmd = [sys.executable, str(HERE / script)]
         if args.quick and script == "bench_model.py":
             cmd.append("--quick")
+        if args.quick and script == "bench_data_setup.py":
+            cmd += ["--records", "500"]
         print(f"\n=== {script} ===", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.call(cmd)

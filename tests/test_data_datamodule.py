@@ -194,6 +194,8 @@ def test_hydra_instantiates_the_data_configs(tmp_path, name):
     assert isinstance(dm, GeoLocDataModule)
     assert dm.root == tmp_path / name and dm.image_size == cfg.data.image_size
     assert dm.test_splits == dict(cfg.data.test_splits)
+    # official recipe: train / val read like CrossViewDataset, the paper test like EvalDataset
+    assert (dm.train_style, dm.val_style, dm.style, dm.missing_camera) == ("crossview", "crossview", "eval", None)
     if name == "synthcity":
         assert dm.crop_size == cfg.data.image_size and dm.synthcity["seed"] == 0
 
@@ -212,3 +214,48 @@ def test_eval_shard_sampler_visits_every_sample_once(length, world):
     assert [len(EvalShardSampler(dataset, num_replicas=world, rank=r)) for r in range(world)] == [len(s) for s in shards]
     assert max(map(len, shards)) - min(map(len, shards)) <= 1
     assert isinstance(EvalShardSampler(dataset, num_replicas=world, rank=0), DistributedSampler)
+
+
+def test_val_loaders_read_like_the_official_crossview_dataset(folder):
+    """val_style: the validation loaders' samples are CMALocDataset(style="crossview", crop="none") samples;
+    the test loaders keep ``style`` (eval); prompt types per loader unchanged."""
+    from gageo.data.cmaloc import CMALocDataset
+    from gageo.data.prompts import evaluation_collate
+
+    dm = _dm(folder, val_style="crossview")
+    assert (dm.style, dm.val_style, dm.train_style) == ("eval", "crossview", "eval")
+    kwargs = dict(image_size=56, crop_size=112, raw_satellite_size=280)
+    reference = CMALocDataset(folder, split="val", style="crossview", crop="none", **kwargs)
+    assert any(r.camera_position is None for r in reference.records)  # the default-centre case is covered
+    names = dm.val_loader_names
+    assert names == ["seen/d2s", "seen/g2s"]
+    for name, loader in zip(names, dm.val_dataloader()):
+        assert dm.loader_prompt_types[name] == PROMPT_TYPES
+        assert loader.dataset.dataset.style == "crossview" and loader.dataset.dataset.crop == "none"
+        got = [b for b in loader]
+        expected = evaluation_collate([reference[i] for i in loader.dataset.indices])
+        assert sum(len(b["setup"]) for b in got) == len(expected["setup"])
+        for key, value in expected.items():
+            if isinstance(value, torch.Tensor):
+                torch.testing.assert_close(torch.cat([b[key] for b in got]), value, rtol=0, atol=0, msg=key)
+        assert [s for b in got for s in b["setup"]] == expected["setup"] == [name.split("/")[1]] * len(expected["setup"])
+        assert bool(expected["has_pose"].all())  # official: a missing camera is the supervised default centre
+    test = dm.test_dataloader()
+    assert all(loader.dataset.dataset.style == "eval" for loader in test)
+    assert all(dm.loader_prompt_types[name] == PROMPT_TYPES for name in dm.test_loader_names)
+    # default (no val_style): validation follows style, as before
+    assert _dm(folder).val_dataloader()[0].dataset.dataset.style == "eval"
+
+
+@pytest.mark.parametrize("mode,has_pose", [(None, True), ("default_centre", True), ("unsupervised", False)])
+def test_missing_camera_is_passed_to_the_datasets(folder, mode, has_pose):
+    dm = _dm(folder, val_style="crossview", train_style="crossview", missing_camera=mode)
+    dm.setup("fit")
+    resolved = mode or "default_centre"
+    assert dm.train_dataset.missing_camera == resolved
+    datasets = [loader.dataset.dataset for loader in dm.val_dataloader()]
+    assert {d.missing_camera for d in datasets} == {resolved}
+    missing = [i for i, r in enumerate(datasets[0].records) if r.camera_position is None]
+    assert missing and all(bool(datasets[0][i]["has_pose"]) == has_pose for i in missing)
+    # test loaders: eval style; None keeps its official "unsupervised"
+    assert {loader.dataset.dataset.missing_camera for loader in dm.test_dataloader()} == {mode or "unsupervised"}

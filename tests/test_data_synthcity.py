@@ -43,7 +43,8 @@ def test_all_records_validate_and_both_setups_train(datamodule):
     counts = ds.counts_by_setup()
     assert counts["d2s"] > 0 and counts["g2s"] > 0
     batch = next(iter(datamodule.train_dataloader()))
-    assert batch["prompt_type"] in ("point", "box", "mask")
+    assert "prompt_type" not in batch  # drawn per step by the engine (data.prompt_draw=step, official)
+    assert {"prompt_point", "prompt_box", "prompt_mask"} <= set(batch)
     assert batch["reference_image"].shape == (4, 3, 112, 112)
 
 

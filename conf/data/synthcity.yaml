@@ -8,8 +8,13 @@ eval_batch_size: 16
 num_workers: 0
 setups: [d2s, g2s]
 train_samples_per_epoch: null
+# loader styles (gageo.data.cmaloc): test = the paper-test EvalDataset; train / val = CrossViewDataset
 style: eval
 train_style: crossview
+val_style: crossview
+# record without camera_position: null = per style (crossview: supervised raw-satellite centre,
+# eval: unsupervised) | default_centre | unsupervised
+missing_camera: null
 val_splits: {seen: val}
 test_splits: {seen: test, unseen: unseen_test}
 fixed_prompt_type: null

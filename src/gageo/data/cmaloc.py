@@ -7,24 +7,35 @@ ground-to-satellite (``g2s``). Two reference modes:
 
 * ``crop="none"`` (val / test): the pre-cropped ``crop_sate`` image, resized to S when needed;
 * ``crop="random"`` (train): a random ``crop_size`` window of the raw ``sate`` image that contains both
-  the target box and the camera position (official rule; if no window can hold both, the window is
-  centred on their union), resized to S when ``crop_size != S``.
+  the target box and the camera position (official rule; on an axis where no window can hold both,
+  the window is centred on their union; see ``CMALocDataset.crop_window``), resized to S when
+  ``crop_size != S``.
 
 The official code has two loaders that differ in small ways; ``style`` picks one, bit-exact
 (checked against ``reference/vectors/dataset_val.*``):
 
 * ``"eval"`` (default; the paper-test ``EvalDataset``): OpenCV read + ``INTER_LINEAR`` resize,
-  float32 coordinate scaling, camera position clipped to [0, 1], a missing camera position gives
-  (0, 0) with ``has_pose = False``, box prompt = the record's pixel box clamped;
+  camera position clipped to [0, 1], a missing camera position gives (0, 0) with ``has_pose = False``,
+  box prompt = the record's pixel box clamped. Rotation (``build_gt_rotation_matrix``): from
+  ``relative_yaw`` / ``relative_pitch`` (default 90° ground / 45° drone, ``'drone'`` matched case-blind)
+  / ``relative_roll`` (default 0); without ``relative_yaw``, the legacy ``rotation`` alone as
+  ``Rz(yaw)`` (yaw rounded to float32 radians, pitch = roll = 0); without either, the identity
+  (``has_rotation = False``).
 * ``"crossview"`` (the training / validation ``CrossViewDataset``): PIL read + ``BILINEAR`` resize,
-  float64 coordinate scaling (stored float32), camera position not clipped, a missing camera
-  position defaults to the raw-satellite centre (``raw_satellite_size / 2``) scaled like a real one
-  (``has_pose`` still says it is a default), box prompt = the clipped box converted back to pixels.
+  query coordinates scaled in float64 (stored float32), camera position not clipped, a missing camera
+  position is the raw-satellite centre (``raw_satellite_size / 2``) transformed like a real one and
+  supervised (``has_pose = True``; the official criterion has no "no pose"), box prompt = the
+  clipped box converted back to pixels, training-crop arithmetic of ``_crop_satellite``. Rotation:
+  ``relative_yaw`` / ``relative_pitch`` (default 90° / 45°) / ``relative_roll`` (default 0). The
+  official loader requires ``relative_yaw``; here the legacy ``rotation`` stands in for it (with the
+  same pitch / roll defaults), and a record with neither gets yaw 0 and ``has_rotation = False``.
 
-Both clip the target box to the image ([0, S]) before normalising it to cxcywh. Rotation:
-``Rz(yaw) Ry(pitch) Rx(roll)`` from ``relative_yaw`` (legacy ``rotation`` as fallback), ``relative_pitch``
-(default 90° ground / 45° drone) and ``relative_roll`` (default 0). All records are validated when the
-dataset is built (``gageo.data.validation``); workers never see a bad record.
+``missing_camera`` (``default_centre`` | ``unsupervised``) overrides the style's missing-camera rule.
+Satellite coordinates are scaled in float32 in both styles, and the target box is clipped to the
+image ([0, S]) and normalised to cxcywh with the official order and precision
+(``transforms.clip_xywh_to_cxcywh``). A ``null`` ``camera_position`` / ``rotation`` counts as absent.
+All records are validated when the dataset is built (``gageo.data.validation``); workers never see a
+bad record.
 """
 
 from __future__ import annotations
@@ -49,8 +60,15 @@ from gageo.data.transforms import (
     resize_mask,
     resize_rgb,
     rotation_from_degrees,
+    rotation_from_radians,
 )
-from gageo.data.validation import ImageInfoCache, RecordChecker, RecordProblem, resolve_bad_records
+from gageo.data.validation import (
+    ImageInfoCache,
+    RecordChecker,
+    RecordProblem,
+    open_store,
+    resolve_bad_records,
+)
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +87,8 @@ VIEW_SUBSETS: dict[str, str] = {
 }
 STYLES = ("eval", "crossview")
 CROPS = ("none", "random")
+MISSING_CAMERA = ("default_centre", "unsupervised")
+OFFICIAL_MISSING_CAMERA = {"crossview": "default_centre", "eval": "unsupervised"}
 DEFAULT_PITCH_DEG = {"g2s": 90.0, "d2s": 45.0}
 
 
@@ -94,6 +114,69 @@ def load_json_records(json_path: Path) -> list:
     return records
 
 
+def split_json_file(root: Path, split: str, json_file: str | Path | None = None) -> Path:
+    """The annotation file of ``split`` (``json_file`` overrides it: a path, or a name in ``root/json``)."""
+    root = Path(root)
+    if json_file is None:
+        if split not in SPLIT_FILES:
+            raise ValueError(f"split must be one of {sorted(SPLIT_FILES)} (or pass json_file), got {split!r}")
+        json_file = root / "json" / SPLIT_FILES[split]
+    json_file = Path(json_file)
+    if not json_file.is_absolute() and not json_file.is_file():
+        json_file = root / "json" / json_file
+    return json_file
+
+
+def referenced_images(records: list, reference_folder: str) -> list[str]:
+    """Image paths relative to the image root that ``records`` name, in order, without repeats:
+    ``<city>/mono/<mono_filename>`` and ``<city>/<reference_folder>/<sat_filename>``. Malformed
+    records contribute what they can (the record checks report them)."""
+    paths: dict[str, None] = {}
+    for record in records:
+        if not isinstance(record, dict) or not isinstance(record.get("city"), str) or not record["city"]:
+            continue
+        city = record["city"]
+        mono = record.get("mono_filename")
+        sat = record["sat_filename"] if "sat_filename" in record else record.get("sate_filename")
+        if isinstance(mono, str) and mono:
+            paths[f"{city}/mono/{mono}"] = None
+        if isinstance(sat, str) and sat:
+            paths[f"{city}/{reference_folder}/{sat}"] = None
+    return list(paths)
+
+
+def check_split_images(
+    root: str | Path,
+    split: str,
+    crop: str | None = None,
+    image_check: str = "header",
+    image_check_cache: object = True,
+    image_check_threads: int | None = None,
+    json_file: str | Path | None = None,
+    data_root: str | Path | None = None,
+) -> ImageInfoCache | None:
+    """Check (and cache) the images one split names, without validating its records.
+
+    What ``GeoLocDataModule.prepare_data`` runs once (local rank 0) so that every rank's
+    ``CMALocDataset`` then finds the results in the image-check cache. ``crop`` as in
+    ``CMALocDataset`` (``random`` reads ``sate``, else ``crop_sate``). None (nothing done) when the
+    split has no annotation file or ``image_check`` is ``none``; the dataset reports those itself.
+    """
+    crop = crop if crop is not None else ("random" if split == "train" else "none")
+    if crop not in CROPS:
+        raise ValueError(f"crop must be one of {CROPS}, got {crop!r}")
+    root = Path(root)
+    path = split_json_file(root, split, json_file)
+    if image_check == "none" or not path.is_file():
+        return None
+    data_root = Path(data_root) if data_root is not None else root / "urban"
+    cache = ImageInfoCache(image_check, store=open_store(image_check_cache, root), threads=image_check_threads)
+    folder = "sate" if crop == "random" else "crop_sate"
+    cache.check_all((data_root / p for p in referenced_images(load_json_records(path), folder)), desc=f"{split} images")
+    cache.release()
+    return cache
+
+
 @dataclass
 class CMALocRecord:
     """One validated record: parsed numbers in pixels of the files' own images, plus image sizes."""
@@ -111,12 +194,13 @@ class CMALocRecord:
     sate_bbox: np.ndarray  # xywh px
     sate_segmentation: dict
     camera_position: np.ndarray | None  # px in the reference image; None when absent
-    yaw_deg: float | None
-    pitch_deg: float
+    yaw_deg: float | None  # relative_yaw, else the legacy ``rotation``; None when neither
+    pitch_deg: float  # resolved per style (see ``CMALocDataset._parse``)
     roll_deg: float
     task_type: str
     size_category: str | None
     shape_category: str | None
+    legacy_yaw: bool = False  # yaw_deg came from the legacy ``rotation`` field
 
 
 class CMALocDataset(Dataset):
@@ -132,14 +216,26 @@ class CMALocDataset(Dataset):
             ``split="train"``, else ``none``.
         crop_size: window side in raw-satellite pixels for ``crop="random"`` (default: S, the official
             rule with crop = model size).
-        raw_satellite_size: raw satellite side (official 1280); its centre is the camera default in
-            the ``crossview`` style.
+        raw_satellite_size: raw satellite side (official 1280); its centre is the camera of a record
+            without one under ``missing_camera="default_centre"``.
         json_file: override the annotation file (path, or name inside ``root/json``).
         data_root: override the image root (default ``root/urban``).
         on_bad_record: ``raise`` (default) | ``skip``.
         image_check: ``decode`` (default: every image fully decoded once at set-up) | ``header``
-            (size only; faster on the full CMA-Loc) | ``none``.
+            (header + end marker, no pixel decoding; the ``cmaloc`` data config's default) | ``none``
+            (see ``gageo.data.validation``).
+        image_check_cache: ``True`` (default): keep check results in ``<root>/.gageo_cache/`` (or the
+            user cache when the root is read-only) and reuse them for unchanged files (same size and
+            mtime); a folder path: keep them there; ``False``: check every time.
+        image_check_threads: threads of the image check (default: the usable CPUs, at most 8).
         box_tolerance: a box may leave its image by at most this fraction of the image size.
+        missing_camera: what a record without ``camera_position`` gets. ``default_centre``: the
+            raw-satellite centre (``raw_satellite_size / 2`` px each way), transformed like a real
+            camera (scaled / shifted with the reference, inside the training window) and supervised
+            (``has_pose`` True), as the official ``CrossViewDataset`` and its criterion do;
+            ``unsupervised``: position (0, 0) with ``has_pose`` False, so the loss and metrics skip it
+            (the official paper-test ``EvalDataset``). Default (None): the official behaviour of
+            ``style`` (``crossview`` -> ``default_centre``, ``eval`` -> ``unsupervised``).
 
     Training crops draw their offsets from torch's global RNG, which DataLoader seeds per worker (from
     its ``generator``), so they are reproducible for a fixed seed and number of workers.
@@ -159,12 +255,18 @@ class CMALocDataset(Dataset):
         data_root: str | Path | None = None,
         on_bad_record: str = "raise",
         image_check: str = "decode",
+        image_check_cache: bool | str | Path | None = True,
+        image_check_threads: int | None = None,
         box_tolerance: float = 0.1,
+        missing_camera: str | None = None,
     ) -> None:
         if view_subset not in VIEW_SUBSETS:
             raise ValueError(f"view_subset must be one of {sorted(VIEW_SUBSETS)}, got {view_subset!r}")
         if style not in STYLES:
             raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+        missing_camera = missing_camera if missing_camera is not None else OFFICIAL_MISSING_CAMERA[style]
+        if missing_camera not in MISSING_CAMERA:
+            raise ValueError(f"missing_camera must be one of {MISSING_CAMERA}, got {missing_camera!r}")
         crop = crop if crop is not None else ("random" if split == "train" else "none")
         if crop not in CROPS:
             raise ValueError(f"crop must be one of {CROPS}, got {crop!r}")
@@ -178,21 +280,23 @@ class CMALocDataset(Dataset):
         self.crop = crop
         self.crop_size = int(crop_size) if crop_size is not None else self.image_size
         self.raw_satellite_size = int(raw_satellite_size)
+        self.missing_camera = missing_camera
         self.box_tolerance = float(box_tolerance)
         self.library = "pil" if style == "crossview" else "cv2"
         self.reference_folder = "sate" if crop == "random" else "crop_sate"
-        if json_file is None:
-            if split not in SPLIT_FILES:
-                raise ValueError(f"split must be one of {sorted(SPLIT_FILES)} (or pass json_file), got {split!r}")
-            json_file = self.root / "json" / SPLIT_FILES[split]
-        json_file = Path(json_file)
-        if not json_file.is_absolute() and not json_file.is_file():
-            json_file = self.root / "json" / json_file
-        self.json_file = json_file
+        self.json_file = split_json_file(self.root, split, json_file)
         self.data_root = Path(data_root) if data_root is not None else self.root / "urban"
-        self.image_cache = ImageInfoCache(image_check)
+        self.image_cache = ImageInfoCache(
+            image_check,
+            store=open_store(image_check_cache, self.root) if image_check != "none" else None,
+            threads=image_check_threads,
+        )
 
         raw = load_json_records(self.json_file)
+        # every image once, up front (thread pool, progress, persistent cache); _parse then reads the memo
+        self.image_cache.check_all(
+            (self.data_root / p for p in referenced_images(raw, self.reference_folder)), desc=f"{split} images"
+        )
         parsed: list[CMALocRecord] = []
         problems: list[RecordProblem] = []
         for index, record in enumerate(raw):
@@ -206,6 +310,7 @@ class CMALocDataset(Dataset):
         self.records: list[CMALocRecord] = [
             r for r in parsed if r.index not in bad and (self.view_subset == "all" or r.setup == self.view_subset)
         ]
+        self.image_cache.release()  # saves late entries; no store / memo pickled into loader workers
 
     # ------------------------------------------------------------------ parsing and validation
     def _parse(self, index: int, record: object) -> tuple[CMALocRecord | None, list[RecordProblem]]:
@@ -236,16 +341,28 @@ class CMALocDataset(Dataset):
         sate_bbox = check.box_xywh("sate_bbox", reference_size, self.box_tolerance)
         sate_rle = check.rle("sate_segmentation", reference_size)
         check.vector("sate_point", 2, required=False)  # unused by the loader; only checked for sanity
-        camera = check.vector("camera_position", 2, required=False)
+        # "camera_position": null counts as absent (the paper-test loader's rule)
+        camera = None if check.record.get("camera_position") is None else check.vector("camera_position", 2)
         yaw = check.number("relative_yaw")
-        if yaw is None and "relative_yaw" not in check.record:
-            yaw = check.number("rotation")  # legacy absolute yaw
+        # legacy absolute yaw, read only without relative_yaw (and null = absent), as the official eval does
+        legacy = "relative_yaw" not in check.record and check.record.get("rotation") is not None
+        if legacy:
+            yaw = check.number("rotation")
         pitch = check.number("relative_pitch")
         roll = check.number("relative_roll")
         if check.problems:
             return None, check.problems
         setup = setup_of(mono_name)
         rec = check.record
+        if self.style == "eval" and (legacy or yaw is None):
+            # EvalDataset (build_gt_rotation_matrix): a legacy yaw alone gives Rz(yaw) (pitch = roll = 0,
+            # relative_pitch / relative_roll ignored); no yaw at all gives the identity (has_rotation False)
+            pitch, roll = 0.0, 0.0
+        elif pitch is None:
+            # default pitch 45 deg (drone) / 90 deg (ground); the official eval tests 'drone' case-blind,
+            # CrossViewDataset case-sensitively (= ``setup_of``)
+            drone = "drone" in mono_name.lower() if self.style == "eval" else setup == "d2s"
+            pitch = DEFAULT_PITCH_DEG["d2s" if drone else "g2s"]
         return (
             CMALocRecord(
                 index=index,
@@ -262,11 +379,12 @@ class CMALocDataset(Dataset):
                 sate_segmentation=sate_rle,
                 camera_position=camera,
                 yaw_deg=yaw,
-                pitch_deg=pitch if pitch is not None else DEFAULT_PITCH_DEG[setup],
+                pitch_deg=pitch,
                 roll_deg=roll if roll is not None else 0.0,
                 task_type=str(rec.get("task_type", "drone" if setup == "d2s" else "ground")),
                 size_category=rec.get("size_category"),
                 shape_category=rec.get("shape_category"),
+                legacy_yaw=legacy,
             ),
             [],
         )
@@ -294,11 +412,13 @@ class CMALocDataset(Dataset):
         return values32 * np.array([sx, sy] * n, dtype=np.float32)
 
     def _camera_px(self, rec: CMALocRecord) -> np.ndarray | None:
+        """The camera in reference pixels, float32 like the official loaders read it: the record's; else,
+        with ``missing_camera="default_centre"``, the raw-satellite centre; else None (unknown)."""
         if rec.camera_position is not None:
-            return rec.camera_position
-        if self.style == "crossview":
+            return np.asarray(rec.camera_position, dtype=np.float32)
+        if self.missing_camera == "default_centre":
             half = self.raw_satellite_size / 2
-            return np.array([half, half])
+            return np.array([half, half], dtype=np.float32)
         return None
 
     def reference_size(self, rec: CMALocRecord) -> tuple[int, int]:
@@ -314,26 +434,41 @@ class CMALocDataset(Dataset):
     def crop_window(self, rec: CMALocRecord, generator: torch.Generator | None = None) -> tuple[int, int]:
         """Top-left (x0, y0) of the training window in raw-satellite pixels.
 
-        Uniform over the integer offsets whose ``crop_size`` window contains the target box (clipped to
-        the image) and the camera position (when it is known, or defaulted in the crossview style);
-        when no window can hold both, the window centred on their union (clamped to the image).
+        Uniform over the integer offsets whose ``crop_size`` window contains the target box and the
+        camera (the record's, or the default centre with ``missing_camera="default_centre"``); when no
+        window can hold both on an axis, the window centred on their union there, clamped to the image.
+
+        * ``crossview`` (official ``CrossViewDataset._crop_satellite``): the box edges (``x + w`` a
+          float32 sum) and the camera in float32, **not clipped** to the image, so a box reaching past an
+          image edge always takes the fallback on that axis; the fallback offset is ``int()`` (towards
+          zero) of the float32 ``(lo + hi) / 2 - crop / 2``, then clamped to ``[0, W - crop]``.
+        * ``eval`` (no official training crop): the box and camera clipped to the image first, and the
+          fallback rounded to the nearest offset.
         """
         width, height = self.reference_size(rec)
         size = self.crop_size
-        box = rec.sate_bbox
-        x1, y1 = max(box[0], 0.0), max(box[1], 0.0)
-        x2, y2 = min(box[0] + box[2], width), min(box[1] + box[3], height)
-        camera = self._camera_px(rec) if (rec.camera_position is not None or self.style == "crossview") else None
+        if self.style == "crossview":
+            bx, by, bw, bh = np.asarray(rec.sate_bbox).astype(np.float32)
+            x1, y1, x2, y2 = bx, by, bx + bw, by + bh
+            camera = self._camera_px(rec)
+        else:
+            box = rec.sate_bbox
+            x1, y1 = max(box[0], 0.0), max(box[1], 0.0)
+            x2, y2 = min(box[0] + box[2], width), min(box[1] + box[3], height)
+            camera = rec.camera_position if rec.camera_position is not None else self._camera_px(rec)
+            if camera is not None:
+                camera = (min(max(camera[0], 0.0), width), min(max(camera[1], 0.0), height))
         if camera is not None:
-            cx, cy = min(max(camera[0], 0.0), width), min(max(camera[1], 0.0), height)
-            x1, y1, x2, y2 = min(x1, cx), min(y1, cy), max(x2, cx), max(y2, cy)
+            x1, y1, x2, y2 = min(x1, camera[0]), min(y1, camera[1]), max(x2, camera[0]), max(y2, camera[1])
         offsets = []
         for lo_edge, hi_edge, extent in ((x1, x2, width), (y1, y2, height)):
-            lo = max(0, int(np.ceil(hi_edge - size)))
+            lo = max(0, int(np.ceil(hi_edge)) - size)
             hi = min(extent - size, int(np.floor(lo_edge)))
             if lo <= hi:
                 offsets.append(int(torch.randint(lo, hi + 1, (1,), generator=generator)))
-            else:  # union larger than the window: centre it on the union
+            elif self.style == "crossview":  # float32 arithmetic (NEP 50), truncated towards zero
+                offsets.append(max(0, min(extent - size, int((lo_edge + hi_edge) / 2 - size / 2))))
+            else:
                 centred = int(round((lo_edge + hi_edge) / 2 - size / 2))
                 offsets.append(min(max(centred, 0), extent - size))
         return offsets[0], offsets[1]
@@ -346,33 +481,40 @@ class CMALocDataset(Dataset):
     def _reference_geometry(
         self, rec: CMALocRecord, generator: torch.Generator | None
     ) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
-        """(target box cxcywh, camera position normalised, crop offset or None)."""
+        """(target box cxcywh, camera position normalised, crop offset or None).
+
+        Arithmetic of the official loaders, step by step: a training window (``CrossViewDataset.
+        _crop_satellite``) shifts the float32 box by the offset in float64 and scales it in float64
+        (S / crop_size, exactly 1 for the official crop = S), and shifts / scales the float32 camera in
+        float32; a pre-cropped reference (``_resize_satellite_eval`` and ``EvalDataset``, alike) is scaled
+        by float32 factors S / W, S / H. The box is then clipped and normalised
+        (``transforms.clip_xywh_to_cxcywh``), the camera divided by S in float32 (clipped to [0, 1] in
+        the ``eval`` style only).
+        """
         size = self.image_size
+        camera = self._camera_px(rec)
+        box32 = np.asarray(rec.sate_bbox).astype(np.float32)
         if self.crop == "random":
             x0, y0 = self.crop_window(rec, generator)
-            window = self.crop_size
-            sx = sy = size / window
-            shifted_box = np.asarray(rec.sate_bbox, dtype=np.float64) - np.array([x0, y0, 0.0, 0.0])
-            box = clip_xywh_to_cxcywh(self._scale(shifted_box, sx, sy), size)
-            camera = self._camera_px(rec)
-            if camera is None:
-                position = np.zeros(2, dtype=np.float32)
-            else:
-                position = self._scale(np.asarray(camera) - np.array([x0, y0]), sx, sy) / np.float32(size)
-                if self.style == "eval":
-                    position = np.clip(position, 0.0, 1.0).astype(np.float32)
-            return box, position, (x0, y0)
-        width, height = self.reference_size(rec)
-        sx, sy = size / width, size / height
-        box = clip_xywh_to_cxcywh(self._scale(rec.sate_bbox, sx, sy), size)
-        camera = self._camera_px(rec)
+            scale = size / self.crop_size
+            box = clip_xywh_to_cxcywh((box32 - np.array([x0, y0, 0.0, 0.0])) * scale, size)
+            if camera is not None:
+                camera = (camera - np.array([x0, y0], dtype=np.float32)) * np.float32(scale)
+            offset: tuple[int, int] | None = (x0, y0)
+        else:
+            width, height = self.reference_size(rec)
+            factors = np.array([size / width, size / height], dtype=np.float32)
+            box = clip_xywh_to_cxcywh(box32 * np.tile(factors, 2), size)
+            if camera is not None:
+                camera = camera * factors
+            offset = None
         if camera is None:
             position = np.zeros(2, dtype=np.float32)
         else:
-            position = self._scale(camera, sx, sy) / np.float32(size)
+            position = (camera / np.float32(size)).astype(np.float32)
             if self.style == "eval":
                 position = np.clip(position, 0.0, 1.0).astype(np.float32)
-        return box, position, None
+        return box, position, offset
 
     # ------------------------------------------------------------------ samples
     def _load(self, relative: str, expected: tuple[int, int] | None) -> np.ndarray:
@@ -384,6 +526,21 @@ class CMALocDataset(Dataset):
                 "when the dataset was validated"
             )
         return image
+
+    def _rotation(self, rec: CMALocRecord) -> torch.Tensor:
+        """``Rz(yaw) Ry(pitch) Rx(roll)`` of the record (angles resolved per style in ``_parse``).
+
+        ``eval`` (``build_gt_rotation_matrix``): a legacy yaw is converted to radians and rounded to
+        float32 before the matrix is built; without any yaw the matrix is the identity. ``crossview``:
+        the degrees as read (a missing yaw gives yaw 0 with the default pitch; ``has_rotation`` False).
+        """
+        if self.style == "eval":
+            if rec.yaw_deg is None:
+                return torch.eye(3, dtype=torch.float32)
+            if rec.legacy_yaw:
+                return rotation_from_radians(float(np.float32(np.deg2rad(rec.yaw_deg))), 0.0, 0.0)
+        yaw = rec.yaw_deg if rec.yaw_deg is not None else 0.0
+        return rotation_from_degrees(yaw, rec.pitch_deg, rec.roll_deg)
 
     def __getitem__(self, index: int) -> dict:
         rec = self.records[index]
@@ -411,7 +568,6 @@ class CMALocDataset(Dataset):
         reference = resize_rgb(reference, size, self.library)
         reference_mask = resize_mask(reference_mask, size)
 
-        yaw = rec.yaw_deg if rec.yaw_deg is not None else 0.0
         return {
             "query_image": image_to_tensor(resize_rgb(query, size, self.library)),
             "reference_image": image_to_tensor(reference),
@@ -421,8 +577,8 @@ class CMALocDataset(Dataset):
             "target_box": torch.from_numpy(target_box),
             "target_mask": mask_to_tensor(reference_mask),
             "camera_position": torch.from_numpy(np.asarray(position, dtype=np.float32)),
-            "rotation": rotation_from_degrees(yaw, rec.pitch_deg, rec.roll_deg),
-            "has_pose": torch.tensor(rec.camera_position is not None),
+            "rotation": self._rotation(rec),
+            "has_pose": torch.tensor(rec.camera_position is not None or self.missing_camera == "default_centre"),
             "has_rotation": torch.tensor(rec.yaw_deg is not None),
             "setup": rec.setup,
             "meta": {

@@ -18,7 +18,9 @@ and evaluation loaders are sharded by ``EvalShardSampler`` (each sample once, no
 Worker seeding: crop offsets use torch's RNG, which DataLoader seeds per worker from its generator
 (``seed``), and the prompt type is a hash of ``seed`` and the batch's sample ids, so both are
 reproducible and independent of the number of workers. All records are validated in ``setup``, in the
-main process, before any worker starts.
+main process, before any worker starts. Their images are checked once per file: ``prepare_data`` (local
+rank 0, before every rank's ``setup``) fills the image-check cache (``image_check_cache``, keyed by file
+size and mtime) that the ranks' datasets then read; later runs reuse it for unchanged files.
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
-from gageo.data.cmaloc import CMALocDataset
+from gageo.data.cmaloc import CMALocDataset, check_split_images
 from gageo.data.prompts import TrainingCollate, evaluation_collate
 from gageo.data.schema import PROMPT_TYPES
+from gageo.data.validation import open_store
 
 log = logging.getLogger(__name__)
 
@@ -127,12 +130,24 @@ class GeoLocDataModule(L.LightningDataModule):
             ``{"seen": "test", "unseen": "unseen_test"}``; one loader per (entry, setup present).
         setups: setups used everywhere (``d2s``, ``g2s``).
         train_samples_per_epoch: setup -> samples per epoch (weights of the mix); None = every record once.
-        style: ``eval`` | ``crossview`` (``CMALocDataset``); ``train_style`` overrides it for training.
+        style: ``eval`` | ``crossview`` (``CMALocDataset``), the test loaders' style; ``train_style``
+            and ``val_style`` override it for training and validation (default: ``style``). The
+            official recipe (``conf/data/*.yaml``): training and validation ``crossview`` (the
+            official ``CrossViewDataset``: training crops of ``sate``, validation the pre-cropped
+            ``crop_sate``, read with PIL, camera not clipped), paper test ``eval`` (``EvalDataset``).
+        missing_camera: ``default_centre`` | ``unsupervised`` | None (default: each loader's style's
+            official behaviour, ``crossview`` -> ``default_centre``, ``eval`` -> ``unsupervised``);
+            see ``CMALocDataset``. A value applies to every CMA-Loc loader.
         crop_size: raw-satellite window of the training crop (default: SynthCity's ``crop_size`` when
             ``synthcity`` is given, else S).
-        raw_satellite_size: raw satellite side (camera default in the crossview style; default:
+        raw_satellite_size: raw satellite side (its centre is the ``default_centre`` camera; default:
             SynthCity's ``raw_size`` when ``synthcity`` is given, else the official 1280).
-        on_bad_record: ``raise`` | ``skip``; image_check: ``decode`` | ``header`` | ``none``.
+        on_bad_record: ``raise`` | ``skip``; image_check: ``decode`` | ``header`` | ``none``
+            (``gageo.data.validation``; the ``cmaloc`` config uses ``header``).
+        image_check_cache: ``True`` (default: ``<root>/.gageo_cache/``, or the user cache when the root
+            is read-only) | a folder | ``False``: where image-check results persist, keyed by file size
+            and mtime; ``prepare_data`` fills it once (local rank 0), every rank's ``setup`` reads it.
+        image_check_threads: threads of the image check (default: usable CPUs, at most 8).
         fixed_prompt_type: train with one prompt type only (default: one drawn per batch).
         prompt_draw: ``step`` (official: the engine draws the type per step, the same on every rank) |
             ``batch`` (drawn in the collate from the batch's sample identities, per rank).
@@ -167,10 +182,14 @@ class GeoLocDataModule(L.LightningDataModule):
         train_samples_per_epoch: Mapping[str, int] | None = None,
         style: str = "eval",
         train_style: str | None = None,
+        val_style: str | None = None,
+        missing_camera: str | None = None,
         crop_size: int | None = None,
         raw_satellite_size: int | None = None,
         on_bad_record: str = "raise",
         image_check: str = "decode",
+        image_check_cache: bool | str | Path | None = True,
+        image_check_threads: int | None = None,
         box_tolerance: float = 0.1,
         fixed_prompt_type: str | None = None,
         prompt_draw: str = "step",
@@ -200,6 +219,8 @@ class GeoLocDataModule(L.LightningDataModule):
         self.train_samples_per_epoch = dict(train_samples_per_epoch) if train_samples_per_epoch else None
         self.style = style
         self.train_style = train_style or style
+        self.val_style = val_style or style
+        self.missing_camera = missing_camera
         self.synthcity = dict(synthcity) if synthcity is not None else None
         if self.synthcity is not None:
             # SynthCity's own sizes: the training window matches its crop_sate scale
@@ -212,6 +233,8 @@ class GeoLocDataModule(L.LightningDataModule):
         self.raw_satellite_size = int(raw_satellite_size) if raw_satellite_size is not None else 1280
         self.on_bad_record = on_bad_record
         self.image_check = image_check
+        self.image_check_cache = image_check_cache
+        self.image_check_threads = image_check_threads
         self.box_tolerance = float(box_tolerance)
         if fixed_prompt_type is not None and fixed_prompt_type not in PROMPT_TYPES:
             raise ValueError(f"fixed_prompt_type must be one of {PROMPT_TYPES}, got {fixed_prompt_type!r}")
@@ -234,11 +257,46 @@ class GeoLocDataModule(L.LightningDataModule):
 
     # ------------------------------------------------------------------ datasets
     def prepare_data(self) -> None:
-        """Generate (or reuse, by fingerprint) SynthCity at ``root`` when settings are given."""
+        """Generate (or reuse, by fingerprint) SynthCity at ``root`` when settings are given; then check
+        the images of the splits this run reads, once, into the image-check cache.
+
+        Lightning calls this on local rank 0 only while the other ranks wait, then ``setup`` on every
+        rank, whose datasets find each unchanged image in the cache and open none. Which splits: those of
+        the attached trainer's stage (all without a trainer). Nothing is checked when ``image_check`` is
+        ``none`` or ``image_check_cache`` is off (each rank then checks its own images in ``setup``).
+        """
         if self.synthcity is not None:
             from gageo.synthcity import ensure_dataset  # lazy: only SynthCity runs need the generator
 
             ensure_dataset(self.root, self.synthcity)
+        store = open_store(self.image_check_cache, self.root) if self.image_check != "none" else None
+        if store is None:
+            return
+        for split, mode in self._image_check_splits(self._trainer_stage()):
+            check_split_images(
+                self.root, split, image_check=mode, image_check_cache=store, image_check_threads=self.image_check_threads,
+            )
+
+    def _trainer_stage(self) -> str | None:
+        """``fit`` | ``validate`` | ``test`` | ``predict`` for the attached trainer's run, else None."""
+        state = getattr(getattr(self, "trainer", None), "state", None)
+        value = getattr(getattr(state, "fn", None), "value", None)
+        return value if value in ("fit", "validate", "test", "predict") else None
+
+    def _image_check_splits(self, stage: str | None) -> list[tuple[str, str]]:
+        """(split, check mode) of the CMA-Loc splits read in ``stage`` (all for None): those ``setup``
+        builds, plus for ``test`` the training split that ``mean_train_box`` reads with header checks."""
+        splits = []
+        if stage in (None, "fit"):
+            splits.append(self.train_split)
+        if stage in (None, "fit", "validate"):
+            splits.extend(self.val_splits.values())
+        if stage in (None, "test", "predict"):
+            splits.extend(self.test_splits.values())
+        pairs = [(split, self.image_check) for split in dict.fromkeys(splits)]
+        if stage == "test" and self.train_split not in splits:
+            pairs.append((self.train_split, "header"))
+        return pairs
 
     def _dataset(self, split: str, style: str, crop: str | None = None) -> CMALocDataset:
         return CMALocDataset(
@@ -249,15 +307,22 @@ class GeoLocDataModule(L.LightningDataModule):
             crop=crop,
             crop_size=self.crop_size,
             raw_satellite_size=self.raw_satellite_size,
+            missing_camera=self.missing_camera,
             on_bad_record=self.on_bad_record,
             image_check=self.image_check,
+            image_check_cache=self.image_check_cache,
+            image_check_threads=self.image_check_threads,
             box_tolerance=self.box_tolerance,
         )
 
-    def _per_setup(self, splits: Mapping[str, str]) -> dict[str, Dataset]:
+    def _per_setup(self, splits: Mapping[str, str], style: str | None = None) -> dict[str, Dataset]:
+        """One ``Subset`` per (split entry, setup); ``style`` default: ``val_style`` for ``val_splits``,
+        else ``style``."""
+        if style is None:
+            style = self.val_style if splits is self.val_splits else self.style
         loaders: dict[str, Dataset] = {}
         for name, split in splits.items():
-            dataset = self._dataset(split, self.style)
+            dataset = self._dataset(split, style)
             for setup in self.setups:
                 indices = dataset.indices_of_setup(setup)
                 if indices:
@@ -323,6 +388,8 @@ class GeoLocDataModule(L.LightningDataModule):
         return loaders
 
     def setup(self, stage: str | None = None) -> None:
+        # one shared in-memory copy of the image-check cache for the datasets built here (while referenced)
+        store = open_store(self.image_check_cache, self.root) if self.image_check != "none" else None
         if stage in (None, "fit") and self.train_dataset is None:
             self.train_dataset = self._dataset(self.train_split, self.train_style)
             pools = {s: self.train_dataset.indices_of_setup(s) for s in self.setups}
@@ -356,6 +423,7 @@ class GeoLocDataModule(L.LightningDataModule):
             self._test.update(self._triplets())
             self._test.update(self._cvogl())
             log.info("test loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._test.items()) or "none")
+        del store  # released: the datasets keep their records, not the cache
 
     @property
     def val_loader_names(self) -> list[str]:
@@ -387,7 +455,9 @@ class GeoLocDataModule(L.LightningDataModule):
                 dataset = CMALocDataset(
                     self.root, split=self.train_split, image_size=self.image_size, style=self.train_style,
                     crop_size=self.crop_size, raw_satellite_size=self.raw_satellite_size,
+                    missing_camera=self.missing_camera,
                     on_bad_record=self.on_bad_record, image_check="header" if self.image_check != "none" else "none",
+                    image_check_cache=self.image_check_cache, image_check_threads=self.image_check_threads,
                     box_tolerance=self.box_tolerance,
                 )
             indices = sorted(i for s in self.setups for i in dataset.indices_of_setup(s))

@@ -37,7 +37,8 @@ BATCH_KEYS: dict[str, tuple[str, object, str]] = {
     "target_mask": ("[B,1,S,S]", torch.float32, "reference object mask {0,1}"),
     "camera_position": ("[B,2]", torch.float32, "query camera in the reference, normalised (x, y)"),
     "rotation": ("[B,3,3]", torch.float32, "relative rotation Rz(yaw) Ry(pitch) Rx(roll)"),
-    "has_pose": ("[B]", torch.bool, "camera_position is ground truth (not a default)"),
+    "has_pose": ("[B]", torch.bool, "camera_position is supervised: a real camera, or the official default centre of a record "
+                             "without one (missing_camera=default_centre); False = the pose losses skip it"),
     "has_rotation": ("[B]", torch.bool, "rotation is ground truth"),
     "prompt_type": ("str", None, "prompt used for this batch in training: point | box | mask"),
     "setup": ("list[str] of B", None, "d2s | g2s | g2d per sample"),

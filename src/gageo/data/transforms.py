@@ -102,20 +102,32 @@ def mask_to_tensor(mask: np.ndarray) -> torch.Tensor:
     return torch.from_numpy((np.asarray(mask) > 0).astype(np.float32))[None]
 
 
-def clip_xywh_to_cxcywh(box_xywh: np.ndarray, size: int) -> np.ndarray:
-    """Clip a float32 pixel xywh box to ``[0, size]`` and return normalised cxcywh (float32).
+def _clip_interval(start: np.float32, extent: np.float32, size: int) -> tuple[float, float]:
+    """One axis of the official box clip: ``(lo, hi)`` as Python floats (float64) from float32 inputs."""
+    limit = float(size)
+    lo = min(max(float(start), 0.0), limit)  # a float32 value or a bound: exact in float64
+    hi = min(max(float(start + extent), 0.0), limit)  # the far edge is summed in float32
+    if hi <= lo:  # nothing left inside: a 1-px box around the (clamped) centre, built in float64
+        centre = min(max(float(start + np.float32(0.5) * extent), 0.0), float(size - 1))
+        lo, hi = max(0.0, centre - 0.5), min(limit, centre + 0.5)
+    return lo, hi
 
-    Official ``_clip_bbox_xywh`` + normalisation: all arithmetic in float32.
+
+def clip_xywh_to_cxcywh(box_xywh: np.ndarray, size: int) -> np.ndarray:
+    """Clip a pixel xywh box to ``[0, size]`` and return normalised cxcywh (float32).
+
+    The official ``CrossViewDataset`` steps, in their order and precision (``_clip_bbox_xywh`` then
+    ``_normalize_bbox``): the box is rounded to float32; each far edge ``x + w`` is a float32 sum; the
+    edges are clamped to ``[0, size]``; an axis with nothing left inside becomes a 1-px interval around
+    its float32 centre ``x + 0.5 w`` clamped to ``[0, size - 1]``; the widths ``x2 - x1`` are float64
+    differences rounded to float32; then ``cx = (x1 + w / 2) / size`` and ``w / size``, all float32.
     """
-    box = np.asarray(box_xywh, dtype=np.float32)
-    limit = np.float32(size)
-    x1 = max(box[0], np.float32(0.0))
-    y1 = max(box[1], np.float32(0.0))
-    x2 = min(box[0] + box[2], limit)
-    y2 = min(box[1] + box[3], limit)
-    width = x2 - x1
-    height = y2 - y1
-    return np.array([x1 + width / 2, y1 + height / 2, width, height], dtype=np.float32) / limit
+    x, y, w, h = np.asarray(box_xywh).astype(np.float32)[:4]
+    x1, x2 = _clip_interval(x, w, size)
+    y1, y2 = _clip_interval(y, h, size)
+    bx, by, bw, bh = np.array([x1, y1, x2 - x1, y2 - y1], dtype=np.float32)
+    limit, two = np.float32(size), np.float32(2)
+    return np.array([(bx + bw / two) / limit, (by + bh / two) / limit, bw / limit, bh / limit], dtype=np.float32)
 
 
 def xywh_to_xyxy(box_xywh: np.ndarray) -> np.ndarray:
@@ -134,16 +146,29 @@ def xyxy_to_cxcywh_normalised(box_xyxy: np.ndarray, size: int, clip: bool = True
     return np.array([xywh[0] + xywh[2] / 2, xywh[1] + xywh[3] / 2, xywh[2], xywh[3]], dtype=np.float32) / limit
 
 
+def rotation_from_radians(yaw: float, pitch: float, roll: float) -> torch.Tensor:
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` from radians, returned float32 ``[3, 3]``.
+
+    The closed-form entries are evaluated one by one in float64 (numpy ``cos`` / ``sin``, left-to-right
+    products, no fused multiply-add as a matrix product might use), then rounded to float32 once.
+    """
+    cz, sz = np.cos(np.float64(yaw)), np.sin(np.float64(yaw))
+    cy, sy = np.cos(np.float64(pitch)), np.sin(np.float64(pitch))
+    cx, sx = np.cos(np.float64(roll)), np.sin(np.float64(roll))
+    matrix = np.array(
+        [
+            [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+            [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+            [-sy, cy * sx, cy * cx],
+        ],
+        dtype=np.float32,
+    )
+    return torch.from_numpy(matrix)
+
+
 def rotation_from_degrees(yaw_deg: float, pitch_deg: float, roll_deg: float) -> torch.Tensor:
-    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` from degrees; built in float64, returned float32 ``[3, 3]``."""
-    yaw, pitch, roll = (math.radians(float(a)) for a in (yaw_deg, pitch_deg, roll_deg))
-    cz, sz = math.cos(yaw), math.sin(yaw)
-    cy, sy = math.cos(pitch), math.sin(pitch)
-    cx, sx = math.cos(roll), math.sin(roll)
-    rz = np.array([[cz, -sz, 0.0], [sz, cz, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]])
-    return torch.from_numpy((rz @ ry @ rx).astype(np.float32))
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` from degrees (``radians`` in float64), float32 ``[3, 3]``."""
+    return rotation_from_radians(*(math.radians(float(a)) for a in (yaw_deg, pitch_deg, roll_deg)))
 
 
 def filled_box_mask(box_xyxy: np.ndarray, width: int, height: int) -> np.ndarray:
