@@ -7,11 +7,15 @@ clear reason only where it is absent (set ``GAGEO_REFERENCE_DIR`` to point elsew
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+# Image-check caches of read-only dataset folders (the shared reference data) go to the user cache
+# folder; during tests that is a throw-away folder, never the user's ~/.cache.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="gageo-test-cache-")
 REFERENCE_DIR = Path(os.environ.get("GAGEO_REFERENCE_DIR", REPO_ROOT.parent / "shared" / "reference"))
 
 

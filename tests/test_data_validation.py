@@ -242,6 +242,20 @@ def test_damaged_png_met_at_load_time_is_a_named_error(fresh, style):
         ds[0]
 
 
+@pytest.mark.parametrize("style", ["crossview", "eval"])
+def test_cut_jpeg_met_at_load_time_is_a_named_error(fresh, style):
+    """OpenCV (eval style) decodes a JPEG cut short with a grey fill and a printed warning only; the reader
+    must refuse it as PIL (crossview style) does."""
+    jpg = write_cmaloc_folder(fresh.parent / f"jpg_{style}", records_per_split={"val": 2}, image_format="jpg", seed=4)
+    ds = CMALocDataset(jpg, split="val", image_size=56, image_check="none", style=style)
+    mono = _val_images(jpg)[0]
+    data = mono.read_bytes()
+    mono.write_bytes(data[: len(data) * 2 // 3])
+    index = next(i for i, r in enumerate(ds.records) if Path(r.query_file).name == mono.name)
+    with pytest.raises(DataError, match=r"cannot decode image .*" + mono.name):
+        ds[index]
+
+
 def test_cache_hit_on_a_second_construction_opens_no_image(fresh, monkeypatch):
     first = CMALocDataset(fresh, split="val", image_size=56, image_check="header")
     cache_file = fresh / ".gageo_cache" / "image_check.json"

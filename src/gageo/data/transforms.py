@@ -12,6 +12,7 @@ the offending file named, never an opaque library trace.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from pathlib import Path
 
@@ -40,6 +41,17 @@ def read_image_size(path: Path) -> tuple[int, int]:
         raise DataError(f"cannot decode image {path}: {exc}") from exc
 
 
+def jpeg_is_truncated(path: Path, tail_bytes: int = 4096) -> bool:
+    """True for a JPEG file whose last ``tail_bytes`` hold no end-of-image marker (FFD9): a file cut short.
+    False for any other file."""
+    with open(path, "rb") as fh:
+        if fh.read(2) != b"\xff\xd8":
+            return False
+        end = fh.seek(0, os.SEEK_END)
+        fh.seek(max(0, end - tail_bytes))
+        return b"\xff\xd9" not in fh.read()
+
+
 def load_rgb(path: Path, library: str = "cv2") -> np.ndarray:
     """Decode an image file to uint8 RGB ``[H, W, 3]`` with PIL or OpenCV (the official readers)."""
     path = Path(path)
@@ -52,10 +64,13 @@ def load_rgb(path: Path, library: str = "cv2") -> np.ndarray:
         except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
             raise DataError(f"cannot decode image {path}: {exc}") from exc
     if library == "cv2":
-        # cv2.imread returns None on a bad file instead of raising.
+        # cv2.imread returns None on a bad file instead of raising, and decodes a JPEG cut short with a
+        # grey fill and only a printed warning: refuse that one here.
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise DataError(f"cannot decode image {path} (OpenCV returned no data)")
+        if jpeg_is_truncated(path):
+            raise DataError(f"cannot decode image {path}: JPEG file is truncated (no end-of-image marker)")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     raise ValueError(f"resize library must be one of {RESIZE_LIBRARIES}, got {library!r}")
 
