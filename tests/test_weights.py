@@ -676,3 +676,27 @@ def test_engine_loader_names_exist():
     for name in ("load_gageo_checkpoint", "load_backbone_weights", "load_encoder_weights",
                  "load_sam2_prompt_encoder_weights"):
         assert callable(getattr(weights, name)) and name in weights.__all__
+
+
+def test_convert_command_takes_the_task_token_split(tmp_path, capsys):
+    torch.manual_seed(0)
+    state = tiny_gageo(3, 1).state_dict()
+    src = tmp_path / "official" / "pytorch_model"
+    src.mkdir(parents=True)
+    torch.save({"module": state}, src / "mp_rank_00_model_states.pt")  # no config.yaml beside it
+
+    assert convert.main([str(src), str(tmp_path / "unsplit")]) == 1  # 4 task tokens: the split is needed
+    assert "4 task tokens" in capsys.readouterr().err
+    assert convert.main([str(src), str(tmp_path / "misfit"), "--num-object-tokens", "2",
+                         "--num-position-tokens", "1"]) == 1  # 2 + 1 != 4
+    assert "does not fit the weights" in capsys.readouterr().err
+
+    for flags, name in ((["--num-object-tokens", "3"], "objects"), (["--num-position-tokens", "1"], "positions"),
+                        (["--num-object-tokens", "3", "--num-position-tokens", "1"], "both")):
+        dst = tmp_path / name
+        assert convert.main([str(src), str(dst), *flags]) == 0, flags  # with the strict meta-device check
+        written = json.loads((dst / "gageo_config.json").read_text())
+        assert written["task_tokens"] == {"num_object_tokens": 3, "num_position_tokens": 1, "from": "given"}
+        kwargs = written["gageo_kwargs"]
+        assert (kwargs["num_object_tokens"], kwargs["num_position_tokens"]) == (3, 1)
+        assert set(load_file(str(dst / "model.safetensors"))) == set(state)

@@ -266,7 +266,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
 def _best_checkpoint(trainer: pl.Trainer) -> str | None:
     cb = trainer.checkpoint_callback
     best = getattr(cb, "best_model_path", "") if cb is not None else ""
-    if best and Path(best).is_file():
+    if best and Path(best).exists():  # a file, or a folder of shards (DeepSpeed)
         return best
     log.warning("no best checkpoint was written (no checkpoint callback or no validation); "
                 "testing the current weights")

@@ -61,6 +61,10 @@ QUIRKS: dict[str, str] = {
 _NEW_TOKEN_KEYS = ("learnable_queries", "register_token", "camera_token", "intermediate_projs", "encoder_proj",
                    "prompt_proj", "sparse_proj", "dense_proj", "pose_embed", "intrinsics_embed", "depth_embed")
 
+# Floating inputs cast to the weights' dtype at the top of ``forward`` (besides ``encoder_features``).
+_FLOAT_INPUTS = ("query_image", "reference_image", "prompt_point", "prompt_box", "prompt_mask",
+                 "contrastive_query_mask", "contrastive_reference_mask")
+
 
 def prompt_coords(kind: str, prompt: Tensor, image_size: int, official: bool = True) -> Tensor:
     """Normalised (x, y) [B,2,2] of the two sparse prompt tokens, in float32.
@@ -138,6 +142,14 @@ class GAGeo(nn.Module):
     ``aux_outputs`` (when ``return_aux``; default ``self.training``): list in increasing layer of dicts
     ``{layer, pred_boxes, class_logits, bbox_scores, mask_logits, iou_pred}``, all but the last supervised
     layer also with ``heatmap_logits``, ``heatmap``, ``position``, ``rotation_matrix``, ``yaw``, ``pitch``, ``roll``.
+
+    Weight dtype: the network also runs with its weights cast to bf16 (DeepSpeed's bf16 mode, the official
+    multi-GPU recipe; no autocast). As the official forward does, every floating input (images, prompts,
+    masks, contrastive masks, cached encoder features) is cast to the weights' dtype (:attr:`weight_dtype`)
+    first, so fp32 inputs work; internal tensors follow the dtype of what they meet. Outputs are then in the
+    weights' dtype except where the computation is float32 on purpose: ``pred_boxes`` (sigmoid in float32),
+    ``position`` (bf16 probabilities times a float32 soft-argmax axis, as the official head) and
+    ``rotation_matrix`` / Euler angles (SVD in float32). With float32 weights nothing is cast.
     """
 
     def __init__(
@@ -235,12 +247,34 @@ class GAGeo(nn.Module):
         self.inter_mask_heads = nn.ModuleDict({str(layer): MaskHead(feature_dim, head_dim) for layer in layers})
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def weight_dtype(self) -> torch.dtype:
+        """dtype of the network's weights (float32; bf16 once cast, e.g. by DeepSpeed's bf16 mode)."""
+        return self.backbone.final_proj.weight.dtype
+
+    def _to_weight_dtype(self, value: Any) -> Any:
+        dtype = self.weight_dtype
+        if isinstance(value, Tensor) and value.is_floating_point() and value.dtype != dtype:
+            return value.to(dtype)
+        return value
+
+    def cast_inputs(self, inputs: dict) -> dict:
+        """A copy of ``inputs`` with every floating input tensor (and the cached encoder features) in
+        :attr:`weight_dtype`; the official forward does the same with its ``image_mean`` dtype."""
+        out = dict(inputs)
+        for key in _FLOAT_INPUTS:
+            if key in out:
+                out[key] = self._to_weight_dtype(out[key])
+        if isinstance(out.get("encoder_features"), dict):
+            out["encoder_features"] = {k: self._to_weight_dtype(v) for k, v in out["encoder_features"].items()}
+        return out
+
     def encode(self, query_image: Tensor, reference_image: Tensor) -> dict[str, Tensor]:
         """Encoder patch tokens of both views (no autograd when the encoder is frozen); reusable as
         ``inputs["encoder_features"]`` across prompt types on the same pairs."""
         self._check_image(query_image, "query_image")
         self._check_image(reference_image, "reference_image")
-        return self.backbone.encode(reference_image, query_image)
+        return self.backbone.encode(self._to_weight_dtype(reference_image), self._to_weight_dtype(query_image))
 
     def _check_image(self, image: Tensor, name: str) -> None:
         if not isinstance(image, Tensor) or image.ndim != 4 or image.shape[1] != 3:
@@ -312,6 +346,7 @@ class GAGeo(nn.Module):
     # ------------------------------------------------------------------ forward
     def forward(self, inputs: dict, return_aux: bool | None = None) -> dict:
         return_aux = self.training if return_aux is None else return_aux
+        inputs = self.cast_inputs(inputs)
         features = inputs.get("encoder_features")
         if features is None:
             features = self.encode(inputs["query_image"], inputs["reference_image"])

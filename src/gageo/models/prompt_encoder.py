@@ -46,7 +46,9 @@ class PositionEmbeddingRandom(nn.Module):
         """Encode pixel coords [B,N,2] (x, y) of an image of size (H, W) -> [B,N,2*num_pos_feats]."""
         x = coords[..., 0] / image_size[1]
         y = coords[..., 1] / image_size[0]
-        return self._encode(torch.stack((x, y), dim=-1).float())
+        # normalised in float32, encoded in the Gaussian matrix's dtype (bf16 under DeepSpeed), as SAM2
+        matrix = self.positional_encoding_gaussian_matrix
+        return self._encode(torch.stack((x, y), dim=-1).float().to(matrix.dtype))
 
 
 class PromptEncoder(nn.Module):
@@ -117,8 +119,9 @@ class PromptEncoder(nn.Module):
         return emb.reshape(boxes_xywh.shape[0], -1, emb.shape[-1])
 
     def embed_masks(self, masks: Tensor) -> Tensor:
-        """Mask [B,1,H,W] -> SAM-width dense embedding [B,E_sam,P,P] (before ``dense_proj``)."""
-        return self.mask_downscaling(self.resize_mask(masks))
+        """Mask [B,1,H,W] -> SAM-width dense embedding [B,E_sam,P,P] (before ``dense_proj``); the resize
+        in float32, the convolutions in their weights' dtype."""
+        return self.mask_downscaling(self.resize_mask(masks).to(self.mask_downscaling[0].weight.dtype))
 
     def resize_mask(self, masks: Tensor) -> Tensor:
         if masks.ndim != 4 or masks.shape[1] != 1:
@@ -142,7 +145,8 @@ class PromptEncoder(nn.Module):
             raise ValueError("PromptEncoder needs at least one of points, boxes, masks")
         batch = given[0].shape[0]
         ref = given[0]
-        sparse = ref.new_zeros(batch, 0, self.inner_dim, dtype=torch.float32)
+        dtype = self.no_mask_embed.weight.dtype  # the SAM parts' dtype (bf16 weights under DeepSpeed)
+        sparse = ref.new_zeros(batch, 0, self.inner_dim, dtype=dtype)
         if points is not None:
             coords, labels = points
             sparse = torch.cat([sparse, self._embed_points(coords, labels, pad=boxes is None)], dim=1)
@@ -152,4 +156,8 @@ class PromptEncoder(nn.Module):
             dense = self.embed_masks(masks)
         else:
             dense = self.no_mask_embed.weight.reshape(1, -1, 1, 1).expand(batch, -1, *self.image_embedding_size)
-        return self.sparse_proj(sparse), self.dense_proj(dense)
+        # the projections get their weights' dtype (a float32 Gaussian-matrix buffer beside bf16 weights
+        # promotes the tokens to float32); with float32 weights nothing is cast
+        sparse_dtype = next(self.sparse_proj.parameters(), self.no_mask_embed.weight).dtype
+        dense_dtype = next(self.dense_proj.parameters(), self.no_mask_embed.weight).dtype
+        return self.sparse_proj(sparse.to(sparse_dtype)), self.dense_proj(dense.to(dense_dtype))

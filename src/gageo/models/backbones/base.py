@@ -171,6 +171,9 @@ class GeoBackbone(nn.Module):
         b = reference_image.shape[0]
         images = torch.cat([reference_image, query_image], dim=0).to(self.image_mean.dtype)
         images = (images - self.image_mean) / self.image_std
+        # bf16 weights with float32 buffers (a DeepSpeed that casts parameters only): run the encoder in
+        # the weights' dtype; a no-op when buffers and weights agree
+        images = images.to(self.encoder.patch_embed.proj.weight.dtype)
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.freeze_encoder):
             tokens = self.encoder(images)
         return {"reference_tokens": tokens[:b], "query_tokens": tokens[b:]}

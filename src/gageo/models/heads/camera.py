@@ -95,9 +95,10 @@ class CameraRegressor(nn.Module):
         for block in self.res_conv:
             tokens = block(tokens)
         feat = self.more_mlps(tokens.mean(dim=1))
-        # the pose regression and SVD run in float32 with autocast off, as in π³
+        # the pose regression runs with autocast off (in float32 with float32 weights, as in π³; in the
+        # weights' dtype when they are bf16, as the official head under DeepSpeed), the SVD in float32
         with _no_autocast(feat):
-            feat = feat.float()
+            feat = feat.to(self.fc_rot.weight.dtype)
             translation = self.fc_t(feat)
             rotation = svd_orthogonalize(self.fc_rot(feat).reshape(-1, 3, 3))
         return rotation, translation

@@ -72,7 +72,7 @@ class ContrastiveHead(nn.Module):
         with torch.no_grad():
             k = F.normalize(self.encoder_k(masked_average_pool(query_features.detach(), query_mask)), dim=1)
         positive = (q * k).sum(dim=1, keepdim=True)
-        negative = q @ self.queue.clone().detach()
+        negative = q @ self.queue.clone().detach().to(q.dtype)  # a float32 queue beside bf16 weights
         logits = torch.cat([positive, negative], dim=1) / self.temperature
         loss = F.cross_entropy(logits, torch.zeros(q.shape[0], dtype=torch.long, device=q.device))
         if update:

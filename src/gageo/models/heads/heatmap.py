@@ -2,7 +2,7 @@
 
 ``forward(position_tokens [B,Qh,D], reference_features [B,P²,D], output_size S) ->
 {"heatmap_logits" [B,P,P] (raw, supervised), "heatmap" [B,S,S] (softmax over all S² pixels of the logits
-upsampled bilinearly with align_corners=True), "position" [B,2] soft-argmax (x, y) in [0,1]}``.
+upsampled bilinearly with align_corners=True), "position" [B,2] soft-argmax (x, y) in [0,1], float32 also for bf16 weights}``.
 The query is the mean of the Qh position tokens; ``query_to_weight`` gives softmax weights over the (single,
 averaged) query, which are exactly 1; it is kept because the official checkpoint has it.
 """
@@ -30,7 +30,9 @@ class HeatmapHead(nn.Module):
         logits = logits.reshape(b, grid, grid)
         up = F.interpolate(logits[:, None], size=(output_size, output_size), mode="bilinear", align_corners=True)
         prob = torch.softmax(up.reshape(b, -1), dim=-1).reshape(b, output_size, output_size)
-        axis = torch.linspace(0, 1, output_size, device=prob.device, dtype=prob.dtype)
+        # the soft-argmax axis stays float32 (as the official head): bf16 probabilities (bf16 weights) times
+        # it give a float32 position, where a bf16 axis would sit on 2^-8 steps (2 px at 518)
+        axis = torch.linspace(0, 1, output_size, device=prob.device, dtype=torch.float32)
         x = (prob * axis[None, None, :]).sum(dim=(1, 2))
         y = (prob * axis[None, :, None]).sum(dim=(1, 2))
         return {"heatmap_logits": logits, "heatmap": prob, "position": torch.stack((x, y), dim=-1)}

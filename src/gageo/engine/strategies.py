@@ -1,0 +1,47 @@
+"""Lightning strategies of our own: one, for rehearsing the DeepSpeed recipe on CPU processes.
+
+``CPUDeepSpeedStrategy`` is Lightning's ``DeepSpeedStrategy`` (the ``trainer=deepspeed`` recipe: ZeRO-2, bf16
+weights) made to run on CPU processes talking gloo, so that the whole DeepSpeed path (engine set-up, bf16
+forward / backward, ZeRO-2 gradient partitioning and step, checkpoint folders, the fp32 test phase) can be
+rehearsed on a machine without GPUs. It is **not a production path**: DeepSpeed's CPU accelerator is slow and
+Lightning supports DeepSpeed on CUDA only; real runs use ``lightning.pytorch.strategies.DeepSpeedStrategy``
+as ``conf/trainer/deepspeed.yaml`` does. Use it only by overriding the target of that config, e.g.::
+
+    DS_ACCELERATOR=cpu python src/train.py scale=paper trainer=deepspeed trainer.accelerator=cpu \\
+        trainer.devices=2 trainer.strategy._target_=gageo.engine.strategies.CPUDeepSpeedStrategy \\
+        +trainer.strategy.process_group_backend=gloo
+
+``DS_ACCELERATOR=cpu`` makes DeepSpeed pick its CPU accelerator (without it DeepSpeed looks for CUDA);
+DeepSpeed's communication then falls back to torch.distributed with gloo. Importing this module does not
+import ``deepspeed`` (Lightning's ``DeepSpeedStrategy`` imports it lazily); building the strategy needs it.
+"""
+
+from __future__ import annotations
+
+import torch
+from lightning.fabric.utilities.seed import reset_seed
+from lightning.pytorch.strategies import DDPStrategy, DeepSpeedStrategy
+
+__all__ = ["CPUDeepSpeedStrategy"]
+
+
+class CPUDeepSpeedStrategy(DeepSpeedStrategy):
+    """``DeepSpeedStrategy`` on CPU processes (rehearsals only); three overrides, nothing else."""
+
+    def setup_environment(self) -> None:
+        # DeepSpeedStrategy.setup_environment refuses every accelerator but CUDA and then runs the DDP
+        # set-up (accelerator, launcher, process group); run that set-up without the CUDA check
+        DDPStrategy.setup_environment(self)
+
+    def setup_distributed(self) -> None:
+        # DeepSpeedStrategy.setup_distributed less its first line, _validate_device_index_selection, which
+        # compares each device's index with its local rank (CPU devices have no index)
+        reset_seed()
+        self.set_world_ranks()
+        self._init_deepspeed_distributed()
+
+    @property
+    def root_device(self) -> torch.device:
+        # deepspeed.initialize gets args.device_rank = root_device.index and needs an integer there; the CPU
+        # device has none (torch.device("cpu").index is None), so give every rank cpu:0
+        return torch.device("cpu", 0)
