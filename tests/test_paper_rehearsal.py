@@ -27,10 +27,17 @@ import torch
 import yaml
 
 from gageo.engine.validation import cpu_supports_bf16
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from gageo.utils.testing import (
+    REHEARSAL_ACCUMULATION,
+    REHEARSAL_BATCHES_PER_EPOCH,
+    REHEARSAL_EPOCHS,
+    paper_rehearsal_overrides,
+    paper_result_keys,
+    tiny_dataset,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-BATCHES_PER_EPOCH, ACCUMULATION, EPOCHS = 8, 4, 2
+BATCHES_PER_EPOCH, ACCUMULATION, EPOCHS = REHEARSAL_BATCHES_PER_EPOCH, REHEARSAL_ACCUMULATION, REHEARSAL_EPOCHS
 
 
 @pytest.fixture(scope="module")
@@ -41,15 +48,7 @@ def rehearsal(tmp_path_factory):
         pytest.skip(reason="this CPU has no native bf16 support (the paper recipe trains in bf16-mixed)")
     data_root = tiny_dataset(tmp_path_factory.mktemp("synthcity_tiny"))
     run_dir = tmp_path_factory.mktemp("paper_rehearsal")
-    data = [o for o in tiny_overrides(data_root, batch_size=3)
-            if o.startswith(("data.root", "+data.synthcity", "data.train_samples_per_epoch"))]
-    overrides = [
-        "scale=paper", "size=tiny", "data=synthcity", *data, "data.image_size=112", "data.num_workers=0",
-        "trainer.accelerator=cpu", "trainer.devices=2", f"trainer.max_epochs={EPOCHS}",
-        f"+trainer.limit_train_batches={BATCHES_PER_EPOCH}", "+trainer.limit_val_batches=2",
-        "model.scheduler.warmup_epochs=1", "trainer.log_every_n_steps=1", "print_config=false",
-        f"hydra.run.dir={run_dir}",
-    ]
+    overrides = paper_rehearsal_overrides(data_root, run_dir)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src")}
     proc = subprocess.run([sys.executable, str(REPO / "src" / "train.py"), *overrides], env=env, cwd=REPO,
                           capture_output=True, text=True, timeout=900)
@@ -126,11 +125,7 @@ def test_fp32_test_phase_writes_every_table(rehearsal):
     log = proc.stdout + proc.stderr + "".join(p.read_text() for p in run_dir.glob("*.log"))
     assert "test forward: autocast=False, weights float32, boxes float32 (test_precision=32-true)" in log
     rows = json.loads((run_dir / "results.json").read_text())["rows"]
-    keys = {(r["model"], r["split"], r["setup"], r["prompt"]) for r in rows}
-    expected = {("GAGeo", split, setup, prompt) for split in ("seen", "unseen") for setup in ("d2s", "g2s")
-                for prompt in ("point", "box", "mask")}
-    expected |= {("mean-box", split, setup, "-") for split in ("seen", "unseen") for setup in ("d2s", "g2s")}
-    assert keys == expected
+    assert {(r["model"], r["split"], r["setup"], r["prompt"]) for r in rows} == paper_result_keys()
     for row in rows:
         assert row["metrics"]["count"] > 0 and all(math.isfinite(v) for k, v in row["metrics"].items()
                                                    if k in ("acc50", "macc", "mask_miou", "box_miou"))

@@ -31,10 +31,17 @@ import torch
 import yaml
 
 from gageo.engine.validation import cpu_supports_bf16
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from gageo.utils.testing import (
+    REHEARSAL_ACCUMULATION,
+    REHEARSAL_BATCHES_PER_EPOCH,
+    REHEARSAL_EPOCHS,
+    paper_rehearsal_overrides,
+    paper_result_keys,
+    tiny_dataset,
+)
 
 REPO = Path(__file__).resolve().parents[1]
-BATCHES_PER_EPOCH, ACCUMULATION, EPOCHS = 8, 4, 2
+BATCHES_PER_EPOCH, ACCUMULATION, EPOCHS = REHEARSAL_BATCHES_PER_EPOCH, REHEARSAL_ACCUMULATION, REHEARSAL_EPOCHS
 STRATEGY = "gageo.engine.strategies.CPUDeepSpeedStrategy"
 
 
@@ -48,13 +55,8 @@ def rehearsal(tmp_path_factory):
         pytest.skip(reason="this CPU has no native bf16 support (the DeepSpeed recipe trains bf16 weights)")
     data_root = tiny_dataset(tmp_path_factory.mktemp("synthcity_tiny"))
     run_dir = tmp_path_factory.mktemp("paper_rehearsal_deepspeed")
-    data = [o for o in tiny_overrides(data_root, batch_size=3)
-            if o.startswith(("data.root", "+data.synthcity", "data.train_samples_per_epoch"))]
     overrides = [
-        "scale=paper", "trainer=deepspeed", "size=tiny", "data=synthcity", *data, "data.image_size=112",
-        "data.num_workers=0", f"trainer.max_epochs={EPOCHS}", f"+trainer.limit_train_batches={BATCHES_PER_EPOCH}",
-        "+trainer.limit_val_batches=2", "model.scheduler.warmup_epochs=1", "trainer.log_every_n_steps=1",
-        "print_config=false", f"hydra.run.dir={run_dir}",
+        *paper_rehearsal_overrides(data_root, run_dir), "trainer=deepspeed",
         # the CPU shims, nothing else
         "trainer.accelerator=cpu", "trainer.devices=2", f"trainer.strategy._target_={STRATEGY}",
         "+trainer.strategy.process_group_backend=gloo",
@@ -160,11 +162,7 @@ def test_fp32_test_phase_on_the_best_folder_writes_every_table(rehearsal):
     assert "test phase: casting the network from ['torch.bfloat16'] to float32 (test_precision=32-true)" in log
     assert "test forward: autocast=False, weights float32, boxes float32 (test_precision=32-true)" in log
     rows = json.loads((run_dir / "results.json").read_text())["rows"]
-    keys = {(r["model"], r["split"], r["setup"], r["prompt"]) for r in rows}
-    expected = {("GAGeo", split, setup, prompt) for split in ("seen", "unseen") for setup in ("d2s", "g2s")
-                for prompt in ("point", "box", "mask")}
-    expected |= {("mean-box", split, setup, "-") for split in ("seen", "unseen") for setup in ("d2s", "g2s")}
-    assert keys == expected
+    assert {(r["model"], r["split"], r["setup"], r["prompt"]) for r in rows} == paper_result_keys()
     for row in rows:
         assert row["metrics"]["count"] > 0 and all(math.isfinite(v) for k, v in row["metrics"].items()
                                                    if k in ("acc50", "macc", "mask_miou", "box_miou"))
@@ -172,3 +170,31 @@ def test_fp32_test_phase_on_the_best_folder_writes_every_table(rehearsal):
         assert (run_dir / name).stat().st_size > 0
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert math.isfinite(metrics["train/loss_epoch"]) and metrics["train/nonfinite_steps"] == 0
+
+
+def test_converted_best_folder_evaluates_in_float32(rehearsal, tmp_path):
+    """The README's route to the paper's numbers from a DeepSpeed run: convert the best folder to one
+    file (fp32 master weights) and evaluate it with ``src/eval.py``, which reads float32 data."""
+    from lightning.pytorch.utilities.deepspeed import convert_zero_checkpoint_to_fp32_state_dict
+
+    _, run_dir = rehearsal
+    best = next((run_dir / "checkpoints").glob("best_*.ckpt"))
+    converted = tmp_path / "best_fp32.ckpt"
+    convert_zero_checkpoint_to_fp32_state_dict(str(best), str(converted))
+    state = torch.load(converted, map_location="cpu", weights_only=True)["state_dict"]
+    assert state["net.bbox_head.class_embed.weight"].dtype == torch.float32  # the fp32 master copy
+    data_root = yaml.safe_load((run_dir / "config_resolved.yaml").read_text())["data"]["root"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src")}
+    out_dir = tmp_path / "eval"
+    proc = subprocess.run([sys.executable, str(REPO / "src" / "eval.py"), f"ckpt_path={converted}",
+                           f"data.root={data_root}", "trainer=cpu", "callbacks=none", "logger=none",
+                           "+trainer.enable_progress_bar=false", f"hydra.run.dir={out_dir}"],
+                          env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+    log = proc.stdout + proc.stderr
+    assert proc.returncode == 0, log[-4000:]
+    assert "test forward: autocast=False, weights float32, boxes float32 (test_precision=32-true)" in log
+    rows = json.loads((out_dir / "results.json").read_text())["rows"]
+    assert {(r["model"], r["split"], r["setup"], r["prompt"]) for r in rows} == paper_result_keys()
+    in_run = {(r["split"], r["setup"], r["prompt"]): r["metrics"]["count"]
+              for r in json.loads((run_dir / "results.json").read_text())["rows"]}
+    assert {(r["split"], r["setup"], r["prompt"]): r["metrics"]["count"] for r in rows} == in_run

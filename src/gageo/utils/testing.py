@@ -34,3 +34,29 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+# ----------------------------------------------------------------------------------- paper rehearsals
+REHEARSAL_BATCHES_PER_EPOCH, REHEARSAL_ACCUMULATION, REHEARSAL_EPOCHS = 8, 4, 2
+
+
+def paper_rehearsal_overrides(data_root: str | Path, run_dir: str | Path) -> list[str]:
+    """``scale=paper`` shrunk to what this machine runs: the tiny network on the tiny SynthCity at 112 px
+    with no loader workers, 2 CPU processes, 8 batches per epoch, 2 epochs with 1 of warm-up (the paper's
+    5 of 30, shrunk with them), an LR log every step. Everything else stays the paper's recipe."""
+    data = [o for o in tiny_overrides(data_root, batch_size=3)
+            if o.startswith(("data.root", "+data.synthcity", "data.train_samples_per_epoch"))]
+    return [
+        "scale=paper", "size=tiny", "data=synthcity", *data, "data.image_size=112", "data.num_workers=0",
+        "trainer.accelerator=cpu", "trainer.devices=2", f"trainer.max_epochs={REHEARSAL_EPOCHS}",
+        f"+trainer.limit_train_batches={REHEARSAL_BATCHES_PER_EPOCH}", "+trainer.limit_val_batches=2",
+        "model.scheduler.warmup_epochs=1", "trainer.log_every_n_steps=1", "print_config=false",
+        f"hydra.run.dir={Path(run_dir).as_posix()}",
+    ]
+
+
+def paper_result_keys() -> set[tuple[str, str, str, str]]:
+    """(model, split, setup, prompt) of every row the paper's test phase writes."""
+    splits, setups = ("seen", "unseen"), ("d2s", "g2s")
+    keys = {("GAGeo", split, setup, prompt) for split in splits for setup in setups for prompt in ("point", "box", "mask")}
+    return keys | {("mean-box", split, setup, "-") for split in splits for setup in setups}
