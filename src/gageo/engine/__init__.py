@@ -1,7 +1,8 @@
 """The engine: Lightning wiring of the pure parts. ``lit_module`` (``GAGeoLitModule``), ``run`` (the
 ``train`` / ``evaluate`` jobs behind ``src/train.py`` / ``src/eval.py``, ``load_model``), ``validation``
 (start-up config checks), ``resumable`` (exact mid-epoch resume of the data stream), ``checkpoint_io``
-(atomic checkpoint writes), ``tables`` (results files) and ``report`` (sweep tables and figure).
+(atomic checkpoint writes), ``strategies`` (a CPU DeepSpeed strategy for rehearsing the official
+recipe), ``tables`` (results files) and ``report`` (sweep tables and figure).
 Names are imported lazily so that ``import gageo.engine`` stays cheap."""
 
 from __future__ import annotations

@@ -905,7 +905,8 @@ def _task_token_split(
             f"fit the same weights{silent}). Give the split: num_object_tokens=Qb and num_position_tokens=Qh "
             "(python: infer_gageo_settings / convert_gageo_checkpoint(..., num_object_tokens=Qb, "
             "num_position_tokens=Qh) or load_network(path, {'num_object_tokens': Qb, "
-            "'num_position_tokens': Qh}); predict: +net.num_object_tokens=Qb +net.num_position_tokens=Qh), "
+            "'num_position_tokens': Qh}); predict: +net.num_object_tokens=Qb +net.num_position_tokens=Qh; "
+            "python -m gageo.models.convert SRC DST --num-object-tokens Qb --num-position-tokens Qh), "
             f"or put the training run's {OFFICIAL_RUN_CONFIG_NAME} (official train.py writes it to its "
             "output_dir) beside the checkpoint"
         )
