@@ -31,12 +31,16 @@ def _head(all_gather: bool) -> ContrastiveHead:
     return ContrastiveHead(DIM, PROJ, QUEUE, momentum=0.9, all_gather=all_gather)
 
 
-def _worker(rank: int, world: int, port: int, out_dir: str, all_gather: bool) -> None:
+def _worker(rank: int, world: int, port: int, out_dir: str, all_gather: bool, evaluation: bool = False) -> None:
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:
         head = _head(all_gather)
-        head(*_inputs(rank))
+        inputs = _inputs(rank)
+        if evaluation:  # unpadded evaluation shards: rank 1 gets a smaller last batch
+            head.eval()
+            inputs = tuple(x[: BATCH - rank] for x in inputs)
+        head(*inputs)
         torch.save({"queue": head.queue.clone(), "ptr": int(head.queue_ptr)}, Path(out_dir) / f"rank{rank}.pt")
     finally:
         dist.destroy_process_group()
@@ -70,3 +74,16 @@ def test_moco_queue_per_process_or_all_gathered(tmp_path, all_gather):
             torch.testing.assert_close(state["queue"][:, BATCH:], initial[:, BATCH:], rtol=0, atol=0)
     if all_gather:
         assert torch.equal(saved[0]["queue"], saved[1]["queue"])
+
+
+def test_evaluation_enqueues_local_keys_even_with_all_gather(tmp_path):
+    """Evaluation shards are unpadded, so ranks may hold batches of different sizes: an all-gather there
+    would fail (gloo) or hang (NCCL). In eval mode each rank enqueues its own keys."""
+    if not dist.is_available() or not dist.is_gloo_available():
+        pytest.skip(reason="torch.distributed with gloo is not available")
+    mp.spawn(_worker, args=(2, free_port(), str(tmp_path), True, True), nprocs=2, join=True)
+    for rank in (0, 1):
+        state = torch.load(tmp_path / f"rank{rank}.pt")
+        assert state["ptr"] == BATCH - rank
+        torch.testing.assert_close(state["queue"][:, :BATCH - rank], _keys_alone(rank)[:, :BATCH - rank],
+                                   rtol=0, atol=1e-6)

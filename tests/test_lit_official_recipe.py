@@ -181,3 +181,46 @@ def test_schedule_length_uses_the_official_floor(data_root, tmp_path):
     assert lengths[False] == (6, 3, 6, True)
     official = WarmupCosine(2, 4, clamp=False)
     assert official(4) == pytest.approx(0.0, abs=1e-12) and official(5) == pytest.approx(0.5)  # rises again
+
+
+def test_each_rank_resumes_with_its_own_moco_queue(caplog):
+    """Under DDP the queues differ per rank; the checkpoint keeps all of them and each rank takes its own
+    back (the state dict alone holds rank 0's)."""
+    from gageo.engine.lit_module import MOCO_PER_RANK_KEY
+    from gageo.losses import GAGeoCriterion
+    from gageo.metrics import GeoLocMetrics
+    from gageo.models import build_gageo
+
+    torch.manual_seed(0)
+    model = GAGeoLitModule(build_gageo("tiny", image_size=56, contrastive_queue_size=16), GAGeoCriterion(),
+                           lambda: GeoLocMetrics(image_size=56))
+    head = model.net.contrastive_head
+    per_rank = {"queue": torch.randn(2, *head.queue.shape), "queue_ptr": torch.tensor([[3], [7]])}
+    model.on_load_checkpoint({MOCO_PER_RANK_KEY: per_rank})
+    assert model._moco_per_rank is per_rank
+    model.restore_rank_moco_state(per_rank, rank=1, world_size=2)
+    assert torch.equal(head.queue, per_rank["queue"][1]) and int(head.queue_ptr) == 7
+    model.restore_rank_moco_state(per_rank, rank=0, world_size=2)
+    assert torch.equal(head.queue, per_rank["queue"][0]) and int(head.queue_ptr) == 3
+    with caplog.at_level("WARNING"):
+        model.restore_rank_moco_state(per_rank, rank=0, world_size=4)  # another world size: kept as loaded
+    assert "MoCo queues of 2 ranks" in caplog.text and torch.equal(head.queue, per_rank["queue"][0])
+
+
+def test_validation_without_masks_runs_without_the_contrastive_term(data_root, tmp_path):
+    """Ground->drone triplet batches carry no masks: validation skips the contrastive term there instead of
+    failing."""
+    cfg = _cfg(data_root, tmp_path, "trainer.limit_val_batches=1")
+    model = build_lit_module(cfg.model, seed=cfg.seed)
+    dm = build_datamodule(cfg)
+    dm.setup("validate")
+    batch = next(iter(dm.val_dataloader()[0]))
+    batch = {k: v for k, v in batch.items() if k not in ("prompt_mask",)}
+    model.val_names = ["seen/d2s"]
+    model.val_metrics["seen__d2s"] = model.metrics_factory()
+    ptr = int(model.net.contrastive_head.queue_ptr)
+    model.eval()
+    with torch.no_grad():
+        model.validation_step(batch, 0)
+    assert int(model.net.contrastive_head.queue_ptr) == ptr  # no contrastive forward, no MoCo update
+    assert len(model._val_losses) == 1 and torch.isfinite(model._val_losses[0]).all()

@@ -178,6 +178,10 @@ def test_validation_loss_picks_the_best_checkpoint(rehearsal):
         checkpoint = torch.load(checkpoints / best[0], map_location="cpu", weights_only=True)
         assert checkpoint["global_step"] == steps
         assert all(v.dtype != torch.bfloat16 for v in checkpoint["state_dict"].values())  # fp32 weights
+        # each rank's own MoCo queue is kept for resuming (the state dict holds rank 0's)
+        per_rank = checkpoint["gageo_moco_per_rank"]
+        assert per_rank["queue"].shape[0] == 2 and not torch.equal(per_rank["queue"][0], per_rank["queue"][1])
+        assert torch.equal(per_rank["queue"][0], checkpoint["state_dict"]["net.contrastive_head.queue"])
         return
     folder = checkpoints / best[0]
     assert folder.is_dir() and (checkpoints / "last.ckpt").is_dir()  # DeepSpeed writes folders of shards
@@ -189,6 +193,7 @@ def test_validation_loss_picks_the_best_checkpoint(rehearsal):
     assert module["net.contrastive_head.queue"].dtype == torch.bfloat16
     assert module["net.contrastive_head.queue_ptr"].dtype == torch.int64
     assert "gageo_config" in states and "GeoLocDataModule" in states
+    assert states["gageo_moco_per_rank"]["queue"].shape[0] == 2
     for rank in range(2):  # each rank holds its shard of the fp32 master weights and AdamW state
         optim = _load_deepspeed_file(folder / "checkpoint" / f"bf16_zero_pp_rank_{rank}_mp_rank_00_optim_states.pt")
         optim = optim["optimizer_state_dict"]

@@ -16,7 +16,8 @@ Batch size is **per device**: under DDP each rank gets ``batch_size`` samples pe
 ``batch_size x devices x accumulate_grad_batches``); Lightning shards the training sampler across ranks,
 and evaluation loaders are sharded by ``EvalShardSampler`` (each sample once, no padding).
 Worker seeding: crop offsets use torch's RNG, which DataLoader seeds per worker from its generator
-(``seed``), and the prompt type is a hash of ``seed`` and the batch's sample ids, so both are
+(``seed``); the training prompt type is drawn per step by the engine (``prompt_draw="step"``, official)
+or, with ``prompt_draw="batch"``, is a hash of ``seed`` and the batch's sample ids; both are
 reproducible and independent of the number of workers. All records are validated in ``setup``, in the
 main process, before any worker starts. Their images are checked once per file: ``prepare_data`` (local
 rank 0, before every rank's ``setup``) fills the image-check cache (``image_check_cache``, keyed by file
@@ -36,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler, Subset
 from torch.utils.data.distributed import DistributedSampler
 
 from gageo.data.cmaloc import CMALocDataset, check_split_images
-from gageo.data.prompts import TrainingCollate, evaluation_collate
+from gageo.data.prompts import PROMPT_DRAWS, TrainingCollate, evaluation_collate
 from gageo.data.schema import PROMPT_TYPES
 from gageo.data.validation import open_store
 
@@ -148,7 +149,7 @@ class GeoLocDataModule(L.LightningDataModule):
             is read-only) | a folder | ``False``: where image-check results persist, keyed by file size
             and mtime; ``prepare_data`` fills it once (local rank 0), every rank's ``setup`` reads it.
         image_check_threads: threads of the image check (default: usable CPUs, at most 8).
-        fixed_prompt_type: train with one prompt type only (default: one drawn per batch).
+        fixed_prompt_type: train with one prompt type only (default: one drawn per step, see prompt_draw).
         prompt_draw: ``step`` (official: the engine draws the type per step, the same on every rank) |
             ``batch`` (drawn in the collate from the batch's sample identities, per rank).
         seed: sampler / prompt-draw / worker seed.
@@ -239,6 +240,8 @@ class GeoLocDataModule(L.LightningDataModule):
         if fixed_prompt_type is not None and fixed_prompt_type not in PROMPT_TYPES:
             raise ValueError(f"fixed_prompt_type must be one of {PROMPT_TYPES}, got {fixed_prompt_type!r}")
         self.fixed_prompt_type = fixed_prompt_type
+        if prompt_draw not in PROMPT_DRAWS:
+            raise ValueError(f"data.prompt_draw must be one of {PROMPT_DRAWS}, got {prompt_draw!r}")
         self.prompt_draw = prompt_draw
         self.seed = int(seed)
         self.triplets = {k: Path(v) for k, v in triplets.items()} if triplets else {}

@@ -78,7 +78,8 @@ def collate(samples: list[dict], prompt_type: str | None = None) -> Batch:
     """Stack a list of sample dicts (one pair each, unbatched shapes) into a batch.
 
     Tensor keys are stacked; ``setup`` becomes a list; ``meta`` a dict of lists. ``prompt_type`` is
-    attached as given (the training sampler chooses one per batch; evaluation runs every type).
+    attached as given (a training batch carries one when the data fixes it; otherwise the engine draws one per step;
+    evaluation runs every type).
     """
     if not samples:
         raise ValueError("collate() got an empty list of samples")

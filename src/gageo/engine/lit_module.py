@@ -3,8 +3,9 @@
 It receives a built network (``gageo.models.GAGeo``), a built criterion (``gageo.losses.GAGeoCriterion``)
 and a metrics factory (a callable returning a fresh ``gageo.metrics.GeoLocMetrics``); nothing is built
 from config here. It owns the training loop details of the paper: AdamW over the network's three
-learning-rate groups, a per-step linear warm-up then cosine decay to 0 over the true number of optimizer
-steps, one training prompt type per micro-batch drawn from (seed, global step) so that every DDP rank
+learning-rate groups, a per-step linear warm-up then cosine decay over the official schedule length
+(``official_schedule_length``; or clamped at 0 over the true number of optimizer steps), one training
+prompt type per micro-batch drawn from (seed, global step) so that every DDP rank
 uses the same type at each step (the official ``random`` draw after ``set_seed(42)`` in every process),
 the MoCo masks passed only when the criterion uses the contrastive term, a non-finite guard (a
 non-finite loss or gradient skips the step; too many in a row stop the run naming the batch's sample
@@ -42,6 +43,7 @@ log = get_logger(__name__)
 PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
 LR_GROUPS: tuple[str, ...] = ("backbone", "new_tokens", "heads")
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
+MOCO_PER_RANK_KEY = "gageo_moco_per_rank"
 # criterion metric entries worth logging during training (no gradient; official names)
 TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
 MODEL_ROW = "GAGeo"
@@ -195,6 +197,7 @@ class GAGeoLitModule(pl.LightningModule):
         self.test_rows: list[dict[str, Any]] = []
         self._val_losses: list[Tensor] = []
         self._test_precision_logged = False
+        self._moco_per_rank: Mapping[str, Tensor] | None = None
 
     # ------------------------------------------------------------------ set-up
     def setup(self, stage: str) -> None:
@@ -408,7 +411,9 @@ class GAGeoLitModule(pl.LightningModule):
         name = self.val_names[dataloader_idx] if dataloader_idx < len(self.val_names) else f"val{dataloader_idx}"
         # official validate(): the intermediate outputs and the contrastive masks too, so val/loss is the
         # full training objective (and the MoCo head updates on these batches, as the official head does)
-        inputs = self.net_inputs(batch, self.val_prompt, with_contrastive=self.uses_contrastive)
+        # (ground->drone triplets carry no masks: no contrastive term there)
+        with_masks = "prompt_mask" in batch and "target_mask" in batch
+        inputs = self.net_inputs(batch, self.val_prompt, with_contrastive=self.uses_contrastive and with_masks)
         outputs = self.net(inputs, return_aux=True)
         losses = self.criterion(outputs, batch)
         bs = batch["query_image"].shape[0]
@@ -516,11 +521,38 @@ class GAGeoLitModule(pl.LightningModule):
         if self.run_config is not None:
             checkpoint["gageo_config"] = self.run_config
         checkpoint["gageo_nonfinite"] = {"total": self.nonfinite_total, "consecutive": self.nonfinite_consecutive}
+        # Under DDP each rank keeps its own MoCo queue (broadcast_buffers=False, official); the state dict
+        # holds rank 0's only, so every rank's queue and pointer are saved beside it (this hook runs on all
+        # ranks before rank 0 writes) and each rank gets its own back on resume.
+        head = getattr(self.net, "contrastive_head", None)
+        if head is not None and self._trainer is not None and self.trainer.world_size > 1:
+            gathered = self.all_gather({"queue": head.queue, "queue_ptr": head.queue_ptr})
+            checkpoint[MOCO_PER_RANK_KEY] = {k: v.detach().cpu() for k, v in gathered.items()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         state = checkpoint.get("gageo_nonfinite", {})
         self.nonfinite_total = int(state.get("total", 0))
         self.nonfinite_consecutive = int(state.get("consecutive", 0))
+        # applied in on_train_start, after Lightning has loaded the state dict (rank 0's queue)
+        self._moco_per_rank = checkpoint.get(MOCO_PER_RANK_KEY)
+
+    def on_train_start(self) -> None:
+        if self._moco_per_rank is not None:
+            self.restore_rank_moco_state(self._moco_per_rank, self.global_rank, self.trainer.world_size)
+            self._moco_per_rank = None
+
+    def restore_rank_moco_state(self, per_rank: Mapping[str, Tensor], rank: int, world_size: int) -> None:
+        """Put rank ``rank``'s saved MoCo queue and pointer back into the contrastive head."""
+        head = getattr(self.net, "contrastive_head", None)
+        if head is None:
+            return
+        saved = int(per_rank["queue"].shape[0])
+        if saved != world_size:
+            log.warning(f"the checkpoint holds the MoCo queues of {saved} ranks, this run has {world_size}: "
+                        "every rank resumes with rank 0's queue")
+            return
+        head.queue.copy_(per_rank["queue"][rank].to(head.queue.device, head.queue.dtype))
+        head.queue_ptr.copy_(per_rank["queue_ptr"][rank].to(head.queue_ptr.device))
 
 
 def _update_count(metric: Any) -> int:

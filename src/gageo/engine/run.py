@@ -282,6 +282,10 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         raise ConfigError("ckpt_path: give the checkpoint to evaluate, e.g. "
                           "ckpt_path=outputs/train/runs/<timestamp>/checkpoints/last.ckpt")
     ckpt_path = Path(str(cfg.ckpt_path))
+    if ckpt_path.is_dir():
+        raise FileNotFoundError(f"ckpt_path: {ckpt_path} is a folder (a DeepSpeed checkpoint of shards?); convert it "
+                                "to one file first with lightning.pytorch.utilities.deepspeed."
+                                "convert_zero_checkpoint_to_fp32_state_dict(folder, file)")
     if not ckpt_path.is_file():
         raise FileNotFoundError(f"ckpt_path: no checkpoint file at {ckpt_path}")
     # Safe by default: a checkpoint is tensors, dicts and plain values; only `allow_pickle=true` (for a

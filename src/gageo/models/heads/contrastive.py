@@ -9,7 +9,8 @@ over ``[q·k, q·queue] / T`` with target 0, mean over the batch; (5) FIFO enque
 ``forward(reference_features [B,N,D], query_features [B,N,D], reference_mask [B,1,H,W], query_mask
 [B,1,H,W]) -> scalar loss``. Pooling: masks are average-pooled to the √N x √N patch grid and thresholded at
 0.5; an empty mask pools to the zero vector. With ``all_gather=True`` (and an initialised process group)
-keys of all ranks are enqueued (the official env var ``GAGEO_CONTRASTIVE_ALL_GATHER``).
+keys of all ranks are enqueued in training (the official env var ``GAGEO_CONTRASTIVE_ALL_GATHER``); the
+unpadded evaluation shards of gageo may differ in size between ranks, so evaluation enqueues local keys.
 """
 
 from __future__ import annotations
@@ -53,7 +54,10 @@ class ContrastiveHead(nn.Module):
 
     @torch.no_grad()
     def _enqueue(self, keys: Tensor) -> None:
-        if self.all_gather and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        # gathered in training only: evaluation shards are unpadded, so ranks may see different batch sizes
+        # (or no batch) there and a collective would fail or hang; validation enqueues each rank's own keys
+        if (self.all_gather and self.training and dist.is_available() and dist.is_initialized()
+                and dist.get_world_size() > 1):
             gathered = [torch.zeros_like(keys) for _ in range(dist.get_world_size())]
             dist.all_gather(gathered, keys.contiguous())
             keys = torch.cat(gathered, dim=0)
