@@ -318,11 +318,8 @@ class GeoLocDataModule(L.LightningDataModule):
             box_tolerance=self.box_tolerance,
         )
 
-    def _per_setup(self, splits: Mapping[str, str], style: str | None = None) -> dict[str, Dataset]:
-        """One ``Subset`` per (split entry, setup); ``style`` default: ``val_style`` for ``val_splits``,
-        else ``style``."""
-        if style is None:
-            style = self.val_style if splits is self.val_splits else self.style
+    def _per_setup(self, splits: Mapping[str, str], style: str) -> dict[str, Dataset]:
+        """One ``Subset`` per (split entry, setup), read in ``style``."""
         loaders: dict[str, Dataset] = {}
         for name, split in splits.items():
             dataset = self._dataset(split, style)
@@ -417,12 +414,12 @@ class GeoLocDataModule(L.LightningDataModule):
                 len({p.index for p in self.train_dataset.skipped}),
             )
         if stage in (None, "fit", "validate") and not self._val:
-            self._val = self._per_setup(self.val_splits)
+            self._val = self._per_setup(self.val_splits, self.val_style)
             if self.triplets_in_val:
                 self._val.update(self._triplets())
             log.info("validation loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._val.items()) or "none")
         if stage in (None, "test", "predict") and not self._test:
-            self._test = self._per_setup(self.test_splits)
+            self._test = self._per_setup(self.test_splits, self.style)
             self._test.update(self._triplets())
             self._test.update(self._cvogl())
             log.info("test loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._test.items()) or "none")

@@ -333,25 +333,18 @@ class GAGeoLitModule(pl.LightningModule):
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
         # runs after backward (and accumulation) and before clipping / the optimizer step
-        if self._trainer is not None and isinstance(self.trainer.strategy, pl.strategies.DeepSpeedStrategy):
-            # DeepSpeed: a loss-only guard. The gradients are not in p.grad (ZeRO moves them into its
-            # partitioned buffers during backward; the optimizer's params are its flat fp32 partitions,
-            # whose .grad is set only inside its step), so a p.grad check would see nothing and pass every
-            # step (checked on DeepSpeed 0.20.3); DeepSpeed itself skips a step whose gradient is non-finite
-            # (its bf16.check_grad_overflow, on by default there). This hook runs on every micro-batch
-            # (DeepSpeed accumulates itself). A non-finite loss is still caught in training_step.
-            if self._step_loss_finite:
-                self.nonfinite_consecutive = 0
-                self._nonfinite_ids = []
-            self.log("train/nonfinite_steps", float(self.nonfinite_total), on_step=True, on_epoch=False)
-            return
-        finite = torch.ones((), device=self.device)
-        for group in optimizer.param_groups:
-            for p in group["params"]:
-                if p.grad is not None and not torch.isfinite(p.grad).all():
-                    finite.zero_()
-                    break
-        if not bool(finite):
+        # DeepSpeed: a loss-only guard. The gradients are not in p.grad (ZeRO moves them into its partitioned
+        # buffers during backward; the optimizer's params are its flat fp32 partitions, whose .grad is set
+        # only inside its step), so a p.grad check would see nothing and pass every step (checked on
+        # DeepSpeed 0.20.3); DeepSpeed itself skips a step whose gradient is non-finite (its
+        # bf16.check_grad_overflow, on by default there). This hook then runs on every micro-batch
+        # (DeepSpeed accumulates itself). A non-finite loss is still caught in training_step.
+        deepspeed = self._trainer is not None and isinstance(self.trainer.strategy, pl.strategies.DeepSpeedStrategy)
+        finite = True
+        if not deepspeed:
+            finite = all(p.grad is None or bool(torch.isfinite(p.grad).all())
+                         for group in optimizer.param_groups for p in group["params"])
+        if not finite:
             for group in optimizer.param_groups:
                 for p in group["params"]:
                     p.grad = None  # AdamW skips parameters without gradient: the step is a no-op
