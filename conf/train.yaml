@@ -26,8 +26,15 @@ seed: 42
 train: true
 # test the best checkpoint (falls back to the last weights with a warning when none was written)
 test: true
-# resume: path to a checkpoint (typically <run>/checkpoints/last.ckpt); exact continuation
+# resume: path to a checkpoint (typically <run>/checkpoints/last.ckpt); exact continuation.
+# With train=false: the checkpoint (or run folder, meaning its best checkpoint) to test.
 ckpt_path: null
+# rerun an interrupted sweep: the same command + hydra.sweep.dir=<its folder> resume=true skips the
+# finished jobs (status.json finished, same overrides), continues the others exactly from their last.ckpt
+resume: false
+# every checkpoint is read with torch.load(weights_only=True), whatever TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD
+# says; set true only for a checkpoint you trust that holds other Python objects (unpickling runs its code)
+allow_pickle: false
 # value returned by src/train.py for sweepers (a key of the logged metrics)
 optimized_metric: val/loss
 # check the configuration before building anything (errors name the offending key)

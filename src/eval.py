@@ -11,6 +11,9 @@ import hydra
 from omegaconf import DictConfig
 
 from gageo.engine.run import evaluate
+from gageo.utils.config import register_resolvers
+
+register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="eval")

@@ -14,6 +14,9 @@ from omegaconf import DictConfig
 
 from gageo.inference.cli import run_predict
 from gageo.inference.errors import PredictError
+from gageo.utils.config import register_resolvers
+
+register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="predict")

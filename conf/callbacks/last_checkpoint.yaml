@@ -1,5 +1,6 @@
-# `last.ckpt` for exact resume: rewritten every `every_n_train_steps` optimizer steps (mid-epoch) and at
-# every validation end.
+# `last.ckpt` for exact resume: rewritten every `every_n_train_steps` optimizer steps (mid-epoch, so a
+# killed run loses at most that many steps) and once more when training ends. Not at validation ends
+# (Lightning saves at epoch / validation ends only when every_n_train_steps is null).
 last_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints

@@ -58,4 +58,5 @@ weights:
   sam2: null
   gageo: null
   load_camera_head: true
-  allow_pickle: false
+  # follows the run's one opt-in, allow_pickle=true (weight files that safe loading refuses; trusted only)
+  allow_pickle: ${oc.select:allow_pickle,false}

@@ -105,6 +105,22 @@ def _label(runs: Sequence[RunRecord]) -> None:
         run.label = " ".join(own) if own else (run.path.name if len(runs) > 1 else "(defaults)")
 
 
+def failure_cell(run: RunRecord, limit: int = 160) -> str:
+    """A failed / unfinished run's reason as one Markdown-safe line (first line of the error, pipes and
+    backticks escaped, cut at ``limit`` characters) with a pointer to where the whole story is."""
+    lines = [line.strip() for line in (run.error or "").splitlines() if line.strip()]
+    text = " ".join(lines[0].split()) if lines else ""
+    if len(lines) > 1:
+        text += " …"
+    if len(text) > limit:
+        text = text[: limit - 1].rstrip() + "…"
+    text = text.replace("\\", "\\\\").replace("|", "\\|").replace("`", "\\`").replace("<", "&lt;")
+    logs = sorted(run.path.glob("*.log"))
+    where = (logs[0] if logs else run.path / STATUS_FILE).relative_to(run.path.parent)
+    pointer = f"see {where}" + (" and the traceback in status.json" if logs and run.error else "")
+    return f"{text} ({pointer})" if text else f"({pointer})"
+
+
 def _fmt(value: Any, percent: bool) -> str:
     if value is None or (isinstance(value, float) and value != value):
         return "–"
@@ -134,7 +150,7 @@ def layout_table(runs: Sequence[RunRecord], columns: Sequence[tuple[str, str, bo
     lines: list[list[str]] = []
     for run in runs:
         if not run.finished:
-            lines.append([run.label, f"**{run.status.upper()}**", run.error or "", ""] + ["–"] * (len(header) - 4))
+            lines.append([run.label, f"**{run.status.upper()}**", failure_cell(run), ""] + ["–"] * (len(header) - 4))
             continue
         grouped: dict[tuple[str, str, str], list[str]] = {}
         for row in run.rows:
@@ -158,7 +174,7 @@ def ablation_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str =
     for run in runs:
         line = [run.label, run.status if not run.finished else "finished"] + ["–"] * (len(header) - 2)
         if not run.finished:
-            line[1] = f"**{run.status.upper()}**" + (f": {run.error}" if run.error else "")
+            line[1] = f"**{run.status.upper()}**: {failure_cell(run)}"
         for row in run.rows:
             if row["split"] != split or row["setup"] not in setups:
                 continue

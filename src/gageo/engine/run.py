@@ -34,6 +34,7 @@ from gageo.utils.config import register_resolvers
 from gageo.utils.instantiate import instantiate_children
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
+from gageo.utils.torch_files import load_torch_file, resolve_checkpoint, verify_checkpoint
 
 log = get_logger(__name__)
 # the size presets' ${gageo_preset:...}; here too because a launcher's worker process (submitit) imports
@@ -43,6 +44,7 @@ register_resolvers()
 STATUS_FILE = "status.json"
 METRICS_FILE = "metrics.json"
 CONFIG_FILE = "config_resolved.yaml"
+DATA_REPORT_FILE = "data_report.json"
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -78,6 +80,11 @@ def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], d
     def wrapped(cfg: DictConfig) -> dict:
         out_dir = output_dir_of(cfg)
         overrides = _job_overrides()
+        if cfg.get("resume", False):
+            done = finished_attempt(out_dir, overrides)
+            if done is not None:
+                log.info(f"resume=true: {out_dir} already finished with these overrides; skipped")
+                return done
         write_status(out_dir, "running", task=task.__name__, overrides=overrides)
         started = time.time()
         try:
@@ -89,10 +96,65 @@ def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], d
             log.error(f"{task.__name__} failed in {out_dir}: {type(err).__name__}: {err}")
             raise
         write_status(out_dir, "finished", task=task.__name__, overrides=overrides,
-                     seconds=round(time.time() - started, 1))
+                     seconds=round(time.time() - started, 1), **_status_extra(out_dir))
         return result
 
     return wrapped
+
+
+def _status_extra(out_dir: Path) -> dict[str, Any]:
+    """What the finished job recorded beside its metrics (the data report) for ``status.json``."""
+    path = out_dir / DATA_REPORT_FILE
+    if path.is_file():
+        return {"data": json.loads(path.read_text())}
+    return {}
+
+
+def _comparable(overrides: list[str]) -> list[str]:
+    """A job's overrides without ``resume=...`` (the rerun adds it; it does not change what the job computes)."""
+    return sorted(o for o in overrides if o.lstrip("+~").split("=", 1)[0] != "resume")
+
+
+def finished_attempt(out_dir: Path, overrides: list[str]) -> dict[str, float] | None:
+    """The metrics of an earlier attempt of this job in ``out_dir`` if it finished; None if there is none or
+    it did not finish. Raises ``ConfigError`` when the folder holds a different job (the rerun's sweep values
+    or their order differ from the first run's), so a resumed sweep never mixes two sweeps."""
+    path = out_dir / STATUS_FILE
+    if not path.is_file():
+        return None
+    try:
+        status = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None  # a torn write of a killed run: not finished
+    previous = status.get("overrides")
+    if previous is not None and _comparable(list(previous)) != _comparable(overrides):
+        from gageo.engine.validation import ConfigError
+
+        raise ConfigError(f"resume=true: {out_dir} holds a job with overrides {_comparable(list(previous))}, but this "
+                          f"job has {_comparable(overrides)}; rerun the first command unchanged (same sweep values "
+                          "in the same order) with hydra.sweep.dir=<its sweep folder> resume=true")
+    metrics = out_dir / METRICS_FILE
+    if status.get("status") != "finished" or not metrics.is_file():
+        return None
+    return {k: float(v) for k, v in json.loads(metrics.read_text()).items() if isinstance(v, (int, float))}
+
+
+def _resume_point(cfg: DictConfig, out_dir: Path) -> str | None:
+    """With ``resume=true``: the run folder's ``last.ckpt`` when an earlier attempt left one; otherwise the
+    job starts afresh, and checkpoints an earlier attempt left without a ``last.ckpt`` are moved aside (a
+    stale best checkpoint must not pass for this attempt's)."""
+    folder = out_dir / "checkpoints"
+    last = folder / "last.ckpt"
+    if last.exists():
+        log.info(f"resume=true: continuing the interrupted job from {last}")
+        return str(last)
+    if folder.is_dir() and any(folder.iterdir()):
+        aside = out_dir / f"checkpoints.stale-{time.strftime('%Y%m%d-%H%M%S')}"
+        if _is_rank_zero():
+            os.replace(folder, aside)
+        log.warning(f"resume=true: no last.ckpt in {folder}; the job starts afresh, its earlier checkpoints were "
+                    f"moved to {aside}")
+    return None
 
 
 def _job_overrides() -> list[str]:
@@ -178,6 +240,10 @@ def load_configured_weights(net: torch.nn.Module, weights: Mapping[str, Any] | N
     with ``gageo.models.weights.load_pretrained``: encoder, backbone variant, SAM2 prompt encoder, then a
     whole GAGeo checkpoint; each load is strict and reports missing / unexpected keys."""
     weights = dict(weights or {})
+    unknown = sorted(set(weights) - set(WEIGHT_FILE_KEYS) - {"allow_pickle", "load_camera_head"})
+    if unknown:  # a misspelled key would otherwise load nothing without a word
+        raise KeyError(f"model.weights: unknown key(s) {unknown}; known: {sorted(WEIGHT_FILE_KEYS)} + "
+                       "allow_pickle, load_camera_head")
     files = {WEIGHT_FILE_KEYS[k]: v for k, v in weights.items() if k in WEIGHT_FILE_KEYS and v}
     if not files:
         return
@@ -195,13 +261,15 @@ def build_trainer(cfg: DictConfig, callbacks: list | None = None, loggers: list 
 
 
 # ---------------------------------------------------------------------------------------------- results
-def write_results(rows: list[dict[str, Any]], out_dir: Path, title: str = "GAGeo") -> dict[str, Path]:
-    """Write the test rows as ``results.{md,csv,json}`` in ``out_dir`` and print the rich tables."""
+def write_results(rows: list[dict[str, Any]], out_dir: Path, title: str = "GAGeo",
+                  data_report: Mapping[str, Any] | None = None) -> dict[str, Path]:
+    """Write the test rows as ``results.{md,csv,json}`` in ``out_dir`` and print the rich tables; the data
+    report (skipped records, unknown fields) goes into the Markdown header and the JSON."""
     if not _is_rank_zero() or not rows:
         return {}
     from gageo.engine.tables import write_tables
 
-    return write_tables(rows, out_dir, title=title)
+    return write_tables(rows, out_dir, title=title, data_report=data_report)
 
 
 def _save_run_metrics(out_dir: Path, metrics: Mapping[str, float]) -> None:
@@ -244,23 +312,52 @@ def train(cfg: DictConfig) -> dict[str, float]:
     for lg in loggers:
         lg.log_hyperparams(resolved_config(cfg))
 
+    # every checkpoint this job reads is read safely (weights_only=True, whatever the environment says);
+    # allow_pickle=true is the one opt-in, for files the user trusts
+    allow_pickle = bool(cfg.get("allow_pickle", False))
     metrics: dict[str, float] = {}
     if cfg.get("train", True):
-        log.info("fitting" + (f" (resuming from {cfg.ckpt_path})" if cfg.get("ckpt_path") else ""))
-        trainer.fit(model=model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        resume = cfg.get("ckpt_path")
+        if not resume and cfg.get("resume", False):
+            resume = _resume_point(cfg, out_dir)
+        if resume:
+            verify_checkpoint(resume, allow_pickle=allow_pickle)
+        log.info("fitting" + (f" (resuming from {resume})" if resume else ""))
+        trainer.fit(model=model, datamodule=datamodule, ckpt_path=resume, weights_only=not allow_pickle)
         metrics.update(_to_float_dict(trainer.callback_metrics))
         if model.nonfinite_total:
             log.warning(f"{model.nonfinite_total} training step(s) were skipped for non-finite loss / gradient")
         metrics["train/nonfinite_steps"] = float(model.nonfinite_total)
 
     if cfg.get("test", True):
-        ckpt = _best_checkpoint(trainer) if cfg.get("train", True) else cfg.get("ckpt_path")
+        if cfg.get("train", True):
+            ckpt = _best_checkpoint(trainer)
+        else:
+            ckpt = str(resolve_checkpoint(cfg.ckpt_path)) if cfg.get("ckpt_path") else None
+        if ckpt:
+            verify_checkpoint(ckpt, allow_pickle=allow_pickle)
         log.info(f"testing {'checkpoint ' + str(ckpt) if ckpt else 'the current weights'}")
-        trainer.test(model=model, datamodule=datamodule, ckpt_path=ckpt, weights_only=False, verbose=False)
+        trainer.test(model=model, datamodule=datamodule, ckpt_path=ckpt, weights_only=not allow_pickle,
+                     verbose=False)
         metrics.update(_to_float_dict(trainer.callback_metrics))
-        write_results(model.test_rows, out_dir, title=f"{cfg.task_name}: test")
+    data_report = _record_data_report(datamodule, out_dir, metrics)
+    if cfg.get("test", True):
+        write_results(model.test_rows, out_dir, title=f"{cfg.task_name}: test", data_report=data_report)
     _save_run_metrics(out_dir, metrics)
     return metrics
+
+
+def _record_data_report(datamodule: pl.LightningDataModule, out_dir: Path, metrics: dict[str, float]) -> dict:
+    """The datamodule's account of records skipped (``data.on_bad_record=skip``) and unknown record fields:
+    written to ``data_report.json`` (``status.json`` takes it over), its totals added to the metrics."""
+    report = datamodule.data_report() if hasattr(datamodule, "data_report") else {}
+    skipped = sum(int(n) for reasons in report.get("skipped", {}).values() for n in reasons.values())
+    unknown = sum(int(f["count"]) for fields in report.get("unknown_fields", {}).values() for f in fields.values())
+    metrics["data/skipped_records"] = float(skipped)
+    metrics["data/unknown_fields"] = float(unknown)
+    if _is_rank_zero():
+        (out_dir / DATA_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True))
+    return report
 
 
 def _best_checkpoint(trainer: pl.Trainer) -> str | None:
@@ -281,7 +378,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
 
         raise ConfigError("ckpt_path: give the checkpoint to evaluate, e.g. "
                           "ckpt_path=outputs/train/runs/<timestamp>/checkpoints/last.ckpt")
-    ckpt_path = Path(str(cfg.ckpt_path))
+    ckpt_path = resolve_checkpoint(str(cfg.ckpt_path))  # a run folder stands for its best checkpoint
     if ckpt_path.is_dir():
         raise FileNotFoundError(f"ckpt_path: {ckpt_path} is a folder (a DeepSpeed checkpoint of shards?); convert it "
                                 "to one file first with lightning.pytorch.utilities.deepspeed."
@@ -290,7 +387,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
         raise FileNotFoundError(f"ckpt_path: no checkpoint file at {ckpt_path}")
     # Safe by default: a checkpoint is tensors, dicts and plain values; only `allow_pickle=true` (for a
     # checkpoint you trust that holds other Python objects) unpickles arbitrary objects.
-    checkpoint = torch.load(ckpt_path, map_location="cpu", weights_only=not cfg.get("allow_pickle", False))
+    checkpoint = load_torch_file(ckpt_path, allow_pickle=bool(cfg.get("allow_pickle", False)))
     if cfg.get("use_checkpoint_config", True):
         cfg = merge_checkpoint_config(cfg, checkpoint, ckpt_path)
     out_dir = _start_run(cfg, stage="test")
@@ -306,7 +403,8 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     model.load_state_dict(checkpoint["state_dict"], strict=True)
     trainer.test(model=model, datamodule=datamodule, verbose=False)
     metrics = _to_float_dict(trainer.callback_metrics)
-    write_results(model.test_rows, out_dir, title=f"{cfg.task_name}: {ckpt_path.name}")
+    data_report = _record_data_report(datamodule, out_dir, metrics)
+    write_results(model.test_rows, out_dir, title=f"{cfg.task_name}: {ckpt_path.name}", data_report=data_report)
     _save_run_metrics(out_dir, metrics)
     return metrics
 
@@ -351,8 +449,9 @@ def load_model(ckpt_path: str | Path, map_location: str | torch.device = "cpu",
                allow_pickle: bool = False) -> GAGeoLitModule:
     """Rebuild a trained GAGeoLitModule from a checkpoint's embedded config (for notebooks / scripts).
 
-    The file is read with ``torch.load(weights_only=True)`` unless ``allow_pickle`` (trusted files only)."""
-    checkpoint = torch.load(ckpt_path, map_location=map_location, weights_only=not allow_pickle)
+    The file (or a run folder's best checkpoint) is read with ``weights_only=True`` unless ``allow_pickle``
+    (trusted files only)."""
+    checkpoint = load_torch_file(resolve_checkpoint(ckpt_path), allow_pickle=allow_pickle, map_location=map_location)
     embedded = checkpoint.get("gageo_config")
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config'")

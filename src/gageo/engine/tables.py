@@ -1,9 +1,12 @@
 """Results tables of a test / eval run: ``GAGeoLitModule.test_rows`` (one per model x split x setup x
-prompt) turned into ``gageo.metrics.results.ResultsTable`` and written as ``results.{md,csv,json}``."""
+prompt) turned into ``gageo.metrics.results.ResultsTable`` and written as ``results.{md,csv,json}``. What
+the data left out (records skipped by ``data.on_bad_record=skip``, unknown record fields) heads the
+Markdown and is stored under ``data`` in the JSON, so a table never hides that it was computed on less."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -19,16 +22,36 @@ def results_table(rows: Sequence[dict[str, Any]]) -> ResultsTable:
     return table
 
 
+def data_notes(data_report: Mapping[str, Any] | None) -> list[str]:
+    """One Markdown line per file that had records skipped or unknown fields (none: no line)."""
+    notes = []
+    for file, reasons in sorted((data_report or {}).get("skipped", {}).items()):
+        total = sum(int(n) for n in reasons.values())
+        detail = ", ".join(f"{reason}: {n}" for reason, n in sorted(reasons.items()))
+        notes.append(f"> **{total} record(s) skipped** (`data.on_bad_record=skip`) in `{file}` ({detail})")
+    for file, fields in sorted((data_report or {}).get("unknown_fields", {}).items()):
+        detail = ", ".join(f"`{name}` x{f['count']}" + (f" (did you mean `{f['nearest']}`?)" if f.get("nearest") else "")
+                           for name, f in sorted(fields.items()))
+        notes.append(f"> unknown record field(s) ignored in `{file}`: {detail}")
+    return notes
+
+
 def write_tables(rows: Sequence[dict[str, Any]], out_dir: str | Path, title: str | None = None,
-                 show: bool = True) -> dict[str, Path]:
+                 show: bool = True, data_report: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Write Markdown (paper layouts), CSV (long) and JSON (every metric) into ``out_dir``; print them."""
     out_dir = Path(out_dir)
     table = results_table(rows)
     paths = {kind: out_dir / f"{RESULTS_STEM}.{kind}" for kind in ("md", "csv", "json")}
     header = f"# {title}\n\n" if title else ""
+    notes = data_notes(data_report)
+    if notes:
+        header += "\n".join(notes) + "\n\n"
     paths["md"].write_text(header + table.to_markdown(), encoding="utf-8")
     table.to_csv(paths["csv"])
-    table.to_json(paths["json"])
+    payload = json.loads(table.to_json())
+    if data_report:
+        payload["data"] = dict(data_report)
+    paths["json"].write_text(json.dumps(payload, indent=2, ensure_ascii=False), encoding="utf-8")
     if show:
         table.print(title=title)
     return paths

@@ -22,7 +22,6 @@ checkpoint says; weights that then do not fit raise ``CheckpointMismatchError`` 
 from __future__ import annotations
 
 import json
-import pickle
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ import torch
 from torch import nn
 
 from gageo.inference.errors import CheckpointMismatchError
+from gageo.utils.torch_files import CheckpointFileError, load_torch_file, resolve_checkpoint
 
 __all__ = ["LoadedNetwork", "load_network", "resolve_device", "check_state_fits"]
 
@@ -83,16 +83,9 @@ def check_state_fits(net: nn.Module, state: Mapping[str, torch.Tensor], source: 
 
 def _torch_load(path: Path, allow_pickle: bool) -> Any:
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        if not allow_pickle:
-            raise CheckpointMismatchError(
-                f"checkpoint {path} holds Python objects that safe loading (weights_only=True) refuses; "
-                f"if you trust the file, pass allow_pickle=true ({str(err).splitlines()[0]})"
-            ) from err
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except (RuntimeError, OSError, EOFError) as err:
-        raise CheckpointMismatchError(f"cannot read checkpoint {path}: {err}") from err
+        return load_torch_file(path, allow_pickle=allow_pickle)
+    except CheckpointFileError as err:
+        raise CheckpointMismatchError(str(err)) from err
 
 
 def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mapping[str, Any]) -> LoadedNetwork:
@@ -167,19 +160,6 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     return LoadedNetwork(net, kind, path, int(net.image_size), kwargs)
 
 
-def _run_folder_checkpoint(path: Path) -> Path:
-    """A gageo run folder (``<run>/checkpoints/*.ckpt``) stands for its best checkpoint, else ``last.ckpt``."""
-    folder = path / "checkpoints"
-    if not path.is_dir() or not folder.is_dir():
-        return path
-    best = sorted(p for p in folder.glob("*.ckpt") if p.name != "last.ckpt")
-    if best:
-        return best[-1]
-    if (folder / "last.ckpt").is_file():
-        return folder / "last.ckpt"
-    return path
-
-
 def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = None, *,
                  device: str | torch.device | None = "cpu", allow_pickle: bool = False) -> LoadedNetwork:
     """Build the network a checkpoint describes, load its weights strictly, move it to ``device``, eval mode.
@@ -191,7 +171,7 @@ def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None 
     path = Path(str(ckpt_path)).expanduser()
     if not path.exists():
         raise CheckpointMismatchError(f"ckpt_path: no checkpoint file or folder at {path}")
-    path = _run_folder_checkpoint(path)
+    path = resolve_checkpoint(path)
     overrides = dict(net_overrides or {})
     loaded: LoadedNetwork | None = None
     checkpoint = None

@@ -168,6 +168,11 @@ def read_pair_list(path: str | Path) -> list[PairRequest]:
     return requests
 
 
+# smallest accepted query / reference side: below this an image is a thumbnail or an icon, not a photo or a
+# tile (SynthCity's smallest crops are 112 px; the encoder's patch is 14 px)
+MIN_IMAGE_SIDE = 32
+
+
 def _image_size(path: Path, where: str, name: str) -> tuple[int, int]:
     """(W, H) as displayed: OpenCV, which decodes the pixels, applies the EXIF orientation of phone photos,
     so a rotated file's header size is swapped here to match the frame prompts are given in."""
@@ -180,6 +185,10 @@ def _image_size(path: Path, where: str, name: str) -> tuple[int, int]:
             orientation = im.getexif().get(EXIF_ORIENTATION, 1)
     except (OSError, ValueError, SyntaxError):
         orientation = 1
+    if min(width, height) < MIN_IMAGE_SIDE:
+        raise PredictInputError(f"{where}: {name} image {path} is {width}x{height} pixels; at least "
+                                f"{MIN_IMAGE_SIDE} px per side is needed (it is resized to the model's input, "
+                                "and a smaller image holds no building to find)")
     return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
 
 

@@ -45,6 +45,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from gageo.utils.torch_files import CheckpointFileError, UnsafeCheckpointError, load_torch_file
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -202,20 +204,12 @@ def read_weights_file(path: str | Path, *, allow_pickle: bool = False) -> Any:
         except Exception as err:  # safetensors raises its own error types
             raise WeightsError(f"{path}: not a readable safetensors file ({err})") from err
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        if not allow_pickle:
-            raise WeightsError(
-                f"{path}: torch.load(weights_only=True) refused the file ({type(err).__name__}: "
-                f"{str(err).splitlines()[0] if str(err) else ''}). If you trust this file, pass "
-                "allow_pickle=True to unpickle it fully (unpickling can execute code stored in the file), "
-                "or convert it once with `python -m gageo.models.convert SRC DST --allow-pickle` and use DST."
-            ) from err
-    log.warning("%s: unpickling with weights_only=False because allow_pickle=True", path)
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:
-        raise WeightsError(f"{path}: could not be unpickled ({type(err).__name__}: {err})") from err
+        return load_torch_file(path, allow_pickle=allow_pickle)
+    except UnsafeCheckpointError as err:
+        raise WeightsError(f"{err} Or convert it once with `python -m gageo.models.convert SRC DST --allow-pickle` "
+                           "and use DST.") from err
+    except CheckpointFileError as err:
+        raise WeightsError(str(err)) from err
 
 
 WeightsSource = str | Path | Mapping[str, Tensor]

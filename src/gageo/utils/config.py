@@ -3,12 +3,14 @@
 ``compose_config("train", ["backbone=vggt"], output_dir=tmp)`` returns the composed config with the
 ``hydra`` node, registers it as the current HydraConfig (so ``${hydra:...}`` interpolations resolve) and
 points the run folder at ``output_dir``. ``config_groups()`` lists every group and its options.
-``register_resolvers()`` adds the project's OmegaConf resolver (``${gageo_preset:NAME,SIZE,BACKBONE}``: a
-value of ``gageo.models.presets``); importing ``gageo.engine.run`` and ``compose_config`` call it.
+``register_resolvers()`` adds the project's OmegaConf resolvers (``${gageo_preset:NAME,SIZE,BACKBONE}``: a
+value of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name); the entry points,
+importing ``gageo.engine.run`` and ``compose_config`` call it.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,11 +30,26 @@ def _preset(name: str, size: str, backbone: str = "pi3"):
     return OmegaConf.create(value) if isinstance(value, (list, dict)) else value
 
 
+_RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._=,+-]*")
+
+
+def run_name(name: str) -> str:
+    """``task_name`` as one folder name under ``outputs/``; a path (``../x``, ``a/b``, absolute) is refused
+    before Hydra creates any folder, so no run writes outside ``outputs/``."""
+    name = str(name)
+    if not _RUN_NAME.fullmatch(name) or ".." in name:
+        raise ValueError(f"task_name={name!r}: must be one folder name (letters, digits and . _ = , + -, "
+                         "not starting with . and without '..' or '/'); runs are written to outputs/<task_name>/")
+    return name
+
+
 def register_resolvers() -> None:
-    """Register ``gageo_preset`` (idempotent): ``${gageo_preset:supervision_layers,${.size},${.backbone}}``
-    is the preset's value for that size and backbone variant."""
+    """Register (idempotent) ``gageo_preset`` (``${gageo_preset:supervision_layers,${.size},${.backbone}}``
+    is the preset's value for that size and backbone variant) and ``gageo_run_name`` (``run_name``)."""
     if not OmegaConf.has_resolver("gageo_preset"):
         OmegaConf.register_new_resolver("gageo_preset", _preset)
+    if not OmegaConf.has_resolver("gageo_run_name"):
+        OmegaConf.register_new_resolver("gageo_run_name", run_name)
 
 
 def compose_config(config_name: str = "train", overrides: Sequence[str] = (),

@@ -1,0 +1,90 @@
+"""Small reliability guarantees of the engine and the entry points: checkpoint files get the usual
+permissions and no orphan temporary files; ``task_name`` cannot send a run outside ``outputs/``; predict
+refuses images too small to hold a building; a run folder stands for its best checkpoint in eval as in
+predict; a misspelled ``model.weights`` key is an error, not a silent no-op."""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gageo.engine.checkpoint_io import AtomicCheckpointIO
+from gageo.engine.run import load_configured_weights
+from gageo.inference import PredictInputError, make_request
+from gageo.inference.requests import MIN_IMAGE_SIDE, validate_request
+from gageo.utils.config import run_name
+from gageo.utils.torch_files import resolve_checkpoint
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_checkpoints_get_umask_permissions_and_orphans_are_cleaned(tmp_path):
+    target = tmp_path / "last.ckpt"
+    orphan = tmp_path / ".last.ckpt.abc123.tmp"  # what a run killed inside torch.save leaves
+    orphan.write_bytes(b"partial")
+    other = tmp_path / ".best.ckpt.zzz.tmp"  # another checkpoint's temporary file is not ours to remove
+    other.write_bytes(b"partial")
+    old = os.umask(0o022)
+    try:
+        AtomicCheckpointIO().save_checkpoint({"step": 1}, target)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o644
+    assert not orphan.exists() and other.exists()
+    assert AtomicCheckpointIO().load_checkpoint(target) == {"step": 1}
+
+
+@pytest.mark.parametrize("name", ["../../x", "a/b", "/abs", ".hidden", "..", ""])
+def test_task_name_must_be_one_folder_name(name):
+    with pytest.raises(ValueError, match="task_name"):
+        run_name(name)
+
+
+@pytest.mark.parametrize("name", ["train", "ablation_loss", "paper-v2.1", "seed=3"])
+def test_ordinary_task_names_pass(name):
+    assert run_name(name) == name
+
+
+def test_task_name_outside_outputs_writes_nothing(tmp_path):
+    """Hydra resolves the run folder first: the refusal comes before any folder is created."""
+    run = subprocess.run([sys.executable, str(REPO / "src" / "train.py"), "task_name=../../escaped", "debug=fdr"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "PYTHONPATH": str(REPO / "src")})
+    assert run.returncode != 0
+    assert "task_name='../../escaped'" in run.stderr
+    assert not (tmp_path.parent / "escaped").exists()  # outputs/../../escaped, seen from tmp_path
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_predict_refuses_a_tiny_image(tmp_path):
+    good = np.full((64, 64, 3), 128, np.uint8)
+    cv2.imwrite(str(tmp_path / "q.png"), good)
+    cv2.imwrite(str(tmp_path / "r.png"), good)
+    cv2.imwrite(str(tmp_path / "dot.png"), good[:1, :1])
+    validate_request(make_request(tmp_path / "q.png", tmp_path / "r.png", point=[10, 10]))
+    for query, reference in (("dot.png", "r.png"), ("q.png", "dot.png")):
+        with pytest.raises(PredictInputError, match=f"1x1 pixels; at least {MIN_IMAGE_SIDE} px"):
+            validate_request(make_request(tmp_path / query, tmp_path / reference, point=[0, 0]))
+
+
+def test_a_run_folder_stands_for_its_best_checkpoint(tmp_path):
+    folder = tmp_path / "checkpoints"
+    folder.mkdir()
+    torch.save({}, folder / "last.ckpt")
+    assert resolve_checkpoint(tmp_path) == folder / "last.ckpt"
+    torch.save({}, folder / "best_epoch004.ckpt")
+    assert resolve_checkpoint(tmp_path) == folder / "best_epoch004.ckpt"
+    assert resolve_checkpoint(folder / "last.ckpt") == folder / "last.ckpt"
+
+
+def test_misspelled_weights_key_is_an_error():
+    with pytest.raises(KeyError, match="backbon"):
+        load_configured_weights(torch.nn.Linear(1, 1), {"backbon": "/x/model.safetensors"})
