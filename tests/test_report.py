@@ -88,3 +88,39 @@ def test_zero_shot_rows_get_their_own_table(tmp_path):
     written = write_report(run)
     zeroshot = written["zeroshot.md"].read_text()
     assert "G→D" in zeroshot and "| test | G→S |" in zeroshot and "40.00" in zeroshot
+
+
+def test_a_multi_line_failure_stays_one_escaped_cell_with_a_pointer_to_the_log(tmp_path):
+    sweep = tmp_path / "multirun"
+    _job(sweep, 0, ["loss=full"], "finished", acc50=0.5)
+    error = ("DataValidationError: 2 of 9 records are invalid | see below:\n  record 3: `box` has NaN\n"
+             "  record 7: <bad> rle")
+    failed = _job(sweep, 1, ["loss=grounding"], "failed", error=error)
+    (failed / "train.log").write_text("the whole story\n")
+    write_report(sweep)
+    ablation = (sweep / "report" / "ablation.md").read_text().splitlines()
+    table = [line for line in ablation if line.startswith("|")]
+    header_cells = table[0].count(" | ")
+    failed_lines = [line for line in table if "loss=grounding" in line]
+    assert len(failed_lines) == 1, ablation  # the error's newlines did not break the row
+    line = failed_lines[0]
+    assert line.count(" | ") == header_cells, "an unescaped pipe would add a column"
+    assert "DataValidationError: 2 of 9 records are invalid \\| see below: …" in line
+    assert "record 3" not in line and "see 1/train.log" in line
+    detection = (sweep / "report" / "detection.md").read_text()
+    assert sum("loss=grounding" in x for x in detection.splitlines()) == 1
+
+
+def test_results_tables_say_what_the_data_left_out(tmp_path):
+    rows = [{"model": "GAGeo", "split": "seen", "setup": "d2s", "prompt": "point", "metrics": METRICS}]
+    report = {"skipped": {"/data/json/test_all.json": {"box outside the image": 2, "bad RLE": 1}},
+              "unknown_fields": {"/data/json/test_all.json": {"relative_r,,oll": {"count": 4, "nearest": "relative_roll"}}}}
+    write_tables(rows, tmp_path, title="t", show=False, data_report=report)
+    md = (tmp_path / "results.md").read_text()
+    assert "**3 record(s) skipped**" in md and "bad RLE: 1" in md and "box outside the image: 2" in md
+    assert "`relative_r,,oll` x4 (did you mean `relative_roll`?)" in md
+    assert json.loads((tmp_path / "results.json").read_text())["data"] == report
+    (tmp_path / "clean").mkdir()
+    write_tables(rows, tmp_path / "clean", title="t", show=False, data_report={})
+    assert "skipped" not in (tmp_path / "clean" / "results.md").read_text()
+    assert "data" not in json.loads((tmp_path / "clean" / "results.json").read_text())
