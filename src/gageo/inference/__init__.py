@@ -4,10 +4,11 @@ entry point is ``src/predict.py`` (``gageo.inference.cli.run_predict``)."""
 
 from gageo.inference.errors import CheckpointMismatchError, PredictError, PredictInputError
 from gageo.inference.loading import LoadedNetwork, load_network
-from gageo.inference.predictor import Predictor, encode_rle, heading_from_rotation
+from gageo.inference.predictor import Prediction, Predictor, encode_rle, heading_from_rotation
 from gageo.inference.requests import PairRequest, make_request, read_pair_list, validate_request
 
 __all__ = [
-    "CheckpointMismatchError", "LoadedNetwork", "PairRequest", "PredictError", "PredictInputError", "Predictor",
+    "CheckpointMismatchError", "LoadedNetwork", "PairRequest", "PredictError", "PredictInputError", "Prediction",
+    "Predictor",
     "encode_rle", "heading_from_rotation", "load_network", "make_request", "read_pair_list", "validate_request",
 ]

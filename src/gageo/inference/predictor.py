@@ -10,8 +10,12 @@ score, the camera position (normalised x * W, y * H) and yaw / pitch / roll in d
 JSON-ready dict; an overlay PNG (query with prompt | reference with box, mask, camera and heading | position
 heatmap) is written next to it.
 
+``predict_pair(query, reference, point=...)`` takes one pair as files, NumPy arrays or PIL images and returns
+a typed ``Prediction`` (its ``record`` is the JSON dict ``predict`` gives).
+
 Frozen-encoder work is done once per distinct image: features come from ``GAGeo.encode`` and are cached by
-file (path, size, mtime), so many queries against one satellite tile encode the tile once. This relies on
+file (path, size, mtime) or, for an in-memory image, by its pixels, so many queries against one satellite
+tile encode the tile once. This relies on
 the encoder treating every image of its batch independently (true of the DINOv2 ViT) and on ``encode``
 returning per-view keys prefixed ``reference`` / ``query`` (contracts §2); if a network's ``encode`` says
 otherwise the cache switches itself off and each batch is encoded as a whole.
@@ -19,6 +23,7 @@ otherwise the cache switches itself off and each batch is encoded as a whole.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import warnings
@@ -37,11 +42,19 @@ from torch import Tensor, nn
 
 from gageo.data.transforms import image_to_tensor, resize_rgb
 from gageo.inference.errors import PredictInputError
-from gageo.inference.requests import PairRequest, read_image, read_mask, validate_request
+from gageo.inference.requests import (
+    ImageSource,
+    PairRequest,
+    describe,
+    make_request,
+    read_image,
+    read_mask,
+    validate_request,
+)
 from gageo.viz.grid import box_iou_xyxy
 from gageo.viz.overlay import result_panel, save_png
 
-__all__ = ["Predictor", "encode_rle", "heading_from_rotation"]
+__all__ = ["Prediction", "Predictor", "encode_rle", "heading_from_rotation"]
 
 
 def encode_rle(mask: np.ndarray) -> dict[str, Any]:
@@ -55,6 +68,36 @@ def heading_from_rotation(rotation: np.ndarray) -> np.ndarray:
     image plane: ``R[:2, 2]`` (x right, y down) for ``R = R_refᵀ·R_query``. Zero length = looking straight
     along the reference's axis (e.g. a nadir drone view)."""
     return np.asarray(rotation, dtype=np.float64)[:2, 2]
+
+
+@dataclass
+class Prediction:
+    """One answer of ``Predictor.predict_pair``, in original reference pixels (x right, y down).
+
+    ``record`` is the same JSON-ready dict that ``Predictor.predict`` returns (and ``src/predict.py``
+    writes); ``to_json()`` gives it. ``overlay`` is the drawn panel when asked for."""
+
+    box_xyxy: tuple[float, float, float, float]
+    score: float
+    mask: np.ndarray  # bool [H_ref, W_ref]
+    camera_position: tuple[float, float]
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float
+    rotation_matrix: np.ndarray  # [3, 3], reference camera <- query camera
+    heading_xy: np.ndarray  # [2], the query camera's axis on the reference image, reference pixels
+    heatmap: np.ndarray  # [h, w] camera-position heatmap (model resolution)
+    object_query: int
+    record: dict[str, Any]
+    overlay: np.ndarray | None = None  # uint8 RGB panel
+
+    @property
+    def box_xywh(self) -> tuple[float, float, float, float]:
+        x1, y1, x2, y2 = self.box_xyxy
+        return (x1, y1, x2 - x1, y2 - y1)
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.record)
 
 
 @dataclass
@@ -134,8 +177,10 @@ class Predictor:
 
     # ------------------------------------------------------------------ encoder features
     @staticmethod
-    def _cache_key(path: Path) -> tuple:
-        p = path.resolve()
+    def _cache_key(source: ImageSource) -> tuple:
+        if isinstance(source, np.ndarray):  # in memory: by content (the same pixels share their features)
+            return ("array", source.shape, hashlib.blake2b(source.tobytes(), digest_size=16).hexdigest())
+        p = source.resolve()
         st = p.stat()
         return (str(p), st.st_size, st.st_mtime_ns)
 
@@ -232,7 +277,7 @@ class Predictor:
         rotation = out["rotation_matrix"][i].float().cpu().numpy()
         heading = heading_from_rotation(rotation) * np.array([wr / s, hr / s])  # S-pixels -> original pixels
         if req.prompt_type == "mask":
-            prompt_json: Any = str(req.mask)
+            prompt_json: Any = describe(req.mask)
             prompt_model: Any = None
         else:
             prompt_json = [float(v) for v in it.prompt_original]
@@ -240,8 +285,8 @@ class Predictor:
         iou = out.get("iou_pred")
         result = {
             "id": req.id,
-            "query": str(req.query),
-            "reference": str(req.reference),
+            "query": describe(req.query),
+            "reference": describe(req.reference),
             "query_size": [wq, hq],
             "reference_size": [wr, hr],
             "model_image_size": s,
@@ -306,7 +351,7 @@ class Predictor:
 
     @staticmethod
     def _error_result(req: PairRequest, error: str) -> dict[str, Any]:
-        return {"id": req.id, "query": str(req.query), "reference": str(req.reference),
+        return {"id": req.id, "query": describe(req.query), "reference": describe(req.reference),
                 "prompt": {"type": req.prompt_type}, "error": error}
 
     def _finish(self, it: _Prepared, out: dict[str, Tensor], i: int, out_dir: Path | None, write_overlays: bool,
@@ -367,6 +412,23 @@ class Predictor:
         finally:
             if bar is not None:
                 bar[0].stop()
+
+    def predict_pair(self, query: Any, reference: Any, *, point: Any = None, box: Any = None, mask: Any = None,
+                     id: str | None = None, overlay: bool = False) -> Prediction:
+        """Predict one pair given as files, NumPy arrays (uint8 RGB) or PIL images, with one prompt in
+        original query pixels: ``point=(x, y)``, ``box=(x, y, w, h)`` or ``mask`` (a PNG or a [H, W] array)."""
+        req = validate_request(make_request(query, reference, point=point, box=box, mask=mask, id=id))
+        it = self._prepare(req)
+        with torch.inference_mode():
+            out = self._run([it])
+        record, drawing = self._decode(it, out, 0)
+        return Prediction(
+            box_xyxy=tuple(record["box_xyxy"]), score=record["score"], mask=drawing["mask"],
+            camera_position=tuple(record["camera_position"]), yaw_deg=record["yaw_deg"],
+            pitch_deg=record["pitch_deg"], roll_deg=record["roll_deg"],
+            rotation_matrix=np.asarray(record["rotation_matrix"]), heading_xy=drawing["heading_xy"],
+            heatmap=drawing["heatmap"], object_query=record["object_query"], record=record,
+            overlay=self.overlay(it, record, drawing) if overlay else None)
 
     def predict(self, requests: Iterable[PairRequest], output_dir: str | Path | None = None,
                 jsonl_path: str | Path | None = None, **kwargs: Any) -> list[dict[str, Any]]:

@@ -2,7 +2,9 @@
 
 ``PairRequest`` is one validated request in the user's own pixel frames: a query image, a reference image,
 and one prompt (point (x, y), box (x, y, w, h), or a mask PNG the size of the query) in **original query
-pixels**. ``read_pair_list`` reads a JSON list (or ``{"pairs": [...]}``) or a CSV of them, resolving relative
+pixels**. Images are files, or in memory: a NumPy ``uint8`` array ``[H, W, 3]`` RGB (``[H, W]`` grey;
+``[H, W, 4]`` drops alpha; floats must lie in [0, 1]) or a PIL image; a mask prompt may be a ``[H, W]``
+bool / 0-1 array. ``read_pair_list`` reads a JSON list (or ``{"pairs": [...]}``) or a CSV of them, resolving relative
 paths against the list's folder; ``validate_request`` checks files and prompt bounds from the image headers
 before any compute, so a bad record fails at once with its name, never halfway through a batch.
 
@@ -31,11 +33,14 @@ from PIL import Image
 from gageo.data.transforms import DataError, load_rgb, read_image_size
 from gageo.inference.errors import PredictInputError
 
-__all__ = ["PairRequest", "make_request", "read_pair_list", "requests_from_values", "validate_request", "read_image",
-           "read_mask"]
+__all__ = ["ImageSource", "PairRequest", "as_rgb", "describe", "make_request", "read_pair_list", "requests_from_values",
+           "validate_request", "read_image", "read_mask"]
 
 PROMPT_FIELDS = ("point", "box", "mask")
 EXIF_ORIENTATION = 274  # EXIF tag; values 5-8 rotate the image by 90 degrees
+
+
+ImageSource = Path | np.ndarray  # a file, or uint8 RGB [H, W, 3] in memory (``as_rgb`` makes one)
 
 
 @dataclass
@@ -43,12 +48,12 @@ class PairRequest:
     """One pair to predict, in original pixels. ``where`` names it in error messages."""
 
     id: str
-    query: Path
-    reference: Path
+    query: ImageSource
+    reference: ImageSource
     prompt_type: str  # point | box | mask
     point: tuple[float, float] | None = None
     box: tuple[float, float, float, float] | None = None
-    mask: Path | None = None
+    mask: Path | np.ndarray | None = None  # a PNG, or bool [H, W] of the query's size
     where: str = "request"
     gt_box: tuple[float, float, float, float] | None = None  # reference pixels x, y, w, h
     gt_camera: tuple[float, float] | None = None  # reference pixels x, y
@@ -72,6 +77,44 @@ def _numbers(value: Any, n: int, where: str, name: str) -> tuple[float, ...]:
     return numbers
 
 
+def describe(source: Any) -> str:
+    """How an image source is named in results and messages: its path, or ``<array WxH>``."""
+    if isinstance(source, np.ndarray):
+        return f"<array {source.shape[1]}x{source.shape[0]}>"
+    return str(source)
+
+
+def as_rgb(value: Any, where: str = "request", name: str = "image") -> np.ndarray:
+    """An in-memory image (NumPy array or PIL image) as contiguous uint8 RGB ``[H, W, 3]``."""
+    if isinstance(value, Image.Image):
+        value = np.asarray(value.convert("RGB"))
+    array = np.asarray(value)
+    if array.ndim == 2:
+        array = np.repeat(array[..., None], 3, axis=2)
+    if array.ndim != 3 or array.shape[2] not in (3, 4):
+        raise PredictInputError(f"{where}: {name} array must be [H, W, 3] RGB ([H, W] grey or [H, W, 4] RGBA "
+                                f"accepted), got shape {list(array.shape)}")
+    array = array[..., :3]
+    if array.dtype == np.uint8:
+        return np.ascontiguousarray(array)
+    if array.dtype == bool or not np.issubdtype(array.dtype, np.number):
+        raise PredictInputError(f"{where}: {name} array has dtype {array.dtype}; give uint8 (0-255) or float (0-1)")
+    if np.issubdtype(array.dtype, np.integer):
+        if array.min() < 0 or array.max() > 255:
+            raise PredictInputError(f"{where}: {name} integer array has values outside 0-255")
+        return np.ascontiguousarray(array.astype(np.uint8))
+    if not np.isfinite(array).all():
+        raise PredictInputError(f"{where}: {name} float array holds NaN or Inf values; it must be finite")
+    if array.min() < 0 or array.max() > 1:
+        raise PredictInputError(f"{where}: {name} float array must lie within [0, 1] "
+                                f"(got min {array.min():g}, max {array.max():g})")
+    return np.ascontiguousarray(np.round(array * 255).astype(np.uint8))
+
+
+def _is_in_memory(value: Any) -> bool:
+    return isinstance(value, (np.ndarray, Image.Image))
+
+
 def _safe_id(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "pair"
 
@@ -81,33 +124,41 @@ def make_request(query: Any, reference: Any, point: Any = None, box: Any = None,
                  gt_box: Any = None, gt_camera: Any = None) -> PairRequest:
     """Build a request from plain values; exactly one of ``point`` / ``box`` / ``mask`` must be given.
     ``gt_box`` (x, y, w, h) and ``gt_camera`` (x, y) are optional ground truth in reference pixels."""
-    given = {k: v for k, v in {"point": point, "box": box, "mask": mask}.items() if v not in (None, "")}
+    given = {k: v for k, v in {"point": point, "box": box, "mask": mask}.items()
+             if isinstance(v, np.ndarray) or v not in (None, "")}
     if len(given) != 1:
         raise PredictInputError(
             f"{where}: give exactly one prompt (point=[x,y], box=[x,y,w,h] or mask=PNG), got "
             f"{sorted(given) or 'none'}"
         )
     for name, value in (("query", query), ("reference", reference)):
-        if value in (None, ""):
+        if not _is_in_memory(value) and value in (None, ""):
             raise PredictInputError(f"{where}: '{name}' image path is missing")
 
     def path(value: Any) -> Path:
         p = Path(str(value)).expanduser()
         return p if p.is_absolute() or base_dir is None else base_dir / p
 
+    def image(value: Any, name: str) -> ImageSource:
+        return as_rgb(value, where, name) if _is_in_memory(value) else path(value)
+
     kind = next(iter(given))
-    req = PairRequest(id="", query=path(query), reference=path(reference), prompt_type=kind, where=where)
+    req = PairRequest(id="", query=image(query, "query"), reference=image(reference, "reference"),
+                      prompt_type=kind, where=where)
     if kind == "point":
         req.point = _numbers(point, 2, where, "point")  # type: ignore[assignment]
     elif kind == "box":
         req.box = _numbers(box, 4, where, "box")  # type: ignore[assignment]
+    elif isinstance(mask, np.ndarray):
+        req.mask = mask
     else:
         req.mask = path(mask)
     if gt_box not in (None, ""):
         req.gt_box = _numbers(gt_box, 4, where, "gt_box")  # type: ignore[assignment]
     if gt_camera not in (None, ""):
         req.gt_camera = _numbers(gt_camera, 2, where, "gt_camera")  # type: ignore[assignment]
-    req.id = _safe_id(str(id)) if id not in (None, "") else _safe_id(req.query.stem)
+    default_id = req.query.stem if isinstance(req.query, Path) else "pair"
+    req.id = _safe_id(str(id)) if id not in (None, "") else _safe_id(default_id)
     return req
 
 
@@ -173,37 +224,50 @@ def read_pair_list(path: str | Path) -> list[PairRequest]:
 MIN_IMAGE_SIDE = 32
 
 
-def _image_size(path: Path, where: str, name: str) -> tuple[int, int]:
+def _image_size(path: ImageSource, where: str, name: str) -> tuple[int, int]:
     """(W, H) as displayed: OpenCV, which decodes the pixels, applies the EXIF orientation of phone photos,
     so a rotated file's header size is swapped here to match the frame prompts are given in."""
-    try:
-        width, height = read_image_size(path)
-    except DataError as err:
-        raise PredictInputError(f"{where}: {name} image: {err}") from err
-    try:
-        with Image.open(path) as im:
-            orientation = im.getexif().get(EXIF_ORIENTATION, 1)
-    except (OSError, ValueError, SyntaxError):
-        orientation = 1
+    if isinstance(path, np.ndarray):
+        width, height, orientation = path.shape[1], path.shape[0], 1
+    else:
+        try:
+            width, height = read_image_size(path)
+        except DataError as err:
+            raise PredictInputError(f"{where}: {name} image: {err}") from err
+        try:
+            with Image.open(path) as im:
+                orientation = im.getexif().get(EXIF_ORIENTATION, 1)
+        except (OSError, ValueError, SyntaxError):
+            orientation = 1
     if min(width, height) < MIN_IMAGE_SIDE:
-        raise PredictInputError(f"{where}: {name} image {path} is {width}x{height} pixels; at least "
+        raise PredictInputError(f"{where}: {name} image {describe(path)} is {width}x{height} pixels; at least "
                                 f"{MIN_IMAGE_SIDE} px per side is needed (it is resized to the model's input, "
                                 "and a smaller image holds no building to find)")
     return (height, width) if orientation in (5, 6, 7, 8) else (width, height)
 
 
-def read_image(path: Path, where: str = "request", name: str = "image") -> np.ndarray:
+def read_image(path: ImageSource, where: str = "request", name: str = "image") -> np.ndarray:
     """uint8 RGB ``[H, W, 3]``; ``PredictInputError`` naming the file when missing or undecodable."""
+    if isinstance(path, np.ndarray):
+        return path
     try:
         return load_rgb(path, "cv2")
     except DataError as err:
         raise PredictInputError(f"{where}: {name} image: {err}") from err
 
 
-def read_mask(path: Path, size: tuple[int, int], where: str = "request") -> np.ndarray:
-    """A mask prompt PNG as bool ``[H, W]`` (any non-zero pixel is inside); must be the query's size."""
+def read_mask(path: Path | np.ndarray, size: tuple[int, int], where: str = "request") -> np.ndarray:
+    """A mask prompt PNG (or array) as bool ``[H, W]`` (any non-zero pixel is inside); the query's size."""
     import cv2
 
+    if isinstance(path, np.ndarray):
+        mask = np.asarray(path)
+        if mask.ndim != 2 or (mask.shape[1], mask.shape[0]) != tuple(size):
+            raise PredictInputError(f"{where}: mask prompt array has shape {list(mask.shape)} but the query image "
+                                    f"is {size[0]}x{size[1]} (W x H); give a [H, W] mask of the query")
+        if not np.isfinite(mask.astype(np.float64)).all() or not mask.any():
+            raise PredictInputError(f"{where}: mask prompt array is empty (no non-zero pixel) or not finite")
+        return mask > 0
     if not path.is_file():
         raise PredictInputError(f"{where}: mask prompt file not found: {path}")
     mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
@@ -226,7 +290,7 @@ def validate_request(req: PairRequest) -> PairRequest:
         x, y = req.point  # type: ignore[misc]
         if not (0 <= x <= w and 0 <= y <= h):
             raise PredictInputError(f"{req.where}: point prompt ({x:g}, {y:g}) lies outside the query image "
-                                    f"{req.query} of {w}x{h} pixels (x in [0, {w}], y in [0, {h}])")
+                                    f"{describe(req.query)} of {w}x{h} pixels (x in [0, {w}], y in [0, {h}])")
     elif req.prompt_type == "box":
         x, y, bw, bh = req.box  # type: ignore[misc]
         if bw <= 0 or bh <= 0:
@@ -234,7 +298,7 @@ def validate_request(req: PairRequest) -> PairRequest:
                                     "(format x, y, w, h in query pixels)")
         if x < 0 or y < 0 or x + bw > w + 1e-6 or y + bh > h + 1e-6:
             raise PredictInputError(f"{req.where}: box prompt (x, y, w, h) = {[f'{v:g}' for v in req.box]} "
-                                    f"extends outside the query image {req.query} of {w}x{h} pixels")
+                                    f"extends outside the query image {describe(req.query)} of {w}x{h} pixels")
     else:
         read_mask(req.mask, req.query_size, req.where)  # type: ignore[arg-type]
     if req.gt_box is not None:
@@ -242,7 +306,7 @@ def validate_request(req: PairRequest) -> PairRequest:
         x, y, bw, bh = req.gt_box
         if bw <= 0 or bh <= 0 or x < 0 or y < 0 or x + bw > rw + 1e-6 or y + bh > rh + 1e-6:
             raise PredictInputError(f"{req.where}: gt_box (x, y, w, h) = {[f'{v:g}' for v in req.gt_box]} is not a "
-                                    f"box inside the reference image {req.reference} of {rw}x{rh} pixels")
+                                    f"box inside the reference image {describe(req.reference)} of {rw}x{rh} pixels")
     return req
 
 
