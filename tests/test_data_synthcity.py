@@ -79,3 +79,15 @@ def test_sample_ids_are_unique(datamodule):
     assert len(ids) == len(set(ids))
     files = [f for loader in datamodule.test_dataloader() for b in loader for f in b["meta"]["query_file"]]
     assert len(files) >= len(set(files))
+
+
+def test_synthcity_records_and_triplets_have_no_unknown_fields(datamodule, caplog):
+    """Every key SynthCity writes (records and triplets) is a known field: nothing to warn about or report."""
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="gageo.data.validation"):
+        assert datamodule.test_loader_names  # builds the test and triplet datasets
+    assert "unknown" not in caplog.text
+    report = datamodule.data_report()
+    assert report == {"skipped": {}, "skipped_records": {}, "unknown_fields": {}}
+    assert len(datamodule._datasets) >= 5  # train, seen / unseen test, two triplet files

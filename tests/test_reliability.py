@@ -88,3 +88,35 @@ def test_a_run_folder_stands_for_its_best_checkpoint(tmp_path):
 def test_misspelled_weights_key_is_an_error():
     with pytest.raises(KeyError, match="backbon"):
         load_configured_weights(torch.nn.Linear(1, 1), {"backbon": "/x/model.safetensors"})
+
+
+def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_path):
+    """``data.on_bad_record=skip``: what was dropped is in data_report.json, status.json, metrics.json and
+    the head of results.md / results.json, not only in the log."""
+    import json
+    import shutil
+
+    from gageo.engine.run import train
+    from gageo.utils.config import compose_config
+    from gageo.utils.testing import tiny_dataset, tiny_overrides
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_dataset(tmp_path / "clean"), root)
+    test_json = root / "json" / "test_all.json"
+    records = json.loads(test_json.read_text())
+    records[0]["relative_r,,oll"] = records[0].pop("relative_roll")  # misspelled: an unknown field
+    records[1]["sate_bbox"] = [float("nan"), 0.0, 10.0, 10.0]  # a bad record
+    test_json.write_text(json.dumps(records))
+    run = tmp_path / "run"
+    metrics = train(compose_config("train", [*tiny_overrides(root), "debug=fdr", "data.on_bad_record=skip",
+                                             "model.test_prompts=[point]"], output_dir=run))
+    assert metrics["data/skipped_records"] == 1.0 and metrics["data/unknown_fields"] == 1.0
+    assert json.loads((run / "metrics.json").read_text())["data/skipped_records"] == 1.0
+    status = json.loads((run / "status.json").read_text())
+    assert status["status"] == "finished"
+    key = next(k for k in status["data"]["skipped_records"] if k.endswith("test_all.json"))
+    assert status["data"]["skipped_records"][key] == {"skipped": 1, "total": len(records)}
+    assert status["data"]["unknown_fields"][key]["relative_r,,oll"] == {"count": 1, "nearest": "relative_roll"}
+    md = (run / "results.md").read_text()
+    assert f"**1 of {len(records)} record(s) skipped**" in md and "did you mean `relative_roll`?" in md
+    assert json.loads((run / "results.json").read_text())["data"] == status["data"]

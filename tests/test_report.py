@@ -114,10 +114,11 @@ def test_a_multi_line_failure_stays_one_escaped_cell_with_a_pointer_to_the_log(t
 def test_results_tables_say_what_the_data_left_out(tmp_path):
     rows = [{"model": "GAGeo", "split": "seen", "setup": "d2s", "prompt": "point", "metrics": METRICS}]
     report = {"skipped": {"/data/json/test_all.json": {"box outside the image": 2, "bad RLE": 1}},
+              "skipped_records": {"/data/json/test_all.json": {"skipped": 2, "total": 40}},
               "unknown_fields": {"/data/json/test_all.json": {"relative_r,,oll": {"count": 4, "nearest": "relative_roll"}}}}
     write_tables(rows, tmp_path, title="t", show=False, data_report=report)
     md = (tmp_path / "results.md").read_text()
-    assert "**3 record(s) skipped**" in md and "bad RLE: 1" in md and "box outside the image: 2" in md
+    assert "**2 of 40 record(s) skipped**" in md and "bad RLE: 1" in md and "box outside the image: 2" in md
     assert "`relative_r,,oll` x4 (did you mean `relative_roll`?)" in md
     assert json.loads((tmp_path / "results.json").read_text())["data"] == report
     (tmp_path / "clean").mkdir()

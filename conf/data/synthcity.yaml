@@ -15,6 +15,18 @@ val_style: crossview
 # record without camera_position: null = per style (crossview: supervised raw-satellite centre,
 # eval: unsupervised) | default_centre | unsupervised
 missing_camera: null
+# a record that fails validation (missing / broken image, bad RLE, NaN, box outside, ...): raise (stop at
+# set-up, naming file, record and field) | skip (drop it; per file and reason in the run's data report,
+# GeoLocDataModule.data_report()). On the command line: data.on_bad_record=skip
+on_bad_record: raise
+# record keys the reader does not know (e.g. a misspelled relative_roll): warn (one WARNING per file, each
+# field with its count and the nearest known name; in the data report) | error (fatal, naming file, record
+# and field)
+unknown_fields: warn
+# true: a validation split with no usable record (empty, all skipped, none of `setups`) is an error naming
+# the file | false: it is left out with a WARNING; with no validation loader left, validation is off (no
+# val/loss, no best checkpoint: the test phase after training uses the last weights)
+require_validation: true
 val_splits: {seen: val}
 test_splits: {seen: test, unseen: unseen_test}
 fixed_prompt_type: null

@@ -1,8 +1,9 @@
 """Command line: check a CMA-Loc-layout folder before training (``python -m gageo.data <root>``).
 
 Runs the set-up-time validation of every split present (or those named) and prints, per split, the
-number of records per setup and every problem found (file, record, field, message), without building
-any loader. Exit status 1 when a problem was found, so it can gate a job script.
+number of records per setup, every problem found (file, record, field, message) and the record keys the
+reader does not know (with the nearest known name), without building any loader. Exit status 1 when a
+problem was found (unknown keys alone do not fail), so it can gate a job script.
 """
 
 from __future__ import annotations
@@ -40,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
         counts = dataset.counts_by_setup()
         print(f"{split}: {dataset.json_file}: {dataset.num_records_in_file} records, {len(dataset)} valid "
               f"(d2s {counts['d2s']}, g2s {counts['g2s']}), {len(bad)} invalid")
+        for field, found in dataset.unknown_fields_found.items():
+            nearest = f" (did you mean '{found['nearest']}'?)" if found["nearest"] else ""
+            print(f"  unknown field '{field}' in {found['count']} records{nearest}")
         if dataset.skipped:
             failed = True
             reasons = Counter(p.reason for p in dataset.skipped)

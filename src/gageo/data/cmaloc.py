@@ -35,7 +35,13 @@ Satellite coordinates are scaled in float32 in both styles, and the target box i
 image ([0, S]) and normalised to cxcywh with the official order and precision
 (``transforms.clip_xywh_to_cxcywh``). A ``null`` ``camera_position`` / ``rotation`` counts as absent.
 All records are validated when the dataset is built (``gageo.data.validation``); workers never see a
-bad record.
+bad record. Besides the per-field checks, a ``camera_position`` may lie outside its reference image (the
+``crossview`` style keeps it unclipped) but not more than ``CAMERA_RANGE`` image sizes away, and the
+angles (``relative_*``, ``rotation``) must lie within ``ANGLE_LIMIT_DEG``: values beyond are broken
+records, not poses. With ``image_check="none"`` the checks that need an image size run when a sample is
+first loaded (a ``DataError`` naming the file, the record and the field). An image that fails at load
+time is reported the same way. Record keys outside ``CMALOC_FIELDS`` are counted per file and reported
+(``unknown_fields``: ``warn`` | ``error``; see ``validation.unknown_field_report``).
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ from gageo.data.validation import (
     RecordProblem,
     open_store,
     resolve_bad_records,
+    unknown_field_report,
 )
 
 log = logging.getLogger(__name__)
@@ -90,6 +97,20 @@ CROPS = ("none", "random")
 MISSING_CAMERA = ("default_centre", "unsupervised")
 OFFICIAL_MISSING_CAMERA = {"crossview": "default_centre", "eval": "unsupervised"}
 DEFAULT_PITCH_DEG = {"g2s": 90.0, "d2s": 45.0}
+# Every record key the reader knows (research/datasets_metrics.md §1.3). Read: city, mono_filename,
+# sat_filename (or sate_filename, accepted by the official eval code), mono_point, mono_bbox,
+# mono_segmentation, sate_bbox, sate_segmentation, camera_position, relative_yaw / _pitch / _roll,
+# rotation (legacy yaw), task_type, size_category, shape_category. Checked but unused: sate_point
+# (present in the release, not read by the official loader). Other keys are "unknown fields".
+CMALOC_FIELDS: frozenset[str] = frozenset({
+    "city", "mono_filename", "sat_filename", "sate_filename",
+    "mono_point", "mono_bbox", "mono_segmentation",
+    "sate_point", "sate_bbox", "sate_segmentation",
+    "camera_position", "relative_yaw", "relative_pitch", "relative_roll", "rotation",
+    "task_type", "size_category", "shape_category",
+})
+CAMERA_RANGE = 100.0  # a camera may lie at most this many reference-image sizes outside the image
+ANGLE_LIMIT_DEG = 720.0  # |angle| beyond two turns is a broken record
 
 
 def setup_of(mono_filename: str) -> str:
@@ -201,6 +222,7 @@ class CMALocRecord:
     size_category: str | None
     shape_category: str | None
     legacy_yaw: bool = False  # yaw_deg came from the legacy ``rotation`` field
+    sizes_checked: bool = True  # False: image_check="none", the size checks run at first load
 
 
 class CMALocDataset(Dataset):
@@ -220,7 +242,10 @@ class CMALocDataset(Dataset):
             without one under ``missing_camera="default_centre"``.
         json_file: override the annotation file (path, or name inside ``root/json``).
         data_root: override the image root (default ``root/urban``).
-        on_bad_record: ``raise`` (default) | ``skip``.
+        on_bad_record: ``raise`` (default) | ``skip`` (drop bad records; ``skipped`` lists why).
+        unknown_fields: ``warn`` (default: one WARNING per file naming each unknown record key, its count
+            and the nearest known key) | ``error`` (``DataValidationError`` naming file, record, field).
+            The counts are in ``unknown_fields_found``.
         image_check: ``decode`` (default: every image fully decoded once at set-up) | ``header``
             (header + end marker, no pixel decoding; the ``cmaloc`` data config's default) | ``none``
             (see ``gageo.data.validation``).
@@ -259,6 +284,7 @@ class CMALocDataset(Dataset):
         image_check_threads: int | None = None,
         box_tolerance: float = 0.1,
         missing_camera: str | None = None,
+        unknown_fields: str = "warn",
     ) -> None:
         if view_subset not in VIEW_SUBSETS:
             raise ValueError(f"view_subset must be one of {sorted(VIEW_SUBSETS)}, got {view_subset!r}")
@@ -293,6 +319,9 @@ class CMALocDataset(Dataset):
         )
 
         raw = load_json_records(self.json_file)
+        self.unknown_fields_found: dict[str, dict] = unknown_field_report(
+            raw, CMALOC_FIELDS, str(self.json_file), unknown_fields, reader="CMA-Loc record"
+        )
         # every image once, up front (thread pool, progress, persistent cache); _parse then reads the memo
         self.image_cache.check_all(
             (self.data_root / p for p in referenced_images(raw, self.reference_folder)), desc=f"{split} images"
@@ -328,28 +357,17 @@ class CMALocDataset(Dataset):
         if city and sat_name:
             reference_file = f"{city}/{self.reference_folder}/{sat_name}"
             reference_size = check.image("sat_filename", self.data_root / reference_file, self.image_cache)
-            if reference_size is not None and self.crop == "random" and min(reference_size) < self.crop_size:
-                check.add(
-                    "sat_filename",
-                    "reference too small",
-                    f"raw satellite {reference_size[0]}x{reference_size[1]} is smaller than crop_size "
-                    f"{self.crop_size}",
-                )
-        mono_point = check.point("mono_point", query_size)
-        mono_bbox = check.box_xywh("mono_bbox", query_size, self.box_tolerance)
-        mono_rle = check.rle("mono_segmentation", query_size)
-        sate_bbox = check.box_xywh("sate_bbox", reference_size, self.box_tolerance)
-        sate_rle = check.rle("sate_segmentation", reference_size)
+        mono_point, mono_bbox, mono_rle, sate_bbox, sate_rle, camera = self._geometry(check, query_size, reference_size)
         check.vector("sate_point", 2, required=False)  # unused by the loader; only checked for sanity
-        # "camera_position": null counts as absent (the paper-test loader's rule)
-        camera = None if check.record.get("camera_position") is None else check.vector("camera_position", 2)
-        yaw = check.number("relative_yaw")
+        yaw = self._angle(check, "relative_yaw")
         # legacy absolute yaw, read only without relative_yaw (and null = absent), as the official eval does
         legacy = "relative_yaw" not in check.record and check.record.get("rotation") is not None
         if legacy:
-            yaw = check.number("rotation")
-        pitch = check.number("relative_pitch")
-        roll = check.number("relative_roll")
+            yaw = self._angle(check, "rotation")
+        pitch = self._angle(check, "relative_pitch")
+        roll = self._angle(check, "relative_roll")
+        for name in ("task_type", "size_category", "shape_category"):
+            check.optional_string(name)
         if check.problems:
             return None, check.problems
         setup = setup_of(mono_name)
@@ -385,9 +403,77 @@ class CMALocDataset(Dataset):
                 size_category=rec.get("size_category"),
                 shape_category=rec.get("shape_category"),
                 legacy_yaw=legacy,
+                sizes_checked=query_size is not None and reference_size is not None,
             ),
             [],
         )
+
+    def _geometry(
+        self, check: RecordChecker, query_size: tuple[int, int] | None, reference_size: tuple[int, int] | None
+    ) -> tuple:
+        """The checks that need the image sizes (None: skipped): (mono_point, mono_bbox, mono_segmentation,
+        sate_bbox, sate_segmentation, camera_position); a bad field gives None and a problem in ``check``."""
+        if reference_size is not None and self.crop == "random" and min(reference_size) < self.crop_size:
+            check.add(
+                "sat_filename",
+                "reference too small",
+                f"raw satellite {reference_size[0]}x{reference_size[1]} is smaller than crop_size {self.crop_size}",
+            )
+        mono_point = check.point("mono_point", query_size)
+        mono_bbox = check.box_xywh("mono_bbox", query_size, self.box_tolerance)
+        mono_rle = check.rle("mono_segmentation", query_size)
+        sate_bbox = check.box_xywh("sate_bbox", reference_size, self.box_tolerance)
+        sate_rle = check.rle("sate_segmentation", reference_size)
+        # "camera_position": null counts as absent (the paper-test loader's rule)
+        camera = None if check.record.get("camera_position") is None else check.vector("camera_position", 2)
+        if camera is not None and reference_size is not None:
+            width, height = reference_size
+            if not (abs(camera[0] - width / 2) <= CAMERA_RANGE * width and abs(camera[1] - height / 2) <= CAMERA_RANGE * height):
+                check.add(
+                    "camera_position",
+                    "camera far outside image",
+                    f"camera {camera.tolist()} is more than {CAMERA_RANGE:g} image sizes outside the "
+                    f"{width}x{height} reference image",
+                )
+                camera = None
+        return mono_point, mono_bbox, mono_rle, sate_bbox, sate_rle, camera
+
+    @staticmethod
+    def _angle(check: RecordChecker, name: str) -> float | None:
+        """A finite angle in degrees within +-``ANGLE_LIMIT_DEG`` (None when absent or bad)."""
+        value = check.number(name)
+        if value is not None and abs(value) > ANGLE_LIMIT_DEG:
+            check.add(name, "angle out of range", f"angle {value!r} deg is beyond +-{ANGLE_LIMIT_DEG:g} deg")
+            return None
+        return value
+
+    def _late_checks(self, rec: CMALocRecord) -> None:
+        """``image_check="none"``: the size-dependent checks of ``_geometry``, on the first use of a record,
+        with the sizes read from the image headers; raises ``DataError`` naming file, record and field."""
+        if rec.sizes_checked:
+            return
+        for field, read in (("mono_filename", self.query_size), ("sat_filename", self.reference_size)):
+            try:
+                read(rec)
+            except DataError as exc:
+                raise self._record_error(rec, field, exc) from exc
+        values = {
+            "mono_point": rec.mono_point.tolist(), "mono_bbox": rec.mono_bbox.tolist(),
+            "mono_segmentation": rec.mono_segmentation, "sate_bbox": rec.sate_bbox.tolist(),
+            "sate_segmentation": rec.sate_segmentation,
+            "camera_position": None if rec.camera_position is None else rec.camera_position.tolist(),
+        }
+        check = RecordChecker(str(self.json_file), rec.index, values)
+        self._geometry(check, rec.query_size, rec.reference_size)
+        if check.problems:
+            raise DataError(
+                "; ".join(str(p) for p in check.problems) + " (found at load time: image_check='none' defers "
+                "the checks that need image sizes; image_check='header' finds such records at set-up)"
+            )
+        rec.sizes_checked = True
+
+    def _record_error(self, rec: CMALocRecord, field: str, exc: Exception) -> DataError:
+        return DataError(f"{self.json_file}: record {rec.index}: field '{field}': {exc}")
 
     # ------------------------------------------------------------------ geometry
     def __len__(self) -> int:
@@ -476,6 +562,7 @@ class CMALocDataset(Dataset):
     def target_box(self, index: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """The normalised cxcywh target box of a sample without reading any image (for statistics)."""
         rec = self.records[index]
+        self._late_checks(rec)
         return torch.from_numpy(self._reference_geometry(rec, generator)[0])
 
     def _reference_geometry(
@@ -517,14 +604,18 @@ class CMALocDataset(Dataset):
         return box, position, offset
 
     # ------------------------------------------------------------------ samples
-    def _load(self, relative: str, expected: tuple[int, int] | None) -> np.ndarray:
+    def _load(self, rec: CMALocRecord, field: str, relative: str, expected: tuple[int, int] | None) -> np.ndarray:
+        """The decoded image of ``rec``'s ``field``; a failure is a ``DataError`` naming file, record, field."""
         path = self.data_root / relative
-        image = load_rgb(path, self.library)
+        try:
+            image = load_rgb(path, self.library)
+        except DataError as exc:
+            raise self._record_error(rec, field, exc) from exc
         if expected is not None and (image.shape[1], image.shape[0]) != tuple(expected):
-            raise DataError(
+            raise self._record_error(rec, field, DataError(
                 f"image {path} is {image.shape[1]}x{image.shape[0]} now but was {expected[0]}x{expected[1]} "
                 "when the dataset was validated"
-            )
+            ))
         return image
 
     def _rotation(self, rec: CMALocRecord) -> torch.Tensor:
@@ -545,8 +636,9 @@ class CMALocDataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         rec = self.records[index]
         size = self.image_size
+        self._late_checks(rec)
 
-        query = self._load(rec.query_file, rec.query_size)
+        query = self._load(rec, "mono_filename", rec.query_file, rec.query_size)
         q_height, q_width = query.shape[:2]
         qsx, qsy = size / q_width, size / q_height
         prompt_point = torch.from_numpy(self._scale(rec.mono_point, qsx, qsy))
@@ -557,7 +649,7 @@ class CMALocDataset(Dataset):
             prompt_box = box_prompt_from_xywh(mono_box_px, size)
         prompt_mask = mask_to_tensor(resize_mask(decode_rle(rec.mono_segmentation), size))
 
-        reference = self._load(rec.reference_file, rec.reference_size)
+        reference = self._load(rec, "sat_filename", rec.reference_file, rec.reference_size)
         target_box, position, offset = self._reference_geometry(rec, generator=None)
         reference_mask = decode_rle(rec.sate_segmentation)
         if offset is not None:

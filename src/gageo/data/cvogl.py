@@ -230,6 +230,8 @@ class CVOGLDataset(Dataset):
         self.mask_folder = Path(seg_root) / subset / "mask-satellite" if seg_root is not None else None
         self.trust_pickle = bool(trust_pickle)
         raw = self._load_records()
+        self.num_records_in_file = len(raw)
+        self.unknown_fields_found: dict[str, dict] = {}  # 8-tuples: no named fields to misspell
         masks = self._index_masks()
         cache = ImageInfoCache(image_check)
         problems: list[RecordProblem] = []

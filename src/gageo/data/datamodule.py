@@ -22,6 +22,13 @@ reproducible and independent of the number of workers. All records are validated
 main process, before any worker starts. Their images are checked once per file: ``prepare_data`` (local
 rank 0, before every rank's ``setup``) fills the image-check cache (``image_check_cache``, keyed by file
 size and mtime) that the ranks' datasets then read; later runs reuse it for unchanged files.
+
+Bad input is never silent: invalid records raise (``on_bad_record="raise"``) or are dropped and counted
+(``"skip"``); unknown record fields are counted and warned about (``unknown_fields="warn"``) or fatal
+(``"error"``); both tallies, per annotation file, are in ``data_report()``. A training or test split file
+with no usable record (an empty list, or every record skipped) is an error naming the file; so is a
+validation split without usable records unless ``require_validation=False``, which turns validation off
+with a WARNING (no ``val/loss``, no best checkpoint: the test phase after training uses the last weights).
 """
 
 from __future__ import annotations
@@ -39,7 +46,8 @@ from torch.utils.data.distributed import DistributedSampler
 from gageo.data.cmaloc import CMALocDataset, check_split_images
 from gageo.data.prompts import PROMPT_DRAWS, TrainingCollate, evaluation_collate
 from gageo.data.schema import PROMPT_TYPES
-from gageo.data.validation import open_store
+from gageo.data.transforms import DataError
+from gageo.data.validation import ON_BAD_RECORD, UNKNOWN_FIELDS, open_store, skip_counts
 
 log = logging.getLogger(__name__)
 
@@ -143,8 +151,18 @@ class GeoLocDataModule(L.LightningDataModule):
             ``synthcity`` is given, else S).
         raw_satellite_size: raw satellite side (its centre is the ``default_centre`` camera; default:
             SynthCity's ``raw_size`` when ``synthcity`` is given, else the official 1280).
-        on_bad_record: ``raise`` | ``skip``; image_check: ``decode`` | ``header`` | ``none``
+        on_bad_record: ``raise`` (an invalid record is a ``DataValidationError`` naming file, record and
+            field) | ``skip`` (invalid records are dropped, counted in ``data_report()``; on the command
+            line ``data.on_bad_record=skip``); image_check: ``decode`` | ``header`` | ``none``
             (``gageo.data.validation``; the ``cmaloc`` config uses ``header``).
+        unknown_fields: ``warn`` (record keys the reader does not know are counted per file, with the
+            nearest known name, in one WARNING per file and in ``data_report()``) | ``error`` (fatal:
+            ``DataValidationError`` naming file, record and field).
+        require_validation: True (default): ``setup("fit" / "validate")`` raises ``DataError`` naming the
+            file when a validation split has no usable record (empty, every record skipped, or none of
+            ``setups``), or when no validation loader results at all; False: such a split is left out
+            with a WARNING, and without any loader validation is off (no ``val/loss``, no best checkpoint;
+            the test phase after training uses the last weights).
         image_check_cache: ``True`` (default: ``<root>/.gageo_cache/``, or the user cache when the root
             is read-only) | a folder | ``False``: where image-check results persist, keyed by file size
             and mtime; ``prepare_data`` fills it once (local rank 0), every rank's ``setup`` reads it.
@@ -188,6 +206,8 @@ class GeoLocDataModule(L.LightningDataModule):
         crop_size: int | None = None,
         raw_satellite_size: int | None = None,
         on_bad_record: str = "raise",
+        unknown_fields: str = "warn",
+        require_validation: bool = True,
         image_check: str = "decode",
         image_check_cache: bool | str | Path | None = True,
         image_check_threads: int | None = None,
@@ -232,7 +252,13 @@ class GeoLocDataModule(L.LightningDataModule):
             raw_satellite_size = generated.raw_size if raw_satellite_size is None else raw_satellite_size
         self.crop_size = crop_size
         self.raw_satellite_size = int(raw_satellite_size) if raw_satellite_size is not None else 1280
+        if on_bad_record not in ON_BAD_RECORD:
+            raise ValueError(f"data.on_bad_record must be one of {ON_BAD_RECORD}, got {on_bad_record!r}")
+        if unknown_fields not in UNKNOWN_FIELDS:
+            raise ValueError(f"data.unknown_fields must be one of {UNKNOWN_FIELDS}, got {unknown_fields!r}")
         self.on_bad_record = on_bad_record
+        self.unknown_fields = unknown_fields
+        self.require_validation = bool(require_validation)
         self.image_check = image_check
         self.image_check_cache = image_check_cache
         self.image_check_threads = image_check_threads
@@ -255,6 +281,9 @@ class GeoLocDataModule(L.LightningDataModule):
         self.train_sampler: MixedSetupSampler | None = None
         self._val: dict[str, Dataset] = {}
         self._test: dict[str, Dataset] = {}
+        self._val_built = self._test_built = False
+        # every dataset built so far, by annotation file (data_report)
+        self._datasets: dict[str, Dataset] = {}
         self.loader_prompt_types: dict[str, tuple[str, ...]] = {}
         self._mean_box: torch.Tensor | None = None
 
@@ -301,8 +330,14 @@ class GeoLocDataModule(L.LightningDataModule):
             pairs.append((self.train_split, "header"))
         return pairs
 
+    def _register(self, dataset: Dataset) -> Dataset:
+        """Remember ``dataset`` for ``data_report`` (by its annotation file; a re-read replaces it)."""
+        source = getattr(dataset, "json_file", None) or getattr(dataset, "records_file", None)
+        self._datasets[str(source)] = dataset
+        return dataset
+
     def _dataset(self, split: str, style: str, crop: str | None = None) -> CMALocDataset:
-        return CMALocDataset(
+        return self._register(CMALocDataset(
             self.root,
             split=split,
             image_size=self.image_size,
@@ -312,17 +347,49 @@ class GeoLocDataModule(L.LightningDataModule):
             raw_satellite_size=self.raw_satellite_size,
             missing_camera=self.missing_camera,
             on_bad_record=self.on_bad_record,
+            unknown_fields=self.unknown_fields,
             image_check=self.image_check,
             image_check_cache=self.image_check_cache,
             image_check_threads=self.image_check_threads,
             box_tolerance=self.box_tolerance,
-        )
+        ))
 
-    def _per_setup(self, splits: Mapping[str, str], style: str) -> dict[str, Dataset]:
-        """One ``Subset`` per (split entry, setup), read in ``style``."""
+    @staticmethod
+    def _no_records(dataset: Dataset, source: object) -> str | None:
+        """Why ``dataset`` has no usable record (an empty file, or every record skipped), else None."""
+        if len(dataset) > 0:  # type: ignore[arg-type]
+            return None
+        total = int(getattr(dataset, "num_records_in_file", 0))
+        if total == 0:
+            return f"{source} has no records (an empty list)"
+        problems = getattr(dataset, "skipped", [])
+        summary = ", ".join(f"{reason}: {count}" for reason, count in skip_counts(problems).items())
+        return (f"all {total} records of {source} were skipped as invalid (data.on_bad_record=skip; "
+                f"{summary or 'none in the view subset'})")
+
+    def _per_setup(self, splits: Mapping[str, str], style: str, role: str) -> dict[str, Dataset]:
+        """One ``Subset`` per (split entry, setup), read in ``style``.
+
+        ``role`` ``val`` | ``test``. A test split file without usable records raises ``DataError``; a
+        validation split file without usable records for ``setups`` raises too under
+        ``require_validation``, else it is left out with a WARNING.
+        """
         loaders: dict[str, Dataset] = {}
         for name, split in splits.items():
             dataset = self._dataset(split, style)
+            reason = self._no_records(dataset, dataset.json_file)
+            if reason is None and role == "val" and not any(dataset.indices_of_setup(s) for s in self.setups):
+                counts = dataset.counts_by_setup()
+                reason = (f"{dataset.json_file} has no records of the setups {list(self.setups)} "
+                          f"({', '.join(f'{k} {v}' for k, v in counts.items())})")
+            if reason is not None:
+                if role == "test":
+                    raise DataError(f"test split {name!r} ({split}): {reason}; nothing to test. Fix the file, or "
+                                    "leave the split out of data.test_splits")
+                if self.require_validation:
+                    raise DataError(self._no_validation_message(f"validation split {name!r} ({split}): {reason}"))
+                log.warning("validation split %r (%s) left out: %s (data.require_validation=false)", name, split, reason)
+                continue
             for setup in self.setups:
                 indices = dataset.indices_of_setup(setup)
                 if indices:
@@ -332,12 +399,18 @@ class GeoLocDataModule(L.LightningDataModule):
                     log.info("%s (%s) has no %s records; no loader %s/%s", split, dataset.json_file, setup, name, setup)
         return loaders
 
+    @staticmethod
+    def _no_validation_message(what: str) -> str:
+        return (f"{what}. Validation needs at least one usable record: fix the file, or pass "
+                "data.require_validation=false to train without validation (no val/loss and no best "
+                "checkpoint; the test phase after training then uses the last weights)")
+
     def _triplets(self) -> dict[str, Dataset]:
         from gageo.data.university1652 import TripletDataset
 
         loaders: dict[str, Dataset] = {}
         for name, path in self.triplets.items():
-            dataset = TripletDataset(
+            dataset = self._register(TripletDataset(
                 path if path.is_absolute() else self.root / path,
                 root=self.triplet_root,
                 image_size=self.image_size,
@@ -345,10 +418,12 @@ class GeoLocDataModule(L.LightningDataModule):
                 on_bad_record=self.on_bad_record,
                 image_check=self.image_check,
                 box_tolerance=self.box_tolerance,
-            )
-            if len(dataset) == 0:
-                log.info("%s has no triplets; no loader %s/g2d", dataset.json_file, name)
-                continue
+                unknown_fields=self.unknown_fields,
+            ))
+            reason = self._no_records(dataset, dataset.json_file)
+            if reason is not None:
+                raise DataError(f"triplet split {name!r}: {reason}; nothing to evaluate. Fix the file, or leave "
+                                "it out of data.triplets")
             loaders[f"{name}/g2d"] = dataset
             self.loader_prompt_types[f"{name}/g2d"] = TripletDataset.prompt_types
         return loaders
@@ -382,6 +457,11 @@ class GeoLocDataModule(L.LightningDataModule):
                     box_tolerance=self.box_tolerance,
                     trust_pickle=bool(self.cvogl.get("trust_pickle", False)),
                 )
+                self._register(dataset)
+                reason = self._no_records(dataset, dataset.records_file)
+                if reason is not None:
+                    raise DataError(f"CVOGL {subset} {split}: {reason}; nothing to evaluate. Fix the file, or "
+                                    "leave it out of data.cvogl")
                 name = f"{split}/{dataset.setup}"
                 loaders[name] = dataset
                 self.loader_prompt_types[name] = CVOGLDataset.prompt_types
@@ -392,6 +472,9 @@ class GeoLocDataModule(L.LightningDataModule):
         store = open_store(self.image_check_cache, self.root) if self.image_check != "none" else None
         if stage in (None, "fit") and self.train_dataset is None:
             self.train_dataset = self._dataset(self.train_split, self.train_style)
+            reason = self._no_records(self.train_dataset, self.train_dataset.json_file)
+            if reason is not None:
+                raise DataError(f"training split ({self.train_split}): {reason}; nothing to train on")
             pools = {s: self.train_dataset.indices_of_setup(s) for s in self.setups}
             counts = self.train_samples_per_epoch or {s: len(p) for s, p in pools.items()}
             missing = [s for s in counts if s not in self.setups]
@@ -413,29 +496,70 @@ class GeoLocDataModule(L.LightningDataModule):
                 ", ".join(f"{k} {v}" for k, v in self.train_sampler.counts.items()),
                 len({p.index for p in self.train_dataset.skipped}),
             )
-        if stage in (None, "fit", "validate") and not self._val:
-            self._val = self._per_setup(self.val_splits, self.val_style)
+        if stage in (None, "fit", "validate") and not self._val_built:
+            self._val = self._per_setup(self.val_splits, self.val_style, role="val")
             if self.triplets_in_val:
                 self._val.update(self._triplets())
-            log.info("validation loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._val.items()) or "none")
-        if stage in (None, "test", "predict") and not self._test:
-            self._test = self._per_setup(self.test_splits, self.style)
+            if self._val:
+                log.info("validation loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._val.items()))
+            elif self.require_validation:
+                raise DataError(self._no_validation_message(
+                    f"no validation loader: data.val_splits is {self.val_splits or 'empty'}"))
+            else:
+                log.warning("validation is off: no validation loader (data.require_validation=false): no val/loss "
+                            "and no best checkpoint; the test phase after training uses the last weights")
+            self._val_built = True
+        if stage in (None, "test", "predict") and not self._test_built:
+            self._test = self._per_setup(self.test_splits, self.style, role="test")
             self._test.update(self._triplets())
             self._test.update(self._cvogl())
+            self._test_built = True
             log.info("test loaders: %s", ", ".join(f"{k} ({len(v)})" for k, v in self._test.items()) or "none")
         del store  # released: the datasets keep their records, not the cache
 
     @property
     def val_loader_names(self) -> list[str]:
-        if not self._val:
+        if not self._val_built:
             self.setup("validate")
         return list(self._val)
 
     @property
     def test_loader_names(self) -> list[str]:
-        if not self._test:
+        if not self._test_built:
             self.setup("test")
         return list(self._test)
+
+    def data_report(self) -> dict[str, dict]:
+        """What the data layer dropped or ignored, per annotation file, for every dataset built so far.
+
+        JSON-serialisable (plain dicts, ints, strings); files with nothing to report are left out::
+
+            {"skipped": {<file>: {<reason>: <problems>, ...}},        # on_bad_record=skip
+             "skipped_records": {<file>: {"skipped": <records>, "total": <records in the file>}},
+             "unknown_fields": {<file>: {<field>: {"count": <records>, "nearest": <known field> | None}}}}
+
+        ``<file>`` is the annotation file as a string (CMA-Loc / triplet JSON, CVOGL ``.pth``); reasons are
+        ``RecordProblem.reason`` (``missing image``, ``non-finite``, ``bad rle``, ...), counted per problem
+        (a record with two problems counts under both); ``skipped_records`` counts records. Datasets are
+        those ``setup`` built (train, validation, test, triplet, CVOGL) and the one ``mean_train_box``
+        reads; every DDP rank returns the same report.
+        """
+        skipped: dict[str, dict[str, int]] = {}
+        records: dict[str, dict[str, int]] = {}
+        unknown: dict[str, dict[str, dict]] = {}
+        for source, dataset in self._datasets.items():
+            problems = list(getattr(dataset, "skipped", []) or [])
+            if problems:
+                skipped[source] = {str(k): int(v) for k, v in skip_counts(problems).items()}
+                records[source] = {"skipped": len({p.index for p in problems}),
+                                   "total": int(getattr(dataset, "num_records_in_file", 0))}
+            found = getattr(dataset, "unknown_fields_found", None) or {}
+            if found:
+                unknown[source] = {
+                    str(k): {"count": int(v["count"]), "nearest": None if v["nearest"] is None else str(v["nearest"])}
+                    for k, v in found.items()
+                }
+        return {"skipped": skipped, "skipped_records": records, "unknown_fields": unknown}
 
     def mean_train_box(self) -> torch.Tensor | None:
         """Mean training target box, normalised cxcywh [4] (one deterministic pass of the training crops).
@@ -452,14 +576,14 @@ class GeoLocDataModule(L.LightningDataModule):
                 if not (self.root / "json" / SPLIT_FILES.get(self.train_split, self.train_split)).is_file():
                     log.warning("no training annotations under %s: mean_train_box() is None", self.root / "json")
                     return None
-                dataset = CMALocDataset(
+                dataset = self._register(CMALocDataset(
                     self.root, split=self.train_split, image_size=self.image_size, style=self.train_style,
                     crop_size=self.crop_size, raw_satellite_size=self.raw_satellite_size,
                     missing_camera=self.missing_camera,
                     on_bad_record=self.on_bad_record, image_check="header" if self.image_check != "none" else "none",
                     image_check_cache=self.image_check_cache, image_check_threads=self.image_check_threads,
-                    box_tolerance=self.box_tolerance,
-                )
+                    box_tolerance=self.box_tolerance, unknown_fields=self.unknown_fields,
+                ))
             indices = sorted(i for s in self.setups for i in dataset.indices_of_setup(s))
             if not indices:
                 raise ValueError(f"no training records in {dataset.json_file} to average")
@@ -511,12 +635,12 @@ class GeoLocDataModule(L.LightningDataModule):
         ]
 
     def val_dataloader(self) -> list[DataLoader]:
-        if not self._val:
+        if not self._val_built:
             self.setup("validate")
         return self._eval_loaders(self._val)
 
     def test_dataloader(self) -> list[DataLoader]:
-        if not self._test:
+        if not self._test_built:
             self.setup("test")
         return self._eval_loaders(self._test)
 

@@ -29,15 +29,23 @@ class DataError(RuntimeError):
     """A data file or record cannot be used; the message names the file (and record / field)."""
 
 
+def is_file(path: Path) -> bool:
+    """``Path.is_file`` that answers False instead of raising for a name the OS refuses (too long, NUL)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def read_image_size(path: Path) -> tuple[int, int]:
     """(width, height) from the image header only (cheap); raises ``DataError`` if unreadable."""
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise DataError(f"image file not found: {path}")
     try:
         with Image.open(path) as im:
             return int(im.size[0]), int(im.size[1])
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         raise DataError(f"cannot decode image {path}: {exc}") from exc
 
 
@@ -55,13 +63,13 @@ def jpeg_is_truncated(path: Path, tail_bytes: int = 4096) -> bool:
 def load_rgb(path: Path, library: str = "cv2") -> np.ndarray:
     """Decode an image file to uint8 RGB ``[H, W, 3]`` with PIL or OpenCV (the official readers)."""
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise DataError(f"image file not found: {path}")
     if library == "pil":
         try:
             with Image.open(path) as im:
                 return np.asarray(im.convert("RGB"))
-        except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
             raise DataError(f"cannot decode image {path}: {exc}") from exc
     if library == "cv2":
         # cv2.imread returns None on a bad file instead of raising, and decodes a JPEG cut short with a

@@ -7,7 +7,8 @@ fall back ``test/drone/`` -> ``test/gallery_drone/`` and ``test/street/`` -> ``t
 the official evaluator does. The drone image takes the reference (satellite) slot, both images are
 resized to S, and the **point prompt only** is used (``prompt_types = ("point",)``; samples carry no
 box / mask prompt). Without ``drone_segmentation`` the target mask is the filled box. No pose ground
-truth. Satellite fields of the qualitative variant are ignored.
+truth. Satellite fields of the qualitative variant are ignored. Item keys outside ``TRIPLET_FIELDS``
+are counted and reported per file (``unknown_fields``, as in ``CMALocDataset``).
 """
 
 from __future__ import annotations
@@ -24,26 +25,42 @@ from gageo.data.transforms import (
     decode_rle,
     filled_box_mask,
     image_to_tensor,
+    is_file,
     load_rgb,
     mask_to_tensor,
     resize_mask,
     resize_rgb,
     xywh_to_xyxy,
 )
-from gageo.data.validation import ImageInfoCache, RecordChecker, RecordProblem, resolve_bad_records
+from gageo.data.validation import (
+    ImageInfoCache,
+    RecordChecker,
+    RecordProblem,
+    resolve_bad_records,
+    unknown_field_report,
+)
 
+# Item keys the reader knows. Read: ground_image, drone_image, ground_image_point, drone_image_bbox,
+# drone_segmentation, city. Known and ignored: the satellite fields of the official qualitative variant
+# (satellite_image, satellite_image_bbox, satellite_segmentation) and the extra keys SynthCity writes
+# (building_id, ground_image_bbox, ground_segmentation, drone_image_point).
+TRIPLET_FIELDS: frozenset[str] = frozenset({
+    "ground_image", "drone_image", "ground_image_point", "drone_image_bbox", "drone_segmentation", "city",
+    "satellite_image", "satellite_image_bbox", "satellite_segmentation",
+    "building_id", "ground_image_bbox", "ground_segmentation", "drone_image_point",
+})
 PATH_FALLBACKS = (("test/drone/", "test/gallery_drone/"), ("test/street/", "test/query_street/"))
 
 
 def resolve_triplet_path(root: Path, relative: str) -> Path:
     """The file for a triplet path, applying the official folder fallbacks when it is absent."""
     path = root / relative
-    if path.is_file():
+    if is_file(path):
         return path
     for old, new in PATH_FALLBACKS:
         if relative.startswith(old):
             candidate = root / (new + relative[len(old) :])
-            if candidate.is_file():
+            if is_file(candidate):
                 return candidate
     return path
 
@@ -56,7 +73,7 @@ class TripletDataset(Dataset):
         root: image root (default: the JSON's folder).
         image_size: model resolution S.
         resize_library: ``cv2`` (default) | ``pil``.
-        on_bad_record, image_check, box_tolerance: as in ``CMALocDataset``.
+        on_bad_record, image_check, box_tolerance, unknown_fields: as in ``CMALocDataset``.
     """
 
     prompt_types: tuple[str, ...] = ("point",)
@@ -71,6 +88,7 @@ class TripletDataset(Dataset):
         on_bad_record: str = "raise",
         image_check: str = "decode",
         box_tolerance: float = 0.1,
+        unknown_fields: str = "warn",
     ) -> None:
         self.json_file = Path(json_file)
         self.root = Path(root) if root is not None else self.json_file.parent
@@ -78,6 +96,10 @@ class TripletDataset(Dataset):
         self.split = split
         self.library = resize_library
         raw = load_json_records(self.json_file)
+        self.num_records_in_file = len(raw)
+        self.unknown_fields_found: dict[str, dict] = unknown_field_report(
+            raw, TRIPLET_FIELDS, str(self.json_file), unknown_fields, reader="triplet"
+        )
         cache = ImageInfoCache(image_check)
         problems: list[RecordProblem] = []
         self.records: list[dict] = []

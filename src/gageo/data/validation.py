@@ -5,7 +5,16 @@ missing or unreadable images, RLE sizes that disagree with their image, malforme
 non-positive size or lying outside the image by more than a tolerance, non-finite numbers, points outside
 the image and missing / mistyped fields. Every problem is a ``RecordProblem`` naming the annotation file,
 the record index and the field. ``on_bad_record="raise"`` (default) raises ``DataValidationError``
-listing them; ``"skip"`` drops the bad records and logs how many were skipped and why.
+listing them; ``"skip"`` drops the bad records and logs how many were skipped and why (on the command
+line: ``data.on_bad_record=skip``). Numbers must also be finite after the float32 conversion the loaders
+apply (a JSON integer too large for a float is reported, never raised as an ``OverflowError``).
+
+Unknown record fields (``unknown_field_report``): every key of a record that its reader's schema does not
+know (e.g. a misspelled ``relative_r,,oll``) is counted per annotation file. ``unknown_fields="warn"``
+(default) logs one WARNING per file listing each unknown field, its count and the nearest known field
+name (``difflib.get_close_matches``; ``relative_r,,oll`` -> ``relative_roll``); ``"error"`` raises a
+``DataValidationError`` naming the file, the record index and the field. The counts are returned so
+that ``GeoLocDataModule.data_report`` can publish them.
 
 Image checks (``image_check``), once per image file:
 
@@ -29,6 +38,7 @@ result also satisfies a ``header`` query, not the reverse. Later runs, and the o
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
 import logging
@@ -53,6 +63,8 @@ from gageo.data.transforms import DataError
 log = logging.getLogger(__name__)
 
 ON_BAD_RECORD = ("raise", "skip")
+UNKNOWN_FIELDS = ("warn", "error")
+SKIP_ADVICE = "to drop them, pass data.on_bad_record=skip on the command line, or on_bad_record='skip' in Python"
 IMAGE_CHECKS = ("decode", "header", "none")
 TAIL_BYTES = 4096  # the header check looks for the JPEG / PNG end marker in this many last bytes
 END_MARKERS = {"JPEG": b"\xff\xd9", "MPO": b"\xff\xd9", "PNG": b"IEND"}
@@ -78,15 +90,16 @@ class RecordProblem:
 
 
 class DataValidationError(DataError):
-    """Raised at set-up time when records are bad and ``on_bad_record="raise"``."""
+    """Raised at set-up time when records are bad and ``on_bad_record="raise"`` (or have unknown fields and
+    ``unknown_fields="error"``). ``advice`` replaces the default hint (how to skip bad records)."""
 
-    def __init__(self, problems: list[RecordProblem], total: int) -> None:
+    def __init__(self, problems: list[RecordProblem], total: int, advice: str | None = None) -> None:
         self.problems = problems
         shown = "\n  ".join(str(p) for p in problems[:20])
         more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
         n_bad = len({(p.file, p.index) for p in problems})
         super().__init__(
-            f"{n_bad} of {total} records are invalid (pass on_bad_record='skip' to drop them):\n  {shown}{more}"
+            f"{n_bad} of {total} records are invalid ({advice or SKIP_ADVICE}):\n  {shown}{more}"
         )
 
 
@@ -353,7 +366,7 @@ def probe_image(path: Path, mode: str) -> tuple[int, int] | str:
                             f"last {TAIL_BYTES} bytes)"
                         )
             return size
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, Image.DecompressionBombError) as exc:
         return f"cannot decode image {path}: {exc}"
 
 
@@ -457,8 +470,8 @@ class ImageInfoCache:
             st = os.stat(path)
         except (FileNotFoundError, NotADirectoryError):
             return f"image file not found: {path}", "missing"
-        except OSError as exc:
-            return f"cannot read image {path}: {exc}", "missing"
+        except (OSError, ValueError) as exc:  # ValueError: a NUL byte in the name
+            return f"cannot read image {path!r}: {exc}", "missing"
         if not stat_module.S_ISREG(st.st_mode):
             return f"image file not found: {path}", "missing"
         key = None
@@ -530,6 +543,25 @@ class ImageInfoCache:
 
 def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _finite(value: int | float) -> bool:
+    """True when ``value`` is finite as a float32 (what the loaders store); a huge JSON integer, which
+    ``float()`` cannot hold, is not."""
+    try:
+        number = float(value)
+    except OverflowError:
+        return False
+    return math.isfinite(number) and abs(number) <= FLOAT32_MAX
+
+
+def _short(value: object, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a record can hold arbitrarily large junk)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 5] + " ...)"
 
 
 def _string_runs(counts: str) -> np.ndarray | str:
@@ -607,7 +639,10 @@ class RecordChecker:
             if name in self.record:
                 value = self.record[name]
                 if not isinstance(value, str) or not value:
-                    self.add(name, "type", f"expected a non-empty string, got {value!r}")
+                    self.add(name, "type", f"expected a non-empty string, got {_short(value)}")
+                    return None
+                if "\x00" in value:
+                    self.add(name, "type", f"the string {value!r} holds a NUL character")
                     return None
                 return value
         if required:
@@ -621,12 +656,20 @@ class RecordChecker:
             return None
         value = self.record[name]
         if not _is_number(value):
-            self.add(name, "type", f"expected a number, got {value!r}")
+            self.add(name, "type", f"expected a number, got {_short(value)}")
             return None
-        if not math.isfinite(value):
-            self.add(name, "non-finite", f"value {value!r} is not finite")
+        if not _finite(value):
+            self.add(name, "non-finite", f"value {_short(value)} is not finite (as a float32)")
             return None
         return float(value)
+
+    def optional_string(self, name: str) -> str | None:
+        """A string field that may be absent or null (grouping keys such as ``size_category``)."""
+        value = self.record.get(name)
+        if value is not None and not isinstance(value, str):
+            self.add(name, "type", f"expected a string or null, got {_short(value)}")
+            return None
+        return value
 
     def vector(self, name: str, length: int, required: bool = True) -> np.ndarray | None:
         if name not in self.record:
@@ -637,10 +680,10 @@ class RecordChecker:
         if isinstance(value, dict) and set(value) >= {"x", "y"} and length == 2:
             value = [value["x"], value["y"]]
         if not isinstance(value, (list, tuple)) or len(value) != length or not all(_is_number(v) for v in value):
-            self.add(name, "type", f"expected a list of {length} numbers, got {value!r}")
+            self.add(name, "type", f"expected a list of {length} numbers, got {_short(value)}")
             return None
-        if not all(math.isfinite(v) for v in value):
-            self.add(name, "non-finite", f"non-finite number in {list(value)!r}")
+        if not all(_finite(v) for v in value):
+            self.add(name, "non-finite", f"non-finite number (as a float32) in {_short(list(value))}")
             return None
         return np.asarray(value, dtype=np.float64)
 
@@ -662,8 +705,8 @@ class RecordChecker:
             self.add(name, "type", "expected a COCO RLE {'size': [H, W], 'counts': ...}")
             return None
         height, width = value["size"]
-        if not all(_is_number(v) and float(v).is_integer() and v >= 0 for v in (height, width)):
-            self.add(name, "type", f"RLE size must be two non-negative integers [H, W], got {value['size']!r}")
+        if not all(_is_number(v) and _finite(v) and float(v).is_integer() and v >= 0 for v in (height, width)):
+            self.add(name, "type", f"RLE size must be two non-negative integers [H, W], got {_short(value['size'])}")
             return None
         height, width = int(height), int(width)
         if image_size is not None and (width, height) != tuple(image_size):
@@ -740,3 +783,74 @@ def resolve_bad_records(
     summary = ", ".join(f"{reason}: {count}" for reason, count in reasons.most_common())
     log.warning("%s: skipping %d of %d records (%s)", source, len(bad), total, summary)
     return bad
+
+
+def skip_counts(problems: Iterable[RecordProblem]) -> dict[str, int]:
+    """Problems per reason (``RecordProblem.reason``), most frequent first: the skip summary as data."""
+    return dict(Counter(p.reason for p in problems).most_common())
+
+
+_WARNED_UNKNOWN: set[tuple] = set()  # (file, size, mtime_ns, fields): warn once per file and process
+
+
+def unknown_field_report(
+    records: list, known: Iterable[str], source: str, mode: str = "warn", reader: str = "record"
+) -> dict[str, dict]:
+    """Count the keys of ``records`` (the dict ones) that are not in ``known``; report them once per file.
+
+    Returns ``{field: {"count": records holding it, "nearest": closest known name or None}}`` (empty when
+    every key is known). ``mode="warn"``: one WARNING for the file (rank 0; once per file and process
+    while the file is unchanged); ``"error"``: ``DataValidationError`` with one problem per (record,
+    unknown field), each naming ``source``, the record index and the field.
+    """
+    if mode not in UNKNOWN_FIELDS:
+        raise ValueError(f"unknown_fields must be one of {UNKNOWN_FIELDS}, got {mode!r}")
+    known = frozenset(known)
+    counts: Counter[str] = Counter()
+    first: dict[str, list[int]] = {}
+    for index, record in enumerate(records):
+        if not isinstance(record, dict):
+            continue
+        for key in record:
+            if key not in known:
+                counts[key] += 1
+                first.setdefault(key, []).append(index)
+    if not counts:
+        return {}
+    names = sorted(known)
+    report = {
+        str(key): {"count": int(count), "nearest": next(iter(difflib.get_close_matches(str(key), names, n=1)), None)}
+        for key, count in sorted(counts.items(), key=lambda kv: (-kv[1], str(kv[0])))
+    }
+
+    def hint(key: str) -> str:
+        nearest = report[key]["nearest"]
+        return f"did you mean '{nearest}'?" if nearest else "no known field is close"
+
+    if mode == "error":
+        problems = [
+            RecordProblem(source, index, str(key), "unknown field", f"unknown {reader} field ({hint(key)})")
+            for key, indices in first.items()
+            for index in indices
+        ]
+        problems.sort(key=lambda p: (p.index, p.field))
+        raise DataValidationError(
+            problems, len(records),
+            advice="data.unknown_fields=error: fix the field names, or pass data.unknown_fields=warn to ignore them",
+        )
+    try:
+        st = os.stat(source)
+        stamp: tuple = (st.st_size, st.st_mtime_ns)
+    except (OSError, ValueError):
+        stamp = ()
+    key = (str(source), stamp, tuple(report))
+    if key not in _WARNED_UNKNOWN:
+        _WARNED_UNKNOWN.add(key)
+        listing = "; ".join(
+            f"'{k}' in {v['count']} record{'s' if v['count'] != 1 else ''} ({hint(k)})" for k, v in report.items()
+        )
+        (log.warning if process_rank() == 0 else log.debug)(
+            "%s: %d unknown %s field%s, ignored (data.unknown_fields=error makes them fatal): %s",
+            source, len(report), reader, "s" if len(report) != 1 else "", listing,
+        )
+    return report

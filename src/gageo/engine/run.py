@@ -351,7 +351,7 @@ def _record_data_report(datamodule: pl.LightningDataModule, out_dir: Path, metri
     """The datamodule's account of records skipped (``data.on_bad_record=skip``) and unknown record fields:
     written to ``data_report.json`` (``status.json`` takes it over), its totals added to the metrics."""
     report = datamodule.data_report() if hasattr(datamodule, "data_report") else {}
-    skipped = sum(int(n) for reasons in report.get("skipped", {}).values() for n in reasons.values())
+    skipped = sum(int(f["skipped"]) for f in report.get("skipped_records", {}).values())  # records, not problems
     unknown = sum(int(f["count"]) for fields in report.get("unknown_fields", {}).values() for f in fields.values())
     metrics["data/skipped_records"] = float(skipped)
     metrics["data/unknown_fields"] = float(unknown)

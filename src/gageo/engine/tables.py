@@ -25,11 +25,15 @@ def results_table(rows: Sequence[dict[str, Any]]) -> ResultsTable:
 def data_notes(data_report: Mapping[str, Any] | None) -> list[str]:
     """One Markdown line per file that had records skipped or unknown fields (none: no line)."""
     notes = []
-    for file, reasons in sorted((data_report or {}).get("skipped", {}).items()):
-        total = sum(int(n) for n in reasons.values())
+    report = data_report or {}
+    for file, reasons in sorted(report.get("skipped", {}).items()):
+        records = report.get("skipped_records", {}).get(file, {})
+        count = records.get("skipped", sum(int(n) for n in reasons.values()))
+        of = f" of {records['total']}" if "total" in records else ""
         detail = ", ".join(f"{reason}: {n}" for reason, n in sorted(reasons.items()))
-        notes.append(f"> **{total} record(s) skipped** (`data.on_bad_record=skip`) in `{file}` ({detail})")
-    for file, fields in sorted((data_report or {}).get("unknown_fields", {}).items()):
+        notes.append(f"> **{count}{of} record(s) skipped** (`data.on_bad_record=skip`) in `{file}` "
+                     f"(problems: {detail})")
+    for file, fields in sorted(report.get("unknown_fields", {}).items()):
         detail = ", ".join(f"`{name}` x{f['count']}" + (f" (did you mean `{f['nearest']}`?)" if f.get("nearest") else "")
                            for name, f in sorted(fields.items()))
         notes.append(f"> unknown record field(s) ignored in `{file}`: {detail}")
