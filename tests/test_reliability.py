@@ -92,7 +92,8 @@ def test_misspelled_weights_key_is_an_error():
 
 def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_path):
     """``data.on_bad_record=skip``: what was dropped is in data_report.json, status.json, metrics.json and
-    the head of results.md / results.json, not only in the log."""
+    the head of results.md / results.json, not only in the log; then ``eval.py`` given the run folder
+    evaluates its best checkpoint and reproduces the run's tables."""
     import json
     import shutil
 
@@ -108,8 +109,8 @@ def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_
     records[1]["sate_bbox"] = [float("nan"), 0.0, 10.0, 10.0]  # a bad record
     test_json.write_text(json.dumps(records))
     run = tmp_path / "run"
-    metrics = train(compose_config("train", [*tiny_overrides(root), "debug=fdr", "data.on_bad_record=skip",
-                                             "model.test_prompts=[point]"], output_dir=run))
+    metrics = train(compose_config("train", [*tiny_overrides(root), "debug=limit", "data.on_bad_record=skip",
+                                             "trainer.max_epochs=1", "model.test_prompts=[point]"], output_dir=run))
     assert metrics["data/skipped_records"] == 1.0 and metrics["data/unknown_fields"] == 1.0
     assert json.loads((run / "metrics.json").read_text())["data/skipped_records"] == 1.0
     status = json.loads((run / "status.json").read_text())
@@ -120,3 +121,12 @@ def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_
     md = (run / "results.md").read_text()
     assert f"**1 of {len(records)} record(s) skipped**" in md and "did you mean `relative_roll`?" in md
     assert json.loads((run / "results.json").read_text())["data"] == status["data"]
+
+    # eval takes the run folder (its best checkpoint), as predict does, and reproduces the tables
+    from gageo.engine.run import evaluate
+
+    evaluate(compose_config("eval", [f"ckpt_path={run}", "print_config=false", "data.on_bad_record=skip",
+                                     "+trainer.enable_progress_bar=false", "+trainer.enable_model_summary=false"],
+                            output_dir=tmp_path / "eval"))
+    rows = [json.loads((folder / "results.json").read_text())["rows"] for folder in (run, tmp_path / "eval")]
+    assert rows[0] == rows[1]
