@@ -510,6 +510,25 @@ class GAGeoLitModule(pl.LightningModule):
         return [bool(c > 0) for c in counts.tolist()]
 
     # ------------------------------------------------------------------ checkpoints
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path: Any, map_location: Any = "cpu", hparams_file: Any = None,
+                             strict: bool | None = None, weights_only: bool | None = None,
+                             allow_pickle: bool = False, **kwargs: Any) -> GAGeoLitModule:
+        """Rebuild the module a gageo checkpoint (or run folder) describes: network, criterion and metrics
+        are built from the run config embedded under ``gageo_config`` (they are objects, not
+        hyper-parameters), then the weights load strictly; read with ``weights_only=True`` unless
+        ``allow_pickle``. Returned in eval mode, on the CPU unless ``map_location`` says otherwise."""
+        if hparams_file is not None or kwargs or strict is False:
+            raise TypeError("GAGeoLitModule.load_from_checkpoint rebuilds from the embedded run config; it takes "
+                            "no hparams_file, overrides or strict=False (edit the config and train instead)")
+        from gageo.engine.run import load_model  # the engine builds modules from configs
+
+        model = load_model(checkpoint_path, map_location=map_location,
+                           allow_pickle=bool(allow_pickle or weights_only is False))
+        if map_location not in (None, "cpu"):
+            model.to(map_location)
+        return model
+
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if self.run_config is not None:
             checkpoint["gageo_config"] = self.run_config
