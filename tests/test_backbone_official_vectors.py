@@ -25,23 +25,23 @@ from gageo.models.backbones.vggt import VGGTBackbone
 from gageo.models.backbones.worldmirror import WorldMirrorBackbone, normalize_depth_prior, pose_prior_vector
 from gageo.models.weights import load_vggt_weights, load_worldmirror_weights
 
-VECTORS = Path(__file__).resolve().parent / "reference" / "vectors"
 
-
-def read_reference(name: str) -> tuple[dict, dict[str, torch.Tensor], Path]:
-    meta = json.loads((VECTORS / f"{name}_aggregator.json").read_text())
-    io = load_file(str(VECTORS / meta["files"]["io"]))
-    return meta, io, VECTORS / meta["files"]["weights"]
-
-
-@pytest.fixture(scope="module")
-def vggt_ref():
-    return read_reference("vggt")
+def read_reference(vectors: Path, name: str) -> tuple[dict, dict[str, torch.Tensor], Path]:
+    """``vectors``: the ``backbone_vectors_dir`` fixture (``$GAGEO_REFERENCE_DIR/vectors`` where it holds
+    these files, else the shipped ``tests/reference/vectors``)."""
+    meta = json.loads((vectors / f"{name}_aggregator.json").read_text())
+    io = load_file(str(vectors / meta["files"]["io"]))
+    return meta, io, vectors / meta["files"]["weights"]
 
 
 @pytest.fixture(scope="module")
-def worldmirror_ref():
-    return read_reference("worldmirror")
+def vggt_ref(backbone_vectors_dir):
+    return read_reference(backbone_vectors_dir, "vggt")
+
+
+@pytest.fixture(scope="module")
+def worldmirror_ref(backbone_vectors_dir):
+    return read_reference(backbone_vectors_dir, "worldmirror")
 
 
 def build(cls: type[VGGTBackbone], meta: dict, **extra) -> nn.Module:
@@ -115,9 +115,9 @@ def check_against(backbone, io, meta, prefix: str, patch_start_idx: int, priors:
 
 
 @pytest.mark.parametrize("name,cls", [("vggt", VGGTBackbone), ("worldmirror", WorldMirrorBackbone)])
-def test_official_settings_are_our_defaults(name, cls):
+def test_official_settings_are_our_defaults(backbone_vectors_dir, name, cls):
     """LayerNorm eps of blocks / q-k norms / encoder and the RoPE base, as read off the official modules."""
-    meta, _, _ = read_reference(name)
+    meta, _, _ = read_reference(backbone_vectors_dir, name)
     facts = meta["facts"]
     backbone = build(cls, meta).backbone
     block = backbone.frame_blocks[0]

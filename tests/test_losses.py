@@ -111,8 +111,8 @@ def test_total_is_the_weighted_sum_and_contrastive_is_taken_from_the_outputs(los
     assert float(weighted["loss_contrastive"]) == pytest.approx(weight * float(outputs["contrastive_loss"]))
     assert float(sum(weighted.values())) == pytest.approx(float(result["loss"]), rel=1e-6)
     # Stage values already carry w_l: their contribution is lambda_term * value.
-    assert float(weighted["inter_4_loss_bbox"]) == pytest.approx(
-        spec["criterion_kwargs"]["weight_bbox"] * float(result["inter_4_loss_bbox"]))
+    first = f"inter_{outputs['aux_outputs'][0]['layer']}_loss_bbox"  # the first stage present in the data
+    assert float(weighted[first]) == pytest.approx(spec["criterion_kwargs"]["weight_bbox"] * float(result[first]))
     del outputs["contrastive_loss"]
     without = criterion(outputs, batch)
     assert "loss_contrastive" not in without
