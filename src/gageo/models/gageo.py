@@ -105,6 +105,12 @@ def prompt_rope_positions(kind: str, prompt: Tensor, image_size: int, grid: int,
     return pos
 
 
+
+def _checkable(t: Tensor) -> bool:
+    """Whether a value check may look at ``t`` (not a meta tensor, not while ``torch.export`` / ``torch.compile``
+    traces the forward, where a data-dependent branch cannot be expressed)."""
+    return not t.is_meta and not torch.compiler.is_compiling()
+
 class GAGeo(nn.Module):
     """GAGeo network (pure ``nn.Module``; knows nothing of configs).
 
@@ -306,14 +312,14 @@ class GAGeo(nn.Module):
             raise ValueError(f"GAGeo inputs 'prompt_type' must be one of {PROMPT_TYPES}, got {raw!r}")
         if kind == "point":
             point = self._require(inputs, "prompt_point", (2,)).float()
-            if not point.is_meta and (point < 0).any():
+            if _checkable(point) and (point < 0).any():
                 raise ValueError("GAGeo input 'prompt_point' has negative pixel coordinates")
             labels = torch.ones(point.shape[0], 1, device=point.device)
             sparse, _ = self.prompt_encoder(points=(point[:, None], labels))
             return sparse, self.prompt_rope_positions("point", point), None
         if kind == "box":
             box = self._require(inputs, "prompt_box", (4,)).float()
-            if not box.is_meta and (box < 0).any():
+            if _checkable(box) and (box < 0).any():
                 raise ValueError("GAGeo input 'prompt_box' has negative values (expects pixel x, y, w, h)")
             sparse, _ = self.prompt_encoder(boxes=box[:, None])
             return sparse, self.prompt_rope_positions("box", box), None

@@ -81,12 +81,24 @@ class RoPE2D(nn.Module):
         first, second = x.chunk(2, dim=-1)
         if positions.is_meta:  # shape propagation only: no data for a table length
             return torch.cat((first, second), dim=-1)
+        if torch.compiler.is_compiling():  # a traced graph (torch.export, ONNX) has no data-dependent table size
+            return torch.cat((self._rotate_direct(first, positions[..., 0]),
+                              self._rotate_direct(second, positions[..., 1])), dim=-1)
         length = int(positions.max()) + 1 if positions.numel() else 1
         cos, sin = self._cos_sin(half_dim, length, x.device, x.dtype)
         return torch.cat(
             (self._rotate(first, positions[..., 0], cos, sin), self._rotate(second, positions[..., 1], cos, sin)),
             dim=-1,
         )
+
+    def _rotate_direct(self, t: Tensor, pos1d: Tensor) -> Tensor:
+        """The same rotation with cos / sin computed per position instead of looked up in a table (equal:
+        the table row of p is cos / sin of the same float product p * inv_freq)."""
+        half_dim = t.shape[-1]
+        inv_freq = 1.0 / (self.base ** (torch.arange(0, half_dim, 2, device=t.device).float() / half_dim))
+        freqs = (pos1d.to(inv_freq.dtype)[..., None] * inv_freq).to(t.dtype)
+        freqs = torch.cat((freqs, freqs), dim=-1)
+        return t * freqs.cos()[:, None] + rotate_half(t) * freqs.sin()[:, None]
 
     @staticmethod
     def _rotate(t: Tensor, pos1d: Tensor, cos: Tensor, sin: Tensor) -> Tensor:

@@ -89,6 +89,9 @@ class CameraRegressor(nn.Module):
         self.more_mlps = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU())
         self.fc_t = nn.Linear(dim, 3)
         self.fc_rot = nn.Linear(dim, 9)
+        # 9-D -> SO(3); an attribute so that an ONNX export (no SVD operator) can take the raw matrix out of
+        # the graph and finish it outside (gageo.export)
+        self.orthogonalize = svd_orthogonalize
 
     def forward(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
         """tokens [N,P²,dim] -> (rotation [N,3,3], translation [N,3])."""
@@ -100,7 +103,7 @@ class CameraRegressor(nn.Module):
         with _no_autocast(feat):
             feat = feat.to(self.fc_rot.weight.dtype)
             translation = self.fc_t(feat)
-            rotation = svd_orthogonalize(self.fc_rot(feat).reshape(-1, 3, 3))
+            rotation = self.orthogonalize(self.fc_rot(feat).reshape(-1, 3, 3))
         return rotation, translation
 
 
