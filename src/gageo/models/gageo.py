@@ -198,7 +198,10 @@ class GAGeo(nn.Module):
         decoder_layerscale_init: float = 0.01,
         backbone_kwargs: dict | None = None,
     ) -> None:
+        arguments = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         super().__init__()
+        # the constructor arguments, JSON-ready: what save_pretrained writes and GAGeo(**init_kwargs) rebuilds
+        self.init_kwargs: dict[str, Any] = {k: list(v) if isinstance(v, tuple) else v for k, v in arguments.items()}
         if image_size % patch_size:
             raise ValueError(f"image_size {image_size} must be a multiple of patch_size {patch_size}")
         if num_object_tokens < 1 or num_position_tokens < 1:
@@ -390,6 +393,21 @@ class GAGeo(nn.Module):
             out["contrastive_loss"] = self.contrastive_head(reference, query, reference_mask, query_mask,
                                                             update=update)
         return out
+
+    # ------------------------------------------------------------------ pretrained weights
+    @classmethod
+    def from_pretrained(cls, source: Any, **options: Any) -> GAGeo:
+        """A network from a gageo folder or checkpoint, an official GAGeo / π³ / VGGT / WorldMirror file, or a
+        Hugging Face repo id; see ``gageo.pretrained.from_pretrained`` for the options."""
+        from gageo.pretrained import from_pretrained
+
+        return from_pretrained(source, **options)
+
+    def save_pretrained(self, directory: Any, **options: Any) -> Any:
+        """Write ``model.safetensors`` + ``gageo_config.json`` + a model card (``gageo.pretrained``)."""
+        from gageo.pretrained import save_pretrained
+
+        return save_pretrained(self, directory, **options)
 
     # ------------------------------------------------------------------ optimisation
     def param_groups(self) -> dict[str, list[nn.Parameter]]:

@@ -1,0 +1,124 @@
+"""``GAGeo.from_pretrained`` / ``save_pretrained``: a saved folder reloads to the same weights; a gageo
+Lightning checkpoint, an official GAGeo checkpoint and an official π³ backbone file each become a network;
+a Hugging Face repo id resolves from an offline, pre-populated hub cache (the release's
+``gageo/mp_rank_00_model_states.pt`` layout converted once, a repo holding a gageo folder read as it is),
+and nothing reaches the network (``HF_HUB_OFFLINE=1``)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from gageo.models import GAGeo, build_gageo
+from gageo.models.weights import PI3_KEY_MAP
+from gageo.pretrained import backbone_of_file
+
+COMMIT = "0123456789abcdef0123456789abcdef01234567"
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    net = build_gageo(size="tiny", image_size=112).eval()
+    for p in net.parameters():  # away from the initialisation, so a load must really copy
+        p.data.add_(torch.randn_like(p) * 0.01)
+    return net
+
+
+def _same(a: torch.nn.Module, b: torch.nn.Module, prefix: str = "") -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    keys = [k for k in sa if k.startswith(prefix)]
+    assert keys and all(k in sb for k in keys)
+    for k in keys:
+        assert torch.equal(sa[k], sb[k]), k
+
+
+def test_save_then_load_round_trips(net, tmp_path):
+    folder = net.save_pretrained(tmp_path / "gageo-tiny")
+    assert {p.name for p in folder.iterdir()} == {"model.safetensors", "gageo_config.json", "README.md"}
+    settings = json.loads((folder / "gageo_config.json").read_text())
+    assert settings["format"] == "gageo" and settings["gageo_kwargs"]["backbone"] == "pi3"
+    assert "GAGeo.from_pretrained" in (folder / "README.md").read_text()
+    back = GAGeo.from_pretrained(folder)
+    assert isinstance(back, GAGeo) and not back.training
+    _same(net, back)
+    assert back.init_kwargs == net.init_kwargs
+
+
+def test_a_gageo_lightning_checkpoint(net, tmp_path):
+    from gageo.engine.run import build_lit_module, resolved_config
+    from gageo.utils.config import compose_config
+
+    cfg = compose_config("train", ["size=tiny"])
+    module = build_lit_module(cfg.model)
+    module.net.load_state_dict(net.state_dict())
+    torch.save({"state_dict": module.state_dict(), "gageo_config": resolved_config(cfg)}, tmp_path / "last.ckpt")
+    _same(net, GAGeo.from_pretrained(tmp_path / "last.ckpt"))
+
+
+def test_an_official_gageo_checkpoint(net, tmp_path):
+    torch.save({"module": net.state_dict()}, tmp_path / "mp_rank_00_model_states.pt")
+    back = GAGeo.from_pretrained(tmp_path / "mp_rank_00_model_states.pt", net_overrides={"image_size": 112})
+    _same(net, back)
+
+
+def test_an_official_pi3_backbone_file(net, tmp_path):
+    """π³-named tensors (the official file's prefixes) become the backbone and camera head of a network of
+    the requested size; the GAGeo heads keep their initialisation."""
+    inverse = [(ours, theirs) for theirs, ours in PI3_KEY_MAP]
+    pi3 = {}
+    for key, value in net.state_dict().items():
+        for ours, theirs in inverse:
+            if (ours.endswith(".") and key.startswith(ours)) or key == ours:
+                pi3[theirs + key[len(ours):] if ours.endswith(".") else theirs] = value.contiguous()
+                break
+    pi3["point_decoder.projects.weight"] = torch.ones(4, 8)  # a π³ head GAGeo does not build
+    save_file(pi3, str(tmp_path / "model.safetensors"))
+    assert backbone_of_file(tmp_path / "model.safetensors") == "pi3"
+    back = GAGeo.from_pretrained(tmp_path / "model.safetensors", size="tiny", image_size=112)
+    _same(net, back, "backbone.encoder.")
+    _same(net, back, "backbone.decoder.")
+    _same(net, back, "camera_head.")
+
+
+def _hub_repo(cache, repo_id: str, files: dict) -> None:
+    """A Hugging Face cache entry as the hub client lays it out (refs/main -> snapshots/<commit>/...)."""
+    root = cache / f"models--{repo_id.replace('/', '--')}"
+    (root / "refs").mkdir(parents=True)
+    (root / "refs" / "main").write_text(COMMIT)
+    for name, write in files.items():
+        target = root / "snapshots" / COMMIT / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write(target)
+
+
+def test_hub_repo_ids_resolve_offline(net, tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    cache = tmp_path / "hub"
+    _hub_repo(cache, "cipual/GAGeo", {
+        "gageo/mp_rank_00_model_states.pt": lambda p: torch.save({"module": net.state_dict()}, p),
+        "README.md": lambda p: p.write_text("release"),
+    })
+    back = GAGeo.from_pretrained("cipual/GAGeo", cache_dir=cache, net_overrides={"image_size": 112})
+    _same(net, back)
+    converted = cache / "models--cipual--GAGeo" / "gageo-converted" / COMMIT
+    assert (converted / "gageo_config.json").is_file()  # converted once ...
+    stamp = (converted / "model.safetensors").stat().st_mtime_ns
+    _same(net, GAGeo.from_pretrained("cipual/GAGeo", cache_dir=cache, net_overrides={"image_size": 112}))
+    assert (converted / "model.safetensors").stat().st_mtime_ns == stamp  # ... and read from there afterwards
+
+    saved = net.save_pretrained(tmp_path / "saved")
+    _hub_repo(cache, "someone/gageo-tiny", {name: (lambda p, n=name: p.write_bytes((saved / n).read_bytes()))
+                                            for name in ("model.safetensors", "gageo_config.json")})
+    _same(net, GAGeo.from_pretrained("someone/gageo-tiny", cache_dir=cache))
+
+
+def test_unknown_sources_are_refused_clearly(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(FileNotFoundError, match="neither a local file"):
+        GAGeo.from_pretrained(str(tmp_path / "absent" / "deeper" / "x.ckpt"))
+    with pytest.raises(Exception, match="owner/absent|offline|cache"):  # noqa: PT011 - the hub's own error
+        GAGeo.from_pretrained("owner/absent", cache_dir=tmp_path / "hub")
