@@ -130,3 +130,23 @@ def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_
                             output_dir=tmp_path / "eval"))
     rows = [json.loads((folder / "results.json").read_text())["rows"] for folder in (run, tmp_path / "eval")]
     assert rows[0] == rows[1]
+
+
+@pytest.mark.parametrize("env, rank, writes", [
+    ({}, 0, True),
+    ({"LOCAL_RANK": "0", "NODE_RANK": "1"}, 0, False),  # Lightning's launcher on node 1: its local rank 0
+    ({"SLURM_PROCID": "8", "SLURM_LOCALID": "0"}, 8, False),  # multi-node SLURM: node 1's first task
+    ({"SLURM_PROCID": "0"}, 0, True),
+    ({"RANK": "3", "LOCAL_RANK": "3"}, 3, False),
+])
+def test_only_global_rank_zero_writes_run_files(monkeypatch, env, rank, writes):
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+
+    from gageo.engine import run
+
+    for key in ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "SLURM_LOCALID"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setattr(rank_zero_only, "rank", rank, raising=False)
+    assert run._is_rank_zero() is writes

@@ -56,7 +56,16 @@ def output_dir_of(cfg: DictConfig) -> Path:
 
 
 def _is_rank_zero() -> bool:
-    return int(os.environ.get("LOCAL_RANK", "0")) == 0 and int(os.environ.get("NODE_RANK", "0")) == 0
+    """Global rank 0, the one process that writes run files: Lightning's rank (set by the strategy; before
+    that read from RANK / LOCAL_RANK / SLURM_PROCID), and, where only Lightning's own launcher variables
+    are set (LOCAL_RANK + NODE_RANK, no global RANK or SLURM_PROCID), node 0 only."""
+    from lightning.fabric.utilities.rank_zero import rank_zero_only
+
+    if int(getattr(rank_zero_only, "rank", 0) or 0) != 0:
+        return False
+    if "RANK" in os.environ or "SLURM_PROCID" in os.environ:
+        return True
+    return int(os.environ.get("NODE_RANK", os.environ.get("GROUP_RANK", "0"))) == 0
 
 
 def write_status(out_dir: Path, status: str, **extra: Any) -> None:

@@ -4,7 +4,7 @@
 ``hydra`` node, registers it as the current HydraConfig (so ``${hydra:...}`` interpolations resolve) and
 points the run folder at ``output_dir``. ``config_groups()`` lists every group and its options.
 ``register_resolvers()`` adds the project's OmegaConf resolvers (``${gageo_preset:NAME,SIZE,BACKBONE}``: a
-value of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name); the entry points,
+value of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name; ``${gageo_device_count:DEVICES}``: processes per node); the entry points,
 importing ``gageo.engine.run`` and ``compose_config`` call it.
 """
 
@@ -43,6 +43,21 @@ def run_name(name: str) -> str:
     return name
 
 
+def device_count(devices: object) -> int:
+    """``trainer.devices`` as a number of processes per node (an int, a list of device ids, or a count as a
+    string); ``auto`` / ``-1`` cannot size an allocation and are refused with what to set."""
+    if isinstance(devices, (list, tuple)) or OmegaConf.is_list(devices):
+        return len(devices)  # type: ignore[arg-type]
+    try:
+        count = int(str(devices))
+    except ValueError:
+        count = -1
+    if count < 1:
+        raise ValueError(f"trainer.devices={devices!r}: the SLURM launcher needs a number of devices per node "
+                         "(e.g. trainer.devices=8) to request tasks and GPUs per node")
+    return count
+
+
 def register_resolvers() -> None:
     """Register (idempotent) ``gageo_preset`` (``${gageo_preset:supervision_layers,${.size},${.backbone}}``
     is the preset's value for that size and backbone variant) and ``gageo_run_name`` (``run_name``)."""
@@ -50,6 +65,8 @@ def register_resolvers() -> None:
         OmegaConf.register_new_resolver("gageo_preset", _preset)
     if not OmegaConf.has_resolver("gageo_run_name"):
         OmegaConf.register_new_resolver("gageo_run_name", run_name)
+    if not OmegaConf.has_resolver("gageo_device_count"):
+        OmegaConf.register_new_resolver("gageo_device_count", device_count)
 
 
 def compose_config(config_name: str = "train", overrides: Sequence[str] = (),
