@@ -2,8 +2,8 @@
 
     python src/report.py outputs/ablation_loss/multiruns/<timestamp> [--out DIR]
 
-Writes detection / segmentation / ablation (/ zero-shot) tables as Markdown and CSV and ``ablation.png``
-into ``<folder>/report/`` (see ``gageo.engine.report``). Failed or unfinished jobs are marked, not
+Writes detection / segmentation / ablation (/ per-seed mean ± std / zero-shot) tables as Markdown, CSV and
+LaTeX, and ``ablation.png``, into ``<folder>/report/`` (see ``gageo.engine.report``). Failed or unfinished jobs are marked, not
 dropped; exits with status 2 and a message when the folder holds no finished run.
 """
 

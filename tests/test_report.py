@@ -125,3 +125,29 @@ def test_results_tables_say_what_the_data_left_out(tmp_path):
     write_tables(rows, tmp_path / "clean", title="t", show=False, data_report={})
     assert "skipped" not in (tmp_path / "clean" / "results.md").read_text()
     assert "data" not in json.loads((tmp_path / "clean" / "results.json").read_text())
+
+
+def test_seeds_of_one_sweep_point_are_aggregated_and_latex_is_written(tmp_path):
+    sweep = tmp_path / "multirun"
+    for num, (loss, seed, acc50) in enumerate([("grounding", 0, 0.20), ("grounding", 1, 0.30), ("grounding", 2, 0.40),
+                                               ("full", 0, 0.50), ("full", 1, 0.70)]):
+        _job(sweep, num, ["+experiment=ablation_loss", f"loss={loss}", f"seed={seed}"], "finished", acc50=acc50)
+    _job(sweep, 5, ["+experiment=ablation_loss", "loss=full", "seed=2"], "failed", error="boom")
+    written = write_report(sweep)
+    seeds = (sweep / "report" / "ablation_seeds.md").read_text()
+    grounding = next(line for line in seeds.splitlines() if line.startswith("| loss=grounding"))
+    full = next(line for line in seeds.splitlines() if line.startswith("| loss=full"))
+    # Acc@50 of the seeds: 20, 30, 40 -> 30.00 ± 10.00; 50, 70 -> 60.00 ± 14.14 (the failed seed not counted)
+    assert "| 3 of 3 |" in grounding and "30.00 ± 10.00" in grounding
+    assert "| 2 of 3 |" in full and "60.00 ± 14.14" in full
+    tex = (sweep / "report" / "ablation_seeds.tex").read_text()
+    assert r"\begin{tabular}" in tex and r"30.00 $\pm$ 10.00" in tex and r"loss=grounding" in tex
+    assert {"ablation.tex", "detection.tex", "segmentation.tex"} <= set(written)
+    assert r"\caption{ablation\_seeds (multirun)}" in tex  # LaTeX specials escaped
+
+
+def test_no_seed_table_without_repeated_seeds(tmp_path):
+    sweep = tmp_path / "multirun"
+    _job(sweep, 0, ["loss=grounding"], "finished", acc50=0.2)
+    _job(sweep, 1, ["loss=full"], "finished", acc50=0.3)
+    assert "ablation_seeds.md" not in write_report(sweep)

@@ -8,8 +8,9 @@ the error; a folder without any finished run raises ``NoFinishedRuns``.
 
 Outputs (``<folder>/report/``): ``detection``, ``segmentation`` (every run x split x prompt, the setups
 side by side), ``ablation`` (one row per run: the headline metrics of the seen test with point prompts,
-plus the mean-box baseline), ``zeroshot`` (G->D rows, when present), each as Markdown and CSV, and
-``ablation.png`` (mAcc and Acc@50 per run and setup; the task-token / backbone ablation figure).
+plus the mean-box baseline), ``ablation_seeds`` (when a sweep point ran with several ``seed=`` values: one
+row per point, mean ± sample std over its finished seeds), ``zeroshot`` (G->D rows, when present), each as
+Markdown, CSV and LaTeX (booktabs), and ``ablation.png`` (mAcc and Acc@50 per run and setup).
 """
 
 from __future__ import annotations
@@ -135,6 +136,60 @@ def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> tuple[str, 
     writer.writerow(header)
     writer.writerows(lines)
     return "\n".join(md) + "\n", buf.getvalue()
+
+
+def _latex(header: Sequence[str], lines: Sequence[Sequence[str]], caption: str) -> str:
+    """A booktabs ``tabular`` of the same cells (escaped; Markdown bold and escapes undone)."""
+    def cell(value: Any) -> str:
+        text = str(value).replace("**", "").replace("\\|", "|").replace("\\`", "`").replace("&lt;", "<")
+        for char, repl in (("\\", r"\textbackslash{}"), ("&", r"\&"), ("%", r"\%"), ("$", r"\$"), ("#", r"\#"),
+                           ("_", r"\_"), ("{", r"\{"), ("}", r"\}"), ("~", r"\textasciitilde{}"),
+                           ("^", r"\textasciicircum{}")):
+            text = text.replace(char, repl)
+        return text.replace("±", r"$\pm$").replace("→", r"$\to$").replace("°", r"$^\circ$").replace("–", "--")
+
+    rows = [" & ".join(cell(h) for h in header) + r" \\"] + [" & ".join(cell(x) for x in line) + r" \\"
+                                                           for line in lines]
+    return "\n".join([r"\begin{table}[t]", r"\centering", rf"\caption{{{cell(caption)}}}",
+                      r"\begin{tabular}{" + "l" * 2 + "r" * (len(header) - 2) + "}", r"\toprule", rows[0],
+                      r"\midrule", *rows[1:], r"\bottomrule", r"\end{tabular}", r"\end{table}", ""])
+
+
+def _without_seed(label: str) -> str:
+    return " ".join(t for t in label.split() if not t.lstrip("+~").startswith("seed=")) or "(defaults)"
+
+
+def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point"
+               ) -> tuple[list[str], list[list[str]]] | None:
+    """The ablation rows aggregated over seeds: runs whose labels differ only in ``seed=`` form one row,
+    each metric as mean ± sample standard deviation over the finished seeds (n given); None when no
+    sweep point has more than one seed."""
+    import statistics
+
+    groups: dict[str, list[RunRecord]] = {}
+    for run in runs:
+        groups.setdefault(_without_seed(run.label), []).append(run)
+    if all(len(g) < 2 for g in groups.values()):
+        return None
+    setups = _setups(runs, ("g2d",))
+    header = ["run", "seeds"] + [f"{SETUP_TITLES.get(s, s)} {t}" for s in setups for _, t, _ in ABLATION_COLUMNS]
+    lines: list[list[str]] = []
+    for label, members in groups.items():
+        done = [r for r in members if r.finished]
+        line = [label, f"{len(done)} of {len(members)}"]
+        for setup in setups:
+            for key, _, percent in ABLATION_COLUMNS:
+                values = [float(row["metrics"][key]) * (100 if percent else 1) for r in done for row in r.rows
+                          if row["model"] == "GAGeo" and row["split"] == split and row["setup"] == setup
+                          and row["prompt"] == prompt and row["metrics"].get(key) is not None]
+                if not values:
+                    line.append("–")
+                elif len(values) == 1:
+                    line.append(f"{values[0]:.2f}")
+                else:
+                    line.append(f"{statistics.fmean(values):.2f} ± {statistics.stdev(values):.2f}")
+        lines.append(line)
+    return header, lines
 
 
 def _setups(runs: Sequence[RunRecord], exclude: Sequence[str] = ()) -> list[str]:
@@ -267,11 +322,16 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     zeroshot = zeroshot_table(runs)
     if zeroshot is not None:
         tables["zeroshot"] = zeroshot
+    seeds = seed_table(runs)
+    if seeds is not None:
+        tables["ablation_seeds"] = seeds
     for name, (header, lines) in tables.items():
         md, text = _table(header, lines)
         (out / f"{name}.md").write_text(f"## {name}\n\nsource: {Path(folder).resolve()}\n\n" + md)
         (out / f"{name}.csv").write_text(text)
-        written[f"{name}.md"], written[f"{name}.csv"] = out / f"{name}.md", out / f"{name}.csv"
+        (out / f"{name}.tex").write_text(_latex(header, lines, f"{name} ({Path(folder).name})"))
+        for kind in ("md", "csv", "tex"):
+            written[f"{name}.{kind}"] = out / f"{name}.{kind}"
     figure = ablation_figure(runs, out / "ablation.png")
     if figure is not None:
         written["ablation.png"] = figure
