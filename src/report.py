@@ -1,41 +1,15 @@
-"""Collect a run or a multirun folder into the paper's tables and the ablation figure.
-
-    python src/report.py outputs/ablation_loss/multiruns/<timestamp> [--out DIR]
-
-Writes detection / segmentation / ablation (/ per-seed mean ± std / zero-shot) tables as Markdown, CSV and
-LaTeX, and ``ablation.png``, into ``<folder>/report/`` (see ``gageo.engine.report``). Failed or unfinished jobs are marked, not
-dropped; exits with status 2 and a message when the folder holds no finished run.
+"""Collect a run or a multirun folder into the paper's tables and the ablation figure:
+``python src/report.py outputs/ablation_loss/multiruns/<timestamp> [--out DIR]``. Installed: ``gageo-report``
+(``gageo.cli.report``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 
-from gageo.engine.report import NoFinishedRuns, find_runs, write_report
+from gageo.cli.report import main
 
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("folder", help="a run folder or a Hydra multirun folder")
-    parser.add_argument("--out", default=None, help="output folder (default: <folder>/report)")
-    args = parser.parse_args(argv)
-    try:
-        written = write_report(args.folder, args.out)
-    except (NoFinishedRuns, FileNotFoundError) as err:
-        print(f"report.py: {err}", file=sys.stderr)
-        return 2
-    runs = find_runs(args.folder)
-    for run in runs:
-        mark = "" if run.finished else f"  <-- {run.status.upper()}" + (f": {run.error}" if run.error else "")
-        print(f"{run.label:40s} {run.path}{mark}")
-    for name, path in written.items():
-        print(f"wrote {name}: {path}")
-    bad = [r for r in runs if not r.finished]
-    if bad:
-        print(f"{len(bad)} of {len(runs)} runs did not finish (marked in the tables)", file=sys.stderr)
-    return 0
-
+__all__ = ["main"]
 
 if __name__ == "__main__":
     sys.exit(main())

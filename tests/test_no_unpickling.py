@@ -235,3 +235,14 @@ def test_truncated_checkpoint_names_the_file_and_its_neighbours(tmp_path):
     (tmp_path / "empty.ckpt").write_bytes(b"")
     with pytest.raises(CheckpointReadError, match="empty"):
         load_torch_file(tmp_path / "empty.ckpt")
+
+
+@pytest.mark.parametrize("content", [b"not a checkpoint at all\n", b"PK\x03\x04garbage", bytes(range(256)) * 4])
+def test_garbage_files_are_read_errors_naming_the_file(tmp_path, content):
+    path = tmp_path / "garbage.ckpt"
+    path.write_bytes(content)
+    with pytest.raises(CheckpointReadError) as err:
+        load_torch_file(path)
+    assert str(path) in str(err.value)
+    with pytest.raises(CheckpointMismatchError):
+        load_network(path)

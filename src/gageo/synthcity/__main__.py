@@ -23,7 +23,18 @@ from gageo.synthcity.settings import SynthCitySettings
 _COMMANDS = ("generate", "preview", "stats", "cvogl")
 
 
+def _help() -> str:
+    from dataclasses import fields
+
+    lines = [__doc__.strip(), "", "SynthCitySettings fields (key=value for generate):"]
+    lines += [f"  {f.name} = {f.default!r}" for f in fields(SynthCitySettings)]
+    return "\n".join(lines)
+
+
 def _parse(argv: list[str]) -> tuple[str, dict[str, str]]:
+    if any(a in ("-h", "--help", "help") for a in argv):
+        print(_help())
+        raise SystemExit(0)
     command = "generate"
     if argv and argv[0] in _COMMANDS:
         command, argv = argv[0], argv[1:]

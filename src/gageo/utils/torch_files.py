@@ -105,18 +105,21 @@ def load_torch_file(path: str | Path, *, allow_pickle: bool = False, map_locatio
     try:
         with torch.serialization.safe_globals(allowed):
             return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
-    except pickle.UnpicklingError as err:
+    except Exception as err:  # noqa: BLE001 - garbage bytes raise almost anything (IndexError, KeyError, ...)
+        # refused = the pickle names a Python global (a class or function) that safe loading does not allow;
+        # anything else (an unknown opcode, a truncated stream, a broken zip) is a damaged or foreign file
+        refused = isinstance(err, pickle.UnpicklingError) and "GLOBAL" in str(err)
+        if not refused:
+            raise CheckpointReadError(
+                f"{path}: not a readable torch file, truncated or corrupt ({type(err).__name__}: "
+                f"{_first_line(err)}).{_neighbours(path)}"
+            ) from err
         if not allow_pickle:
             raise UnsafeCheckpointError(
                 f"{path}: refused, the file holds Python objects beyond tensors and plain values "
                 f"({_first_line(err)}); reading it would run code stored in the file. If you trust the file, "
                 f"pass {ALLOW_PICKLE_OPT_IN}."
             ) from err
-    except (RuntimeError, OSError, EOFError, zipfile.BadZipFile, ValueError) as err:
-        raise CheckpointReadError(
-            f"{path}: not a readable torch file, truncated or corrupt ({type(err).__name__}: {_first_line(err)})."
-            f"{_neighbours(path)}"
-        ) from err
     log.warning("%s: unpickling fully (weights_only=False) because allow_pickle is set", path)
     try:
         return torch.load(path, map_location=map_location, weights_only=False)

@@ -1,0 +1,24 @@
+"""``gageo-predict`` / ``python src/predict.py ckpt_path=... query=... reference=... prompt.point=[x,y]``:
+Hydra around ``gageo.inference.cli.run_predict``; bad input ends with a one-line error and status 2."""
+
+from __future__ import annotations
+
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from gageo.inference.cli import run_predict
+from gageo.inference.errors import PredictError
+from gageo.utils.config import register_resolvers
+
+register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="predict")
+def main(cfg: DictConfig) -> None:
+    try:
+        run_predict(cfg)
+    except PredictError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
