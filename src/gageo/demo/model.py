@@ -1,0 +1,162 @@
+"""The demo's model: load a checkpoint into a ``Predictor``, say on which device and in which precision it
+runs, find the data folder its embedded config names, and the messages for a missing or wrong checkpoint.
+
+Nothing here imports Gradio, so the page's logic is testable without it.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gageo.inference.errors import PredictError
+from gageo.inference.predictor import Predictor
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DemoError", "DemoModel", "DemoPredictor", "load_model", "no_checkpoint_message", "find_run_folders",
+           "checkpoint_config"]
+
+
+class DemoError(ValueError):
+    """A problem the page shows as a message (bad upload, missing prompt, wrong checkpoint, missing data)."""
+
+
+class DemoPredictor(Predictor):
+    """``Predictor`` that also keeps what it drew from (mask, heading, position heatmap) of each result, by
+    request id, so that the page can draw the answer on the tile and show the heatmap on its own."""
+
+    def _decode(self, it, out, i):  # noqa: ANN001 - same signature as Predictor._decode
+        result, drawing = super()._decode(it, out, i)
+        if not hasattr(self, "drawings"):
+            self.drawings: dict[str, dict[str, Any]] = {}
+        self.drawings[result["id"]] = drawing
+        return result, drawing
+
+
+def find_run_folders(log_dir: str | Path, task: str = "train", limit: int = 5) -> list[Path]:
+    """The newest run folders ``<log_dir>/<task>/runs/<timestamp>`` holding a checkpoint, newest first."""
+    runs = Path(log_dir) / task / "runs"
+    if not runs.is_dir():
+        return []
+    found = [p for p in runs.iterdir() if (p / "checkpoints").is_dir() and any((p / "checkpoints").glob("*.ckpt"))]
+    return sorted(found, reverse=True)[:limit]
+
+
+def no_checkpoint_message(log_dir: str | Path | None = None) -> str:
+    """Markdown: how to get a checkpoint (the main job's run folder), with the run folders found here."""
+    lines = [
+        "**No checkpoint loaded.** The demo needs a trained GAGeo checkpoint. To get one:",
+        "",
+        "1. run the main job, `make train` (or `.venv/bin/python src/train.py`): on a CPU laptop it generates "
+        "SynthCity and trains the tiny preset in about 20 minutes, into `outputs/train/runs/<timestamp>/`;",
+        "2. start the demo on that run folder (it stands for its best checkpoint): "
+        "`python src/demo.py ckpt_path=outputs/train/runs/<timestamp>`, or type the path in *Checkpoint* below.",
+        "",
+        "A `.ckpt` file, a folder converted by `python -m gageo.models.convert` or an official GAGeo checkpoint "
+        "work too.",
+    ]
+    try:
+        from gageo.pretrained import from_pretrained  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        lines.append("From Python, `gageo.pretrained.from_pretrained(source)` builds the network from any of these "
+                     "(or a Hugging Face repo id); a folder written by `save_pretrained` is a valid `ckpt_path` too.")
+    runs = find_run_folders(log_dir) if log_dir is not None else []
+    if runs:
+        lines += ["", "Run folders found here (newest first):", *[f"- `{p}`" for p in runs]]
+    return "\n".join(lines)
+
+
+def checkpoint_config(path: Path, allow_pickle: bool = False) -> dict[str, Any] | None:
+    """The resolved run config embedded in a gageo Lightning checkpoint (None for other kinds). Read with
+    memory mapping, so a second look at a large file costs little."""
+    from gageo.utils.torch_files import load_torch_file, resolve_checkpoint
+
+    path = resolve_checkpoint(path)
+    if not path.is_file() or path.suffix == ".safetensors":
+        return None
+    try:
+        checkpoint = load_torch_file(path, allow_pickle=allow_pickle, mmap=True)
+    except Exception:  # noqa: BLE001 - the network loaded already; no config only means no default data folder
+        return None
+    config = checkpoint.get("gageo_config") if isinstance(checkpoint, Mapping) else None
+    return dict(config) if isinstance(config, Mapping) else None
+
+
+@dataclass
+class DemoModel:
+    """A loaded network wrapped in a ``DemoPredictor``, and what the page says about it."""
+
+    predictor: DemoPredictor
+    checkpoint: Path
+    kind: str
+    config: dict[str, Any] | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def device(self) -> str:
+        dev = self.predictor.device
+        if dev.type == "cuda":
+            return f"{dev} ({torch.cuda.get_device_name(dev)})"
+        return f"cpu ({torch.get_num_threads()} threads)"
+
+    @property
+    def precision(self) -> str:
+        dtypes = {p.dtype for p in self.predictor.net.parameters()}
+        names = sorted(str(d).removeprefix("torch.") for d in dtypes)
+        return "/".join(names) + " (no autocast)"
+
+    @property
+    def parameters(self) -> int:
+        return sum(p.numel() for p in self.predictor.net.parameters())
+
+    @property
+    def data_root(self) -> Path | None:
+        """The data folder the checkpoint's embedded config names (``data.root``)."""
+        data = (self.config or {}).get("data") or {}
+        root = data.get("root") if isinstance(data, Mapping) else None
+        return Path(str(root)) if root else None
+
+    @property
+    def synthcity_settings(self) -> dict[str, Any] | None:
+        data = (self.config or {}).get("data") or {}
+        settings = data.get("synthcity") if isinstance(data, Mapping) else None
+        return dict(settings) if isinstance(settings, Mapping) else None
+
+    def describe(self) -> str:
+        """One Markdown line: checkpoint, size, resolution, device, precision."""
+        return (f"**Model** `{self.checkpoint}` ({self.kind}, {self.parameters / 1e6:.1f} M parameters, "
+                f"{self.predictor.image_size} px) · **device** {self.device} · **precision** {self.precision}")
+
+
+def load_model(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = None, device: str = "auto",
+               allow_pickle: bool = False, cache_size: int = 64, overlay_height: int = 384) -> DemoModel:
+    """Load ``ckpt_path`` (a gageo ``.ckpt``, a run folder, a converted folder or an official checkpoint);
+    every failure becomes a ``DemoError`` whose message says what is wrong and what to pass instead."""
+    from gageo.inference.loading import load_network, resolve_device
+
+    text = str(ckpt_path or "").strip().strip("'\"")
+    if not text:
+        raise DemoError("no checkpoint path given")
+    path = Path(text).expanduser()
+    try:
+        loaded = load_network(path, dict(net_overrides or {}), device=device, allow_pickle=allow_pickle)
+    except PredictError as err:
+        raise DemoError(f"Cannot use this checkpoint: {err}") from err
+    except Exception as err:  # noqa: BLE001 - anything else while reading / building is still a bad checkpoint
+        log.exception("loading %s failed", path)
+        raise DemoError(f"Cannot use this checkpoint {path}: it cannot be read or built ({type(err).__name__}: "
+                        f"{err}); give a gageo .ckpt file or run folder, a converted folder or an official GAGeo "
+                        "checkpoint") from err
+    predictor = DemoPredictor(loaded.net, loaded.image_size, resolve_device(device), batch_size=1,
+                              cache_features=True, cache_size=cache_size, overlay_height=overlay_height)
+    predictor.checkpoint = str(loaded.source)
+    config = checkpoint_config(loaded.source, allow_pickle) if loaded.kind == "lightning" else None
+    return DemoModel(predictor, Path(loaded.source), loaded.kind, config, dict(loaded.settings))

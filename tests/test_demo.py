@@ -1,0 +1,368 @@
+"""The interactive demo (``src/demo.py``, ``gageo.demo``): a checkpoint trained here in a few steps, the page's
+logic without a browser (messages for a missing / wrong checkpoint, bad uploads and missing data, prompts from
+clicks, the three-prompt view reusing the encoder features), and the page itself served on a free local port
+and driven in headless Chromium (marker ``browser``): load an example, click the query, see the answer; upload a
+non-image, see the message.
+
+The browser tests skip when Gradio, Selenium, Chromium or chromedriver is missing, except under
+``GAGEO_REQUIRE_BROWSER=1`` (CI), where a missing one is a failure.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gageo.demo.app import DemoApp, DemoSettings, answer_fields, three_table
+from gageo.demo.examples import load_examples
+from gageo.demo.model import DemoError, load_model, no_checkpoint_message
+from gageo.demo.session import (
+    DemoSession,
+    check_image_upload,
+    parse_box,
+    predict,
+    predict_all_prompts,
+    render_heatmap,
+    render_query,
+    render_tile,
+    to_predictor_file,
+)
+from gageo.inference.requests import MIN_IMAGE_SIDE
+from gageo.utils.config import compose_config
+from gageo.utils.testing import tiny_dataset, tiny_overrides
+
+REQUIRE_BROWSER = os.environ.get("GAGEO_REQUIRE_BROWSER", "").strip().lower() not in ("", "0", "false", "no")
+SCREENSHOT_COPY = Path("/tmp/gageo_demo_screenshot.png")
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    torch.set_num_threads(1)
+    return tiny_dataset(tmp_path_factory.mktemp("synthcity_demo"))
+
+
+@pytest.fixture(scope="module")
+def trained_ckpt(data_root, tmp_path_factory) -> Path:
+    """The run folder of the engine's train job after three optimizer steps."""
+    from gageo.engine.run import train
+
+    out = tmp_path_factory.mktemp("demo_train_run")
+    cfg = compose_config("train", [*tiny_overrides(data_root), "debug=limit", "trainer.max_epochs=1",
+                                   "trainer.limit_train_batches=3", "trainer.limit_val_batches=1", "test=false",
+                                   "logger=none", "callbacks.lr_monitor=null"], output_dir=out)
+    train(cfg)
+    assert (out / "checkpoints" / "last.ckpt").is_file()
+    return out
+
+
+@pytest.fixture(scope="module")
+def app(trained_ckpt) -> DemoApp:
+    return DemoApp(DemoSettings(ckpt_path=str(trained_ckpt), device="cpu", examples_per_split=6))
+
+
+def _png(path: Path, size: tuple[int, int], seed: int = 0) -> Path:
+    rng = np.random.default_rng(seed)
+    cv2.imwrite(str(path), rng.integers(0, 255, size=(size[1], size[0], 3), dtype=np.uint8))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- messages
+def test_no_checkpoint_message_says_how_to_get_one(tmp_path):
+    text = no_checkpoint_message(tmp_path / "outputs")
+    assert "make train" in text and "outputs/train/runs/<timestamp>" in text and "ckpt_path=" in text
+    run = tmp_path / "outputs" / "train" / "runs" / "2026-12-16_10-00-00"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes(b"x")
+    assert str(run) in no_checkpoint_message(tmp_path / "outputs")  # the run folders found are listed
+
+    page = DemoApp(DemoSettings(ckpt_path=None, log_dir=str(tmp_path / "outputs")))
+    assert page.model is None and "No checkpoint loaded" in page.model_message and str(run) in page.model_message
+    with pytest.raises(DemoError, match="No checkpoint is loaded"):
+        page.need_model()
+
+
+def test_wrong_checkpoint_is_a_message_and_keeps_the_loaded_model(app, tmp_path):
+    with pytest.raises(DemoError, match="Cannot use this checkpoint.*no checkpoint file or folder"):
+        load_model(tmp_path / "nothing.ckpt")
+    garbage = tmp_path / "garbage.ckpt"
+    garbage.write_bytes(b"this is not a torch file")
+    with pytest.raises(DemoError, match="Cannot use this checkpoint"):
+        load_model(garbage)
+    other = tmp_path / "other_model.pt"
+    torch.save({"encoder.weight": torch.zeros(3, 3)}, other)  # a torch file, but no GAGeo
+    with pytest.raises(DemoError, match="Cannot use this checkpoint.*GAGeo"):
+        load_model(other)
+
+    page = DemoApp(DemoSettings(ckpt_path=str(garbage)))
+    assert page.model is None and page.model_message.startswith("**Error:** Cannot use this checkpoint")
+    assert "make train" in page.model_message  # and how to get a good one
+
+    before = app.model
+    app.load(str(garbage))
+    assert app.model is before and "Still using the model loaded before" in app.model_message
+    app.load(str(before.checkpoint))  # back to a clean state for the other tests
+    assert app.model_message.startswith("**Model**")
+
+
+def test_model_says_device_precision_and_data_folder(app, data_root):
+    model = app.model
+    assert model.device.startswith("cpu") and model.precision.startswith("float32")
+    assert model.data_root == data_root and model.predictor.image_size == 112
+    assert "device" in model.describe() and "precision" in model.describe()
+
+
+def test_bad_uploads_get_clear_messages(tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("not an image")
+    with pytest.raises(DemoError, match=r"query upload 'notes.txt' is not an image"):
+        check_image_upload(text, "query")
+    small = _png(tmp_path / "small.png", (MIN_IMAGE_SIDE - 1, 200))
+    with pytest.raises(DemoError, match=rf"too small: {MIN_IMAGE_SIDE - 1}×200 pixels.*at least {MIN_IMAGE_SIDE} px"):
+        check_image_upload(small, "satellite tile")
+    with pytest.raises(DemoError, match="No query file was received"):
+        check_image_upload(None, "query")
+    ok = _png(tmp_path / "ok.png", (MIN_IMAGE_SIDE, MIN_IMAGE_SIDE))
+    assert check_image_upload(ok, "query").shape == (MIN_IMAGE_SIDE, MIN_IMAGE_SIDE, 3)
+
+    session = DemoSession(base=tmp_path / "sessions")
+    with pytest.raises(DemoError, match="is not an image"):
+        session.upload_query(text)
+    assert session.query is None  # nothing kept from a refused upload
+    with pytest.raises(DemoError, match="Pick an example from the gallery, or upload"):
+        session.click(10, 10, "point")
+    session.upload_query(ok)
+    with pytest.raises(DemoError, match="Upload a satellite tile too"):
+        session.click(10, 10, "point")
+    wrong_mask = _png(tmp_path / "mask.png", (40, 40))
+    with pytest.raises(DemoError, match="mask cannot be used.*40x40 but the query image is 32x32"):
+        session.upload_mask(wrong_mask)
+    for bad in ("1, 2, 3", "a, b, c, d", "1, 2, 0, 4"):
+        with pytest.raises(DemoError, match="box"):
+            parse_box(bad)
+    session.close()
+    assert not any((tmp_path / "sessions").iterdir())
+
+
+def test_upload_files_are_named_by_content(tmp_path):
+    a = _png(tmp_path / "a.png", (64, 48), seed=1)
+    b = tmp_path / "b.png"
+    shutil.copyfile(a, b)
+    folder = tmp_path / "session"
+    assert to_predictor_file(a, folder, "query") == to_predictor_file(b, folder, "query")  # same bytes, same file
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 5:30] = True
+    path = to_predictor_file(mask, folder, "mask")
+    assert path.suffix == ".png" and np.array_equal(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) > 0, mask)
+
+
+def test_examples_come_from_the_checkpoints_data_folder(app, data_root, tmp_path):
+    assert len(app.examples) == 12 and len(app.thumbnails) == 12
+    assert {e.split for e in app.examples} == {"test", "unseen_test"}
+    assert {e.setup for e in app.examples} == {"d2s", "g2s"}
+    ex = app.examples[0]
+    assert ex.query.is_file() and ex.reference.is_file() and ex.gt_mask().any() and ex.query_mask().any()
+    with pytest.raises(DemoError, match=r"python -m gageo.synthcity generate out=.*missing.*cities=1"):
+        load_examples(tmp_path / "missing", synthcity={"cities": 1})
+    page = DemoApp(DemoSettings(data_root=str(tmp_path / "missing")), model=app.model)  # data_root= override
+    assert page.examples == [] and "python -m gageo.synthcity generate" in page.examples_message
+
+
+# ---------------------------------------------------------------------------------------------- prompts + answers
+def test_click_point_and_box_then_answer(app, tmp_path):
+    session = app.new_session()
+    ex = app.examples[0]
+    session.use_example(ex)
+    image, f = render_query(session, 320, "point")
+    assert image.shape[0] == 320 and f == pytest.approx(320 / session.query_rgb.shape[0])
+    assert session.click(*ex.point, "point") == "point"
+    answer = predict(app.model, session, "point")
+    r = answer.result
+    assert r["prompt"]["point"] == pytest.approx(list(ex.point))
+    assert 0 <= r["score"] <= 1 and 0 <= r["box_iou"] <= 1 and 0 <= r["mask_iou"] <= 1
+    fields = answer_fields(answer, has_truth=True)
+    assert fields["score"] == f"{r['score']:.3f}" and fields["iou"] == f"{r['box_iou']:.3f}" and "ms" in fields["time"]
+    tile = render_tile(session, answer, 320)
+    assert tile.shape[0] == 320 and not np.array_equal(tile, render_tile(session, None, 320))
+    assert render_heatmap(session, answer, 320).shape == tile.shape
+
+    assert session.click(10, 10, "box") is None and session.corner == (10, 10)  # first corner
+    with pytest.raises(DemoError, match="same point"):
+        session.click(10.2, 10.4, "box")
+    session.click(40, 5, "box")
+    assert session.click(12, 60, "box") == "box" and session.box == (12, 5, 28, 55)
+    assert predict(app.model, session, "box").result["prompt"]["box"] == [12, 5, 28, 55]
+    session.close()
+
+
+def test_three_prompts_reuse_the_encoder_features(app):
+    net = app.model.predictor.net
+    calls = []
+    original = net.encode
+
+    def counting(query_image, reference_image):
+        calls.append(query_image.shape[0] + reference_image.shape[0])
+        return original(query_image, reference_image)
+
+    session = app.new_session()
+    session.use_example(app.examples[5])
+    app.model.predictor._cache.clear()  # a pair never seen, as for a visitor's first click
+    net.encode = counting
+    try:
+        answers, seconds, encoded, missing = predict_all_prompts(app.model, session)
+    finally:
+        del net.encode
+    assert [a.prompt_type for a in answers] == ["point", "box", "mask"] and missing == []
+    assert len(calls) == 1 and encoded == 2  # one encoder pass over the query and the tile, for three prompts
+    assert [a.encoded_images for a in answers] == [2, 0, 0]
+    assert all(a.box_iou is not None for a in answers)
+    assert "the encoder ran on 2 image(s)" in three_table(answers, seconds, encoded, missing, True)
+
+    # the reused features give the answers of three independent forwards
+    from gageo.inference import Predictor, make_request
+
+    plain = Predictor(net, cache_features=False)
+    ex = app.examples[5]
+    for a in answers:
+        prompt = {"point": ex.point, "box": ex.box, "mask": str(session.mask)}[a.prompt_type]
+        alone = plain.predict([make_request(ex.query, ex.reference, **{a.prompt_type: prompt})])[0]
+        assert alone["score"] == pytest.approx(a.score, abs=1e-5)
+        assert alone["box_xyxy"] == pytest.approx(a.result["box_xyxy"], abs=1e-3)
+    session.close()
+
+
+# ---------------------------------------------------------------------------------------------- in a browser
+def _missing(what: str) -> None:
+    message = f"{what} (GAGEO_REQUIRE_BROWSER=1 turns this skip into a failure)"
+    if REQUIRE_BROWSER:
+        pytest.fail(message, pytrace=False)
+    pytest.skip(message)
+
+
+def _chromium() -> tuple[str, str]:
+    binary = os.environ.get("GAGEO_CHROMIUM") or next(
+        (p for p in (shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")) if p), None)
+    driver = os.environ.get("GAGEO_CHROMEDRIVER") or shutil.which("chromedriver")
+    if not binary or not driver:
+        _missing("Chromium and chromedriver are needed: apt-get install chromium chromium-driver")
+    return binary, driver
+
+
+@pytest.fixture(scope="module")
+def page_url(app):
+    try:
+        import gradio  # noqa: F401
+    except ImportError:
+        _missing('Gradio is not installed: pip install -e ".[demo]"')
+    from gageo.demo.app import launch
+
+    blocks, url = launch(app, "127.0.0.1", 0, block=False, quiet=True)
+    yield url
+    blocks.close()
+
+
+@pytest.fixture(scope="module")
+def browser(page_url):
+    try:
+        from selenium import webdriver
+        from selenium.webdriver.chrome.options import Options
+        from selenium.webdriver.chrome.service import Service
+    except ImportError:
+        _missing('Selenium is not installed: pip install -e ".[browser]"')
+    binary, driver_path = _chromium()
+    options = Options()
+    options.binary_location = binary
+    for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu",
+                "--window-size=1400,1900"):
+        options.add_argument(arg)
+    driver = webdriver.Chrome(service=Service(driver_path), options=options)
+    yield driver
+    driver.quit()
+
+
+def _open(browser, url):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    browser.get(url)
+    wait = WebDriverWait(browser, 30)
+    wait.until(lambda d: d.find_elements(By.CSS_SELECTOR, "#demo-gallery .thumbnail-item"))
+    return wait
+
+
+def _value(browser, elem_id: str) -> str:
+    from selenium.webdriver.common.by import By
+
+    return browser.find_element(By.CSS_SELECTOR, f"#{elem_id} textarea, #{elem_id} input").get_attribute("value")
+
+
+def _src(browser, elem_id: str) -> str | None:
+    from selenium.webdriver.common.by import By
+
+    images = browser.find_elements(By.CSS_SELECTOR, f"#{elem_id} img")
+    return images[0].get_attribute("src") if images else None
+
+
+@pytest.mark.browser
+def test_browser_example_click_shows_the_answer(app, browser, page_url, tmp_path):
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+
+    wait = _open(browser, page_url)
+    browser.find_elements(By.CSS_SELECTOR, "#demo-gallery .thumbnail-item")[0].click()
+    wait.until(lambda d: _src(d, "demo-query") and _src(d, "demo-tile") and _src(d, "demo-truth"))
+    assert "Loaded example" in browser.find_element(By.ID, "demo-status").text
+    plain_tile = _src(browser, "demo-tile")
+    assert _value(browser, "demo-score") == "" and _value(browser, "demo-iou") == ""
+
+    # click the example's own point prompt on the displayed query
+    query = browser.find_element(By.CSS_SELECTOR, "#demo-query img")
+    natural = int(query.get_attribute("naturalWidth")), int(query.get_attribute("naturalHeight"))
+    shown = query.size["width"], query.size["height"]
+    ex = app.examples[0]
+    scale = 320 / app.examples[0].query_mask().shape[0]  # display height / query height
+    x, y = (v * scale * s / n for v, s, n in zip(ex.point, shown, natural))
+    ActionChains(browser).move_to_element_with_offset(query, x - shown[0] / 2, y - shown[1] / 2).click().perform()
+    started = time.perf_counter()
+    wait.until(lambda d: _value(d, "demo-score") and _src(d, "demo-tile") != plain_tile)
+    waited = time.perf_counter() - started
+
+    score, iou = float(_value(browser, "demo-score")), float(_value(browser, "demo-iou"))
+    assert 0 <= score <= 1 and 0 <= iou <= 1
+    assert _value(browser, "demo-mask-iou") and "px" in _value(browser, "demo-camera")
+    assert "ms" in _value(browser, "demo-time") and _src(browser, "demo-heatmap")
+    assert "point prompt: score" in browser.find_element(By.ID, "demo-status").text
+    assert "cpu" in browser.find_element(By.ID, "demo-model").text
+    new_tile = browser.find_element(By.CSS_SELECTOR, "#demo-tile img")
+    wait.until(lambda d: int(new_tile.get_attribute("naturalWidth") or 0) > 0)  # the drawn tile has loaded
+    shot = tmp_path / "demo_after_click.png"
+    browser.save_screenshot(str(shot))
+    shutil.copyfile(shot, SCREENSHOT_COPY)
+    print(f"\nprediction: {_value(browser, 'demo-time')}; click -> answer on the page {waited:.2f} s; "
+          f"screenshot {shot} (copy {SCREENSHOT_COPY})")
+
+
+@pytest.mark.browser
+def test_browser_non_image_upload_shows_the_message(browser, page_url, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    wait = _open(browser, page_url)
+    bad = tmp_path / "holiday.jpg"
+    bad.write_text("this is text, not a JPEG")
+    upload = browser.find_element(By.CSS_SELECTOR, 'input[data-testid="Upload query image-upload-button"]')
+    upload.send_keys(str(bad))
+    wait.until(lambda d: "not an image" in d.find_element(By.ID, "demo-status").text)
+    text = browser.find_element(By.ID, "demo-status").text
+    assert "The query upload 'holiday.jpg' is not an image" in text and "Traceback" not in browser.page_source
+
+    small = _png(tmp_path / "icon.png", (20, 20))
+    upload.send_keys(str(small))
+    wait.until(lambda d: "too small" in d.find_element(By.ID, "demo-status").text)
+    assert f"at least {MIN_IMAGE_SIDE} px per side" in browser.find_element(By.ID, "demo-status").text
