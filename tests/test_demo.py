@@ -39,7 +39,8 @@ from gageo.utils.config import compose_config
 from gageo.utils.testing import tiny_dataset, tiny_overrides
 
 REQUIRE_BROWSER = os.environ.get("GAGEO_REQUIRE_BROWSER", "").strip().lower() not in ("", "0", "false", "no")
-SCREENSHOT_COPY = Path("/tmp/gageo_demo_screenshot.png")
+# where to keep a copy of the page after the click (GAGEO_DEMO_SCREENSHOT=path; none by default)
+SCREENSHOT_COPY = os.environ.get("GAGEO_DEMO_SCREENSHOT")
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
@@ -344,9 +345,10 @@ def test_browser_example_click_shows_the_answer(app, browser, page_url, tmp_path
     wait.until(lambda d: int(new_tile.get_attribute("naturalWidth") or 0) > 0)  # the drawn tile has loaded
     shot = tmp_path / "demo_after_click.png"
     browser.save_screenshot(str(shot))
-    shutil.copyfile(shot, SCREENSHOT_COPY)
+    if SCREENSHOT_COPY:
+        shutil.copyfile(shot, SCREENSHOT_COPY)
     print(f"\nprediction: {_value(browser, 'demo-time')}; click -> answer on the page {waited:.2f} s; "
-          f"screenshot {shot} (copy {SCREENSHOT_COPY})")
+          f"screenshot {shot}" + (f" (copy {SCREENSHOT_COPY})" if SCREENSHOT_COPY else ""))
 
 
 @pytest.mark.browser
