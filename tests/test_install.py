@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -30,9 +31,16 @@ SCRIPTS = ("gageo-train", "gageo-eval", "gageo-predict", "gageo-report", "gageo-
 @pytest.fixture(scope="module")
 def venv(tmp_path_factory) -> Path:
     build = tmp_path_factory.mktemp("build")
+    # built from a copy of what the package is made of: setuptools writes build/ and *.egg-info beside its
+    # sources, which must not land in the checkout
+    source = build / "source"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy2(REPO / name, source / name)
+    shutil.copytree(REPO / "src", source / "src", ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     wheel_dir = build / "dist"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-                    str(wheel_dir), str(REPO)], check=True, capture_output=True, text=True, timeout=600,
+                    str(wheel_dir), str(source)], check=True, capture_output=True, text=True, timeout=600,
                    cwd=build)
     wheel = next(wheel_dir.glob("gageo-*.whl"))
     env_dir = build / "venv"
