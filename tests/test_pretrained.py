@@ -96,6 +96,10 @@ def _hub_repo(cache, repo_id: str, files: dict) -> None:
 
 
 def test_hub_repo_ids_resolve_offline(net, tmp_path, monkeypatch):
+    """Offline as the environment says at the call (the hub client may have been imported before, by another
+    test, with the variable unset)."""
+    import huggingface_hub  # noqa: F401 - imported first, without HF_HUB_OFFLINE, as in a long test session
+
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     cache = tmp_path / "hub"
     _hub_repo(cache, "cipual/GAGeo", {
@@ -117,8 +121,10 @@ def test_hub_repo_ids_resolve_offline(net, tmp_path, monkeypatch):
 
 
 def test_unknown_sources_are_refused_clearly(tmp_path, monkeypatch):
+    import huggingface_hub  # noqa: F401 - imported before the variable is set
+
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(FileNotFoundError, match="neither a local file"):
         GAGeo.from_pretrained(str(tmp_path / "absent" / "deeper" / "x.ckpt"))
-    with pytest.raises(Exception, match="owner/absent|offline|cache"):  # noqa: PT011 - the hub's own error
+    with pytest.raises(FileNotFoundError, match="owner/absent: not found in the local Hugging Face cache"):
         GAGeo.from_pretrained("owner/absent", cache_dir=tmp_path / "hub")

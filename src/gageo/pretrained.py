@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -122,12 +123,26 @@ def _from_backbone_file(path: Path, backbone: str, size: str, image_size: int, a
     return net.eval()
 
 
-def _snapshot(repo_id: str, revision: str | None, cache_dir: str | Path | None) -> tuple[Path, str]:
+def _offline() -> bool:
+    """``HF_HUB_OFFLINE`` as set now (huggingface_hub reads it once, when it is first imported)."""
+    return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _snapshot(repo_id: str, revision: str | None, cache_dir: str | Path | None,
+              local_files_only: bool | None) -> tuple[Path, str]:
     try:
         from huggingface_hub import snapshot_download
     except ImportError as err:  # pragma: no cover - huggingface_hub is a dependency
         raise ImportError("from_pretrained with a repo id needs huggingface_hub (pip install huggingface_hub)") from err
-    folder = Path(snapshot_download(repo_id=repo_id, revision=revision, cache_dir=cache_dir))
+    local_only = _offline() if local_files_only is None else bool(local_files_only)
+    try:
+        folder = Path(snapshot_download(repo_id=repo_id, revision=revision, cache_dir=cache_dir,
+                                        local_files_only=local_only))
+    except Exception as err:  # noqa: BLE001 - the hub client's errors, named with what was asked
+        where = "the local Hugging Face cache" + (f" {cache_dir}" if cache_dir else "")
+        raise FileNotFoundError(f"{repo_id}" + (f"@{revision}" if revision else "") + ": not found "
+                                + (f"in {where} (offline)" if local_only else f"on the hub or in {where}")
+                                + f" ({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})") from err
     return folder, folder.name  # the snapshot folder is named by its commit
 
 
@@ -136,10 +151,11 @@ def _find(folder: Path, name: str) -> Path | None:
     return hits[0] if hits else None
 
 
-def _resolve_hub(repo_id: str, revision: str | None, cache_dir: str | Path | None, allow_pickle: bool) -> Path:
+def _resolve_hub(repo_id: str, revision: str | None, cache_dir: str | Path | None, allow_pickle: bool,
+                 local_files_only: bool | None) -> Path:
     """A local gageo folder (or checkpoint) for a hub repo: its own files, or its official checkpoint
     converted once."""
-    snapshot, commit = _snapshot(repo_id, revision, cache_dir)
+    snapshot, commit = _snapshot(repo_id, revision, cache_dir, local_files_only)
     config = _find(snapshot, CONFIG_NAME)
     if config is not None:
         return config.parent
@@ -162,13 +178,15 @@ def _resolve_hub(repo_id: str, revision: str | None, cache_dir: str | Path | Non
 
 def from_pretrained(source: str | Path, *, revision: str | None = None, cache_dir: str | Path | None = None,
                     size: str = "large", image_size: int | None = None, net_overrides: dict | None = None,
-                    allow_pickle: bool = False, device: str | torch.device = "cpu") -> nn.Module:
+                    allow_pickle: bool = False, device: str | torch.device = "cpu",
+                    local_files_only: bool | None = None) -> nn.Module:
     """A GAGeo network (eval mode, on ``device``) from ``source`` (see the module docstring).
 
     ``revision`` / ``cache_dir``: for a hub repo id. ``size`` / ``image_size``: the preset and resolution of
     the network built around an official backbone file (default large at 518 px). ``net_overrides``:
     ``GAGeo`` arguments that win over what the source says. ``allow_pickle``: unpickle a file that safe
-    loading refuses (trusted files only)."""
+    loading refuses (trusted files only). ``local_files_only``: the hub cache only (default: whatever
+    ``HF_HUB_OFFLINE`` says at the call)."""
     from gageo.inference.loading import load_network
 
     overrides = dict(net_overrides or {})
@@ -177,7 +195,7 @@ def from_pretrained(source: str | Path, *, revision: str | None = None, cache_di
         if not _REPO_ID.match(str(source)):
             raise FileNotFoundError(f"from_pretrained: {source} is neither a local file or folder nor a Hugging "
                                     "Face repo id (owner/name)")
-        path = _resolve_hub(str(source), revision, cache_dir, allow_pickle)
+        path = _resolve_hub(str(source), revision, cache_dir, allow_pickle, local_files_only)
     if path.is_file() and path.suffix in (".safetensors", ".pt", ".pth", ".bin"):
         backbone = backbone_of_file(path)
         if backbone is not None:
