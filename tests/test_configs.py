@@ -113,11 +113,31 @@ def test_debug_profiles_compose(debug, tmp_path):
 
 @pytest.mark.parametrize("callbacks", GROUPS["callbacks"])
 def test_callback_options_compose(callbacks, tmp_path):
+    from hydra.utils import get_class
+    from lightning.pytorch import Callback
+
     from gageo.utils.instantiate import instantiate_children
 
     cfg = compose_config("train", [f"callbacks={callbacks}"], output_dir=tmp_path)
     built = instantiate_children(cfg.callbacks, "callbacks")
-    assert all(hasattr(cb, "state_key") for cb in built)
+    nodes = [node for node in (cfg.callbacks or {}).values() if node is not None and "_target_" in node]
+    # one Lightning callback per configured node, of the configured class, with the configured settings
+    assert len(built) == len(nodes)
+    for cb, node in zip(built, nodes, strict=True):
+        assert isinstance(cb, Callback) and type(cb) is get_class(node._target_), (type(cb), node._target_)
+        for key, value in node.items():
+            if key.startswith("_") or not hasattr(cb, key) or OmegaConf.is_config(value):
+                continue
+            attr = getattr(cb, key)
+            if isinstance(attr, (bool, int, float, str)) or attr is None:
+                expected = str(value) if key in ("dirpath",) and value is not None else value
+                assert attr == expected or str(attr) == str(expected), (cb, key, attr, value)
+    if callbacks == "default":
+        checkpoints = [cb for cb in built if type(cb).__name__ == "ModelCheckpoint"]
+        assert checkpoints and any(cb.monitor == "val/loss" and cb.mode == "min" for cb in checkpoints)
+        assert any(cb.save_last for cb in checkpoints)
+    if callbacks in ("none",):
+        assert built == []
 
 
 @pytest.mark.parametrize("experiment", GROUPS["experiment"])
@@ -212,6 +232,15 @@ def test_slurm_launcher_composes(tmp_path):
         pytest.skip(reason="hydra-submitit-launcher (optional extra `submitit`) is not installed")
     cfg = compose_config("train", ["hydra/launcher=slurm"], output_dir=tmp_path)
     assert "submitit" in cfg.hydra.launcher._target_
+    assert (cfg.hydra.launcher.nodes, cfg.hydra.launcher.tasks_per_node, cfg.hydra.launcher.gpus_per_node) == (1, 1, 1)
+    # the paper's 8 devices per node: one task (and GPU) per Lightning process, nodes from trainer.num_nodes
+    cfg = compose_config("train", ["hydra/launcher=slurm", "scale=paper", "trainer.num_nodes=2"], output_dir=tmp_path)
+    assert (cfg.hydra.launcher.nodes, cfg.hydra.launcher.tasks_per_node, cfg.hydra.launcher.gpus_per_node) == (2, 8, 8)
+    cfg = compose_config("train", ["hydra/launcher=slurm", "trainer.devices=[0,1,2]"], output_dir=tmp_path)
+    assert cfg.hydra.launcher.tasks_per_node == 3
+    cfg = compose_config("train", ["hydra/launcher=slurm", "trainer.devices=auto"], output_dir=tmp_path)
+    with pytest.raises(Exception, match="needs a number of devices per node"):  # noqa: PT011 - OmegaConf wraps it
+        _ = cfg.hydra.launcher.tasks_per_node
 
 
 def test_importing_the_engine_registers_the_preset_resolver():

@@ -86,3 +86,128 @@ def test_zero_shot_cvogl(trained, tmp_path):
     rows = _rows(tmp_path / "eval" / "results.json")
     assert {(k[1], k[2]) for k in rows} == {("test", "g2s"), ("test", "d2s")}
     assert {k[3] for k in rows if k[0] == "GAGeo"} == {"point"}
+
+
+def _resolved(run_dir):
+    from omegaconf import OmegaConf
+
+    return OmegaConf.load(run_dir / "config_resolved.yaml")
+
+
+def test_eval_rows_equal_a_hand_run_of_the_checkpoint(trained, tmp_path):
+    """An oracle independent of ``test_step``: the checkpoint's network run here on the first test batch of
+    each loader with each prompt, through GeoLocMetrics, gives the rows ``evaluate`` writes."""
+    from gageo.engine.run import build_datamodule
+    from gageo.metrics import GeoLocMetrics
+
+    run, _ = trained
+    best = next((run / "checkpoints").glob("best_*.ckpt"))
+    cfg = compose_config("eval", [*EVAL_QUIET, "debug=limit", "trainer.limit_test_batches=1", f"ckpt_path={best}"],
+                         output_dir=tmp_path)
+    evaluate(cfg)
+    rows = _rows(tmp_path / "results.json")
+    dm = build_datamodule(_resolved(tmp_path))
+    dm.setup("test")
+    model = load_model(best)
+    size = dm.image_size
+    checked = 0
+    with torch.no_grad():
+        for name, loader in zip(dm.test_loader_names, dm.test_dataloader(), strict=True):
+            batch = next(iter(loader))
+            split, setup = name.split("/")
+            for prompt in ("point", "box", "mask"):
+                metric = GeoLocMetrics(image_size=size)
+                outputs = model.net({"query_image": batch["query_image"], "reference_image": batch["reference_image"],
+                                     "prompt_type": prompt, f"prompt_{prompt}": batch[f"prompt_{prompt}"]})
+                metric.update(outputs, batch)
+                expected = metric.compute()
+                got = rows[("GAGeo", split, setup, prompt)]
+                assert set(got) == set(expected)
+                for key, value in expected.items():
+                    assert got[key] == pytest.approx(value, rel=1e-5, abs=1e-6, nan_ok=True), (name, prompt, key)
+                checked += 1
+    assert checked == 12
+
+
+def test_use_checkpoint_config_false_takes_the_model_from_the_eval_config(trained, tmp_path):
+    run, _ = trained
+    last = run / "checkpoints" / "last.ckpt"
+    checkpoint = torch.load(last, map_location="cpu", weights_only=False)
+    stripped = tmp_path / "no_config.ckpt"
+    torch.save({"state_dict": checkpoint["state_dict"]}, stripped)
+    data = [o for o in _resolved_overrides(run)]
+    with pytest.raises(KeyError, match="no embedded 'gageo_config'"):
+        evaluate(compose_config("eval", [*EVAL_QUIET, *data, "debug=limit", "trainer.limit_test_batches=1",
+                                         f"ckpt_path={stripped}"], output_dir=tmp_path / "refused"))
+    # the eval config's model groups (the same tiny network here) build the model; the weights load strictly
+    metrics = evaluate(compose_config("eval", [*EVAL_QUIET, *data, "debug=limit", "trainer.limit_test_batches=1",
+                                               "use_checkpoint_config=false", f"ckpt_path={stripped}"],
+                                      output_dir=tmp_path / "plain"))
+    reference = evaluate(compose_config("eval", [*EVAL_QUIET, "debug=limit", "trainer.limit_test_batches=1",
+                                                 f"ckpt_path={last}"], output_dir=tmp_path / "embedded"))
+    assert _rows(tmp_path / "plain" / "results.json") == _rows(tmp_path / "embedded" / "results.json")
+    assert metrics == pytest.approx(reference)
+    # a different network in the eval config does not fit the weights: strict loading refuses it
+    with pytest.raises(RuntimeError, match="state_dict"):
+        evaluate(compose_config("eval", [*EVAL_QUIET, *data, "debug=limit", "task_tokens=obj2",
+                                         "use_checkpoint_config=false", f"ckpt_path={stripped}"],
+                                output_dir=tmp_path / "mismatch"))
+
+
+def _resolved_overrides(run):
+    """The data settings of the training run, as eval overrides (the same tiny_overrides)."""
+    root = _resolved(run).data.root
+    return [o for o in tiny_overrides(root) if o.startswith(("data.", "+data."))]
+
+
+def test_merge_checkpoint_config_takes_model_and_data_from_the_checkpoint(tmp_path):
+    from omegaconf import OmegaConf
+
+    from gageo.engine.run import merge_checkpoint_config
+
+    embedded = {"model": {"net": {"size": "small", "image_size": 224}, "val_prompt": "box"},
+                "data": {"_target_": "some.DataModule", "root": "/trained/on", "image_size": 224, "batch_size": 3}}
+    cfg = compose_config("eval", [*EVAL_QUIET, "ckpt_path=x.ckpt"], output_dir=tmp_path)
+    merged = merge_checkpoint_config(cfg, {"gageo_config": embedded}, tmp_path / "x.ckpt")
+    assert OmegaConf.to_container(merged.model) == embedded["model"]
+    assert OmegaConf.to_container(merged.data) == embedded["data"]
+    assert merged.trainer == cfg.trainer and merged.paths == cfg.paths and merged.task_name == "eval"
+    assert cfg.model.net.size == "tiny" and cfg.data.root != "/trained/on"  # the eval config is not modified
+    # test-time data keys of an eval experiment replace the embedded ones
+    with_overrides = cfg.copy()
+    OmegaConf.update(with_overrides, "eval_data_overrides", {"root": "/zero/shot", "image_size": 112}, force_add=True)
+    merged = merge_checkpoint_config(with_overrides, {"gageo_config": embedded}, tmp_path / "x.ckpt")
+    assert merged.data.root == "/zero/shot" and merged.data.image_size == 112 and merged.data.batch_size == 3
+    # so do data keys given on the command line
+    cli = compose_config("eval", [*EVAL_QUIET, "ckpt_path=x.ckpt", "data.image_size=64"], output_dir=tmp_path)
+    merged = merge_checkpoint_config(cli, {"gageo_config": embedded}, tmp_path / "x.ckpt")
+    assert merged.data.image_size == 64 and merged.data.root == "/trained/on" and merged.model.net.size == "small"
+    # inherit_data_from_checkpoint=false keeps the eval config's data, still with the checkpoint's model
+    keep = cfg.copy()
+    keep.inherit_data_from_checkpoint = False
+    merged = merge_checkpoint_config(keep, {"gageo_config": embedded}, tmp_path / "x.ckpt")
+    assert merged.data == cfg.data and merged.model.net.size == "small"
+    with pytest.raises(KeyError, match="use_checkpoint_config=false"):
+        merge_checkpoint_config(cfg, {"state_dict": {}}, tmp_path / "x.ckpt")
+
+
+def test_best_checkpoint_is_preferred_over_last(tmp_path):
+    from types import SimpleNamespace
+
+    from gageo.engine.run import _best_checkpoint
+
+    best, last = tmp_path / "best_epoch0.ckpt", tmp_path / "last.ckpt"
+    best.write_bytes(b"x")
+    last.write_bytes(b"y")
+    callback = SimpleNamespace(best_model_path=str(best), last_model_path=str(last))
+    assert _best_checkpoint(SimpleNamespace(checkpoint_callback=callback)) == str(best)
+    sharded = tmp_path / "best_deepspeed"
+    sharded.mkdir()  # a DeepSpeed checkpoint is a folder
+    callback.best_model_path = str(sharded)
+    assert _best_checkpoint(SimpleNamespace(checkpoint_callback=callback)) == str(sharded)
+    callback.best_model_path = str(tmp_path / "deleted.ckpt")  # not on disk: test the current weights
+    assert _best_checkpoint(SimpleNamespace(checkpoint_callback=callback)) is None
+    callback.best_model_path = ""
+    assert _best_checkpoint(SimpleNamespace(checkpoint_callback=callback)) is None
+    assert _best_checkpoint(SimpleNamespace(checkpoint_callback=None)) is None
+

@@ -35,6 +35,44 @@ def test_fast_dev_run_writes_a_complete_run_folder(data_root, tmp_path):
     assert "|" in (tmp_path / "results.md").read_text() and (tmp_path / "results.csv").read_text().startswith("model,")
     assert metrics["test/seen/d2s/point/count"] > 0 and "test/unseen/g2s/baseline/acc50" in metrics
     assert torch.isfinite(torch.tensor(metrics["train/loss"]))
+    _check_row_values(rows, metrics, cfg)
+
+
+def _baseline_oracle(batch, mean_box, size):
+    """The mean-box baseline written out: the mean training box, filled as a mask (pixel centres inside
+    it), camera at the tile centre, identity rotation."""
+    b = batch["reference_image"].shape[0]
+    centres = (torch.arange(size, dtype=torch.float32) + 0.5) / size
+    cx, cy, w, h = (float(v) for v in mean_box)
+    inside_x = (centres >= cx - w / 2) & (centres <= cx + w / 2)
+    inside_y = (centres >= cy - h / 2) & (centres <= cy + h / 2)
+    mask = (inside_y[:, None] & inside_x[None, :]).float() * 40 - 20
+    return {"pred_boxes": torch.tensor([cx, cy, w, h]).expand(b, 1, 4), "mask_logits": mask.expand(b, 1, size, size),
+            "position": torch.full((b, 2), 0.5), "rotation_matrix": torch.eye(3).expand(b, 3, 3)}
+
+
+def _check_row_values(rows, metrics, cfg):
+    """Metric values of a fast_dev_run test phase (one batch per loader): the logged values are the rows',
+    every row obeys the metric invariants, and the baseline rows equal the baseline computed here."""
+    from gageo.metrics import GeoLocMetrics
+
+    dm = build_datamodule(cfg)
+    dm.setup("test")
+    mean_box = torch.as_tensor(dm.mean_train_box(), dtype=torch.float32)
+    first = {name: next(iter(loader)) for name, loader in zip(dm.test_loader_names, dm.test_dataloader(), strict=True)}
+    for row in rows:
+        values, name = row["metrics"], f"{row['split']}/{row['setup']}"
+        tag = "baseline" if row["model"] == "mean-box" else row["prompt"]
+        for key in ("acc50", "acc75", "macc", "box_miou", "mask_miou", "count"):
+            assert metrics[f"test/{name}/{tag}/{key}"] == pytest.approx(values[key], rel=1e-6), (row, key)
+        assert values["count"] == first[name]["query_image"].shape[0]  # fast_dev_run: one batch per loader
+        assert 0 <= values["acc75"] <= values["acc50"] <= 1 and 0 <= values["macc"] <= values["acc50"]
+        assert 0 <= values["box_miou"] <= 1 and 0 <= values["mask_miou"] <= 1 and values["aae"] >= 0
+        if row["model"] == "mean-box":
+            metric = GeoLocMetrics(image_size=dm.image_size)
+            metric.update(_baseline_oracle(first[name], mean_box, dm.image_size), first[name])
+            for key, value in metric.compute().items():
+                assert values[key] == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), (name, key)
 
 
 def test_training_loss_falls(data_root, tmp_path):
@@ -242,7 +280,12 @@ def test_contrastive_masks_only_when_the_criterion_uses_them(data_root, tmp_path
 
         def spy(inputs, *args, _forward=forward, _model=model, _loss=loss, **kwargs):
             if _model.training:
-                seen.append((_loss, "contrastive_query_mask" in inputs and "contrastive_reference_mask" in inputs))
+                has = "contrastive_query_mask" in inputs and "contrastive_reference_mask" in inputs
+                seen.append((_loss, has))
+                if has:  # the query's MoCo mask is the prompt mask (query pixels), not the target mask
+                    assert inputs["contrastive_query_mask"] is inputs["prompt_mask"]
+                    assert not torch.equal(inputs["contrastive_reference_mask"], inputs["prompt_mask"])
+                    assert inputs["contrastive_reference_mask"].shape == inputs["prompt_mask"].shape
             return _forward(inputs, *args, **kwargs)
 
         model.net.forward = spy

@@ -199,3 +199,26 @@ def test_callback_collects_n_samples_per_loader_and_logs_to_tensorboard(tmp_path
         QualitativeGridCallback(num_samples=0)
     with pytest.raises(ValueError, match="unknown stage"):
         QualitativeGridCallback(stages=("train",))
+
+
+def test_grid_rows_take_each_samples_best_query_among_three():
+    """Q = 3 with a different winner per sample (query 2, query 1, query 2): box, mask and score of the
+    winner, never query 0 (whose box and mask are elsewhere)."""
+    batch, _ = _batch_and_outputs()
+    s = 56
+    boxes = torch.tensor([[0.1, 0.1, 0.1, 0.1], [0.5, 0.5, 0.25, 0.25], [0.75, 0.25, 0.5, 0.25]])
+    masks = torch.full((3, 3, s, s), -5.0)
+    for k in range(3):
+        masks[:, k, 14 * k : 14 * k + 14] = 5.0  # query k: rows 14k .. 14k + 13
+    outputs = {"pred_boxes": boxes.expand(3, 3, 4).clone(), "mask_logits": masks,
+               "bbox_scores": torch.tensor([[0.5, 0.1, 0.8], [0.5, 0.9, 0.2], [0.3, 0.2, 0.31]])}
+    rows = grid_rows_from_batch(batch, outputs, prompt_type="mask")
+    for row, best, score in zip(rows, (2, 1, 2), (0.8, 0.9, 0.31), strict=True):
+        cx, cy, w, h = boxes[best].tolist()
+        assert row["pred"]["box_xyxy"] == pytest.approx([(cx - w / 2) * s, (cy - h / 2) * s, (cx + w / 2) * s,
+                                                         (cy + h / 2) * s], abs=1e-4)
+        assert row["pred"]["score"] == pytest.approx(score)
+        ys = np.nonzero(row["pred"]["mask"].any(1))[0]
+        assert (ys.min(), ys.max()) == (14 * best, 14 * best + 13)
+        assert f"score {score:.2f}" in row["label"]
+        assert row["prompt"].shape == (s, s) and row["prompt"][25, 25] and not row["prompt"][5, 5]

@@ -176,6 +176,10 @@ class GAGeoLitModule(pl.LightningModule):
         self.test_precision = test_precision
         self.official_schedule_length = bool(official_schedule_length)
         self.save_hyperparameters(ignore=["net", "criterion", "metrics"], logger=False)
+        if self.uses_contrastive and getattr(net, "contrastive_head", True) is None:
+            # the criterion would otherwise skip the term on every batch, silently
+            raise ValueError("the criterion's contrastive term is on (use_contrastive_loss and its weight) but the "
+                             "network has no contrastive head (built with contrastive=false): turn one of them off")
 
         # set by gageo.engine.run: the resolved run config, embedded in every checkpoint
         self.run_config: dict | None = None
@@ -267,6 +271,13 @@ class GAGeoLitModule(pl.LightningModule):
     def forward(self, batch: Mapping[str, Any], prompt_type: str = "point") -> dict[str, Any]:
         return self.net(self.net_inputs(batch, prompt_type))
 
+    def _require_contrastive(self, outputs: Mapping[str, Any]) -> None:
+        """The criterion skips a missing ``contrastive_loss`` (batches without masks); where the masks were
+        given and the term is on, a network that returned none is an error, not a silently lighter loss."""
+        if self.uses_contrastive and "contrastive_loss" not in outputs:
+            raise RuntimeError("the criterion's contrastive term is on but the network returned no "
+                               "'contrastive_loss' for a batch with contrastive masks (no contrastive head?)")
+
     @property
     def uses_contrastive(self) -> bool:
         return bool(getattr(self.criterion, "uses_contrastive", False))
@@ -300,6 +311,7 @@ class GAGeoLitModule(pl.LightningModule):
             what = f"input ({', '.join(bad_inputs)})"
         else:
             outputs = self.net(self.net_inputs(batch, prompt_type, with_contrastive=self.uses_contrastive))
+            self._require_contrastive(outputs)
             losses = self.criterion(outputs, batch)
             loss = losses["loss"]
             what = "loss"
@@ -408,6 +420,8 @@ class GAGeoLitModule(pl.LightningModule):
         with_masks = "prompt_mask" in batch and "target_mask" in batch
         inputs = self.net_inputs(batch, self.val_prompt, with_contrastive=self.uses_contrastive and with_masks)
         outputs = self.net(inputs, return_aux=True)
+        if self.uses_contrastive and with_masks:
+            self._require_contrastive(outputs)
         losses = self.criterion(outputs, batch)
         bs = batch["query_image"].shape[0]
         loss = losses["loss"].detach()
