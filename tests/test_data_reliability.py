@@ -277,3 +277,25 @@ def test_reference_fake_cmaloc_has_no_unknown_fields(vectors_dir, caplog):
             data_root=vectors_dir / info["data_root"], image_size=56, unknown_fields="error",
         )
     assert ds.unknown_fields_found == {} and "unknown" not in caplog.text
+
+
+def test_data_checker_command_lists_unknown_fields_and_bad_records(tmp_path, capsys):
+    """``python -m gageo.data <root>``, as the README documents it: per split, the unknown fields with
+    the nearest known name and the bad records with their reasons; status 1 where a record is bad."""
+    import shutil
+
+    from gageo.data.__main__ import main as check_data
+    from gageo.utils.testing import tiny_dataset
+
+    root = tmp_path / "data"
+    shutil.copytree(tiny_dataset(tmp_path / "clean"), root)
+    path = root / "json" / "test_all.json"
+    records = json.loads(path.read_text())
+    records[0]["relative_r,,oll"] = records[0].pop("relative_roll")
+    records[1]["sate_bbox"] = [float("nan"), 0.0, 10.0, 10.0]
+    path.write_text(json.dumps(records))
+    status = check_data([str(root)])
+    out = capsys.readouterr().out
+    assert status == 1
+    assert "unknown field 'relative_r,,oll' in 1 records" in out and "relative_roll" in out
+    assert "record 1" in out and "sate_bbox" in out

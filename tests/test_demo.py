@@ -244,7 +244,7 @@ def _missing(what: str) -> None:
     message = f"{what} (GAGEO_REQUIRE_BROWSER=1 turns this skip into a failure)"
     if REQUIRE_BROWSER:
         pytest.fail(message, pytrace=False)
-    pytest.skip(message)
+    pytest.skip(reason=message)
 
 
 def _chromium() -> tuple[str, str]:

@@ -37,8 +37,24 @@ def _check(exported, eager):
         assert np.abs(exported[name] - eager[name]).max() <= TOLERANCE, name
 
 
-@pytest.mark.parametrize("kind", ["point", pytest.param("box", marks=pytest.mark.slow),
-                                  pytest.param("mask", marks=pytest.mark.slow)])
+def test_export_command_exports_a_saved_network_and_checks_it(net, tmp_path):
+    """``python -m gageo.export ckpt=... format=onnx`` as the README gives it: the ONNX file is written and
+    the command's own check (ONNX Runtime against eager on other inputs than the trace's) is within 1e-5."""
+    pytest.importorskip("onnxruntime", reason="pip install -e '.[export]'")
+    net.save_pretrained(tmp_path / "gageo-tiny")
+    out = tmp_path / "gageo_point.onnx"
+    run = subprocess.run([sys.executable, "-m", "gageo.export", f"ckpt={tmp_path / 'gageo-tiny'}", "format=onnx",
+                          "prompt=point", f"out={out}"], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert out.is_file() and f"wrote {out}" in run.stdout
+    deltas = {line.split()[0]: float(line.rsplit("=", 1)[1]) for line in run.stdout.splitlines()
+              if "max |exported - eager|" in line}
+    assert set(deltas) == set(OUTPUT_NAMES)
+    assert all(value <= TOLERANCE for value in deltas.values()), deltas
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["point", "box", "mask"])
 def test_onnx_runtime_matches_eager(net, kind, tmp_path):
     pytest.importorskip("onnxruntime", reason="pip install -e '.[export]'")
     path = export_onnx(net, tmp_path / f"gageo_{kind}.onnx", kind, batch=2)
