@@ -222,3 +222,29 @@ def test_grid_rows_take_each_samples_best_query_among_three():
         assert (ys.min(), ys.max()) == (14 * best, 14 * best + 13)
         assert f"score {score:.2f}" in row["label"]
         assert row["prompt"].shape == (s, s) and row["prompt"][25, 25] and not row["prompt"][5, 5]
+
+
+def test_grids_go_to_an_offline_wandb_logger(tmp_path, monkeypatch):
+    """With ``logger=wandb`` (offline, the config's default) each grid is logged as a W&B image."""
+    pytest.importorskip("wandb", reason='pip install -e ".[wandb]"')
+    from lightning.pytorch.loggers import WandbLogger
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    batch, outputs = _batch_and_outputs()
+    module = SimpleNamespace(net=_Net(outputs), test_names=["seen/g2s"], test_prompts=("point",))
+    logger = WandbLogger(save_dir=str(tmp_path), offline=True, project="gageo-test", name="viz")
+    logged = []
+    original = logger.log_image
+    monkeypatch.setattr(logger, "log_image", lambda **kw: (logged.append(kw), original(**kw)))
+    trainer = SimpleNamespace(is_global_zero=True, default_root_dir=str(tmp_path), loggers=[logger], current_epoch=0,
+                              global_step=3, sanity_checking=False)
+    cb = QualitativeGridCallback(num_samples=2)
+    cb.on_test_epoch_start(trainer, module)
+    cb.on_test_batch_end(trainer, module, None, batch, 0, dataloader_idx=0)
+    cb.on_test_epoch_end(trainer, module)
+    assert [kw["key"] for kw in logged] == ["qualitative/test/seen/g2s/point"]
+    assert logged[0]["images"][0].shape == cv2.imread(str(cb.written[0])).shape
+    logger.experiment.finish()
+    media = list((tmp_path / "wandb").rglob("*.png"))
+    assert media, "the offline run holds the logged image"

@@ -4,7 +4,7 @@ For every evaluation loader (one per split x setup, named by the module's ``test
 every prompt type, ``QualitativeGridCallback`` keeps the first ``num_samples`` samples, renders them with
 ``gageo.viz.grid`` (query with prompt | reference with ground truth | reference with prediction) and writes
 ``<dirpath>/<stage>_<split>_<setup>_<prompt>.png`` (validation grids carry the epoch). When a
-``TensorBoardLogger`` is attached, each grid is also logged as an image (tag
+``TensorBoardLogger`` or a ``WandbLogger`` is attached, each grid is also logged as an image (tag / key
 ``qualitative/<stage>/<split>/<setup>/<prompt>``).
 
 Outputs: when the step returns a dict (``{prompt: outputs}`` or one output dict), those are used; otherwise
@@ -40,7 +40,7 @@ class QualitativeGridCallback(pl.Callback):
         stages: any of ``"test"``, ``"val"``.
         dirpath: output folder; None = ``<trainer.default_root_dir>/qualitative``.
         cell: height in pixels of each cell.
-        log_images: also log to every attached TensorBoard logger.
+        log_images: also log to every attached TensorBoard / W&B logger.
     """
 
     def __init__(self, num_samples: int = 8, prompt_types: Sequence[str] | None = None,
@@ -132,6 +132,8 @@ class QualitativeGridCallback(pl.Callback):
         for logger in trainer.loggers:
             if isinstance(logger, TensorBoardLogger):
                 logger.experiment.add_image(tag, grid, global_step=trainer.global_step, dataformats="HWC")
+            elif type(logger).__name__ == "WandbLogger":  # by name: wandb is an optional extra
+                logger.log_image(key=tag, images=[grid], step=trainer.global_step, caption=[tag])
 
     # ------------------------------------------------------------------ hooks
     def on_test_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
