@@ -19,24 +19,12 @@ from gageo.inference.predictor import Predictor
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DemoError", "DemoModel", "DemoPredictor", "load_model", "no_checkpoint_message", "find_run_folders",
+__all__ = ["DemoError", "DemoModel", "load_model", "no_checkpoint_message", "find_run_folders",
            "checkpoint_config"]
 
 
 class DemoError(ValueError):
     """A problem the page shows as a message (bad upload, missing prompt, wrong checkpoint, missing data)."""
-
-
-class DemoPredictor(Predictor):
-    """``Predictor`` that also keeps what it drew from (mask, heading, position heatmap) of each result, by
-    request id, so that the page can draw the answer on the tile and show the heatmap on its own."""
-
-    def _decode(self, it, out, i):  # noqa: ANN001 - same signature as Predictor._decode
-        result, drawing = super()._decode(it, out, i)
-        if not hasattr(self, "drawings"):
-            self.drawings: dict[str, dict[str, Any]] = {}
-        self.drawings[result["id"]] = drawing
-        return result, drawing
 
 
 def find_run_folders(log_dir: str | Path, task: str = "train", limit: int = 5) -> list[Path]:
@@ -92,9 +80,9 @@ def checkpoint_config(path: Path, allow_pickle: bool = False) -> dict[str, Any] 
 
 @dataclass
 class DemoModel:
-    """A loaded network wrapped in a ``DemoPredictor``, and what the page says about it."""
+    """A loaded network wrapped in a ``Predictor``, and what the page says about it."""
 
-    predictor: DemoPredictor
+    predictor: Predictor
     checkpoint: Path
     kind: str
     config: dict[str, Any] | None = None
@@ -155,7 +143,7 @@ def load_model(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = 
         raise DemoError(f"Cannot use this checkpoint {path}: it cannot be read or built ({type(err).__name__}: "
                         f"{err}); give a gageo .ckpt file or run folder, a converted folder or an official GAGeo "
                         "checkpoint") from err
-    predictor = DemoPredictor(loaded.net, loaded.image_size, resolve_device(device), batch_size=1,
+    predictor = Predictor(loaded.net, loaded.image_size, resolve_device(device), batch_size=1,
                               cache_features=True, cache_size=cache_size, overlay_height=overlay_height)
     predictor.checkpoint = str(loaded.source)
     config = checkpoint_config(loaded.source, allow_pickle) if loaded.kind == "lightning" else None

@@ -18,11 +18,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from gageo.data.transforms import DataError, decode_rle, load_rgb, read_image_size
+from gageo.data.transforms import DataError, load_rgb, read_image_size
 from gageo.demo.examples import Example
 from gageo.demo.model import DemoError, DemoModel
 from gageo.inference.errors import PredictError
-from gageo.inference.requests import MIN_IMAGE_SIDE, make_request, read_mask
+from gageo.inference.requests import MIN_IMAGE_SIDE, read_mask
 from gageo.viz.overlay import (
     CAMERA_COLOUR,
     GT_COLOUR,
@@ -44,9 +44,7 @@ PROMPTS = ("point", "box", "mask")
 def to_predictor_file(image: np.ndarray | str | Path, folder: Path, stem: str) -> Path:
     """The one place where the page's inputs become what the Predictor reads: image FILES. An uploaded file is
     copied, an array (e.g. an example's mask) written as PNG, into the session's ``folder``, named by content
-    so that the same image keeps the same path (and the Predictor's per-file encoder cache hits).
-
-    When the Predictor takes arrays, this function is the one to replace."""
+    so that the same image keeps the same path (and the Predictor's per-file encoder cache hits)."""
     folder.mkdir(parents=True, exist_ok=True)
     if isinstance(image, np.ndarray):
         array = np.ascontiguousarray(image)
@@ -263,37 +261,30 @@ class DemoSession:
 
 
 # ---------------------------------------------------------------------------------------------- predicting
-def _request(session: DemoSession, kind: str, prompt: Any):
-    ex = session.example
-    value = {kind: prompt if kind != "mask" else str(prompt)}
-    return make_request(session.query, session.reference, id=f"demo_{kind}", where=f"{kind} prompt",
-                        gt_box=ex.gt_box if ex else None, gt_camera=ex.gt_camera if ex else None, **value)
-
-
 def _run(model: DemoModel, session: DemoSession, prompts: dict[str, Any]) -> tuple[list[Answer], float, int]:
     predictor = model.predictor
-    requests = [_request(session, kind, prompt) for kind, prompt in prompts.items()]
+    ex = session.example
+    truth = {"gt_box": ex.gt_box, "gt_camera": ex.gt_camera} if ex is not None else {}
     before = predictor.encoded_images
     answers: list[Answer] = []
     start = time.perf_counter()
     try:
-        results = []
-        for req in requests:  # one by one, to time each prompt and count its encoder work
+        for kind, prompt in prompts.items():  # one by one, to time each prompt and count its encoder work
             t0, e0 = time.perf_counter(), predictor.encoded_images
-            results.append((predictor.predict([req], write_overlays=False, write_masks=False)[0],
-                            time.perf_counter() - t0, predictor.encoded_images - e0))
+            answer = predictor.predict_pair(session.query, session.reference, id=f"demo_{kind}",
+                                            where=f"{kind} prompt", **truth, **{kind: prompt})
+            seconds, encoded = time.perf_counter() - t0, predictor.encoded_images - e0
+            result = answer.record
+            if ex is not None:
+                gt_mask = ex.gt_mask()
+                if answer.mask.shape == gt_mask.shape:
+                    union = int((answer.mask | gt_mask).sum())
+                    result["mask_iou"] = float((answer.mask & gt_mask).sum() / union) if union else 0.0
+            drawing = {"mask": answer.mask, "heading_xy": answer.heading_xy, "heatmap": answer.heatmap}
+            answers.append(Answer(kind, result, drawing, seconds, encoded))
     except PredictError as err:
         raise DemoError(str(err)) from err
     total = time.perf_counter() - start
-    for kind, (result, seconds, encoded) in zip(prompts, results, strict=True):
-        drawing = predictor.drawings.pop(result["id"])
-        if session.example is not None:
-            truth = session.example.gt_mask()
-            pred = decode_rle(result["mask_rle"]) > 0
-            if pred.shape == truth.shape:
-                union = int((pred | truth).sum())
-                result["mask_iou"] = float((pred & truth).sum() / union) if union else 0.0
-        answers.append(Answer(kind, result, drawing, seconds, encoded))
     for a in answers:
         session.answers[a.prompt_type] = a
     return answers, total, predictor.encoded_images - before

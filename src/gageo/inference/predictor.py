@@ -414,10 +414,14 @@ class Predictor:
                 bar[0].stop()
 
     def predict_pair(self, query: Any, reference: Any, *, point: Any = None, box: Any = None, mask: Any = None,
-                     id: str | None = None, overlay: bool = False) -> Prediction:
+                     id: str | None = None, overlay: bool = False, gt_box: Any = None, gt_camera: Any = None,
+                     where: str = "request") -> Prediction:
         """Predict one pair given as files, NumPy arrays (uint8 RGB) or PIL images, with one prompt in
-        original query pixels: ``point=(x, y)``, ``box=(x, y, w, h)`` or ``mask`` (a PNG or a [H, W] array)."""
-        req = validate_request(make_request(query, reference, point=point, box=box, mask=mask, id=id))
+        original query pixels: ``point=(x, y)``, ``box=(x, y, w, h)`` or ``mask`` (a PNG or a [H, W] array).
+        ``gt_box`` (x, y, w, h) / ``gt_camera`` (x, y) in reference pixels add the box IoU / camera error to
+        the record; ``where`` names the pair in error messages."""
+        req = validate_request(make_request(query, reference, point=point, box=box, mask=mask, id=id, where=where,
+                                            gt_box=gt_box, gt_camera=gt_camera))
         it = self._prepare(req)
         with torch.inference_mode():
             out = self._run([it])
