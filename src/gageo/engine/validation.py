@@ -14,6 +14,8 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from gageo.utils.precision import cpu_supports_bf16
+
 PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
 PATCH_SIZE = 14  # DINOv2 encoder patch (every preset)
 
@@ -25,14 +27,6 @@ class ConfigError(ValueError):
 def _select(cfg: DictConfig, key: str, default=None):
     value = OmegaConf.select(cfg, key, default=default, throw_on_missing=False)
     return default if value is None else value
-
-
-def cpu_supports_bf16() -> bool:
-    """Whether this CPU has native bf16 (AVX512-BF16 or AMX); without it bf16 autocast is emulated."""
-    try:
-        return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
-    except AttributeError:  # older torch
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _backbone_pair_layers(size: str, depth_override, backbone: str = "pi3") -> int | None:
