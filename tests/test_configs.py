@@ -21,6 +21,7 @@ GROUPS = config_groups()
 NOT_DIRECT = {"experiment", "hydra", "hydra/launcher", "callbacks", "debug"}
 TRAIN_GROUP_OPTIONS = [(g, o) for g, opts in GROUPS.items() if g not in NOT_DIRECT for o in opts]
 EVAL_EXPERIMENTS = {"zeroshot_g2d", "zeroshot_cvogl"}
+SEARCH_EXPERIMENTS = {"search_eval"}
 
 
 def _override(group: str, option: str) -> str:
@@ -142,8 +143,9 @@ def test_callback_options_compose(callbacks, tmp_path):
 
 @pytest.mark.parametrize("experiment", GROUPS["experiment"])
 def test_experiment_composes(experiment, tmp_path):
-    primary = "eval" if experiment in EVAL_EXPERIMENTS else "train"
-    overrides = [f"+experiment={experiment}"] + (["ckpt_path=/nonexistent.ckpt"] if primary == "eval" else [])
+    primary = ("eval" if experiment in EVAL_EXPERIMENTS else "search" if experiment in SEARCH_EXPERIMENTS
+               else "train")
+    overrides = [f"+experiment={experiment}"] + (["ckpt_path=/nonexistent.ckpt"] if primary != "train" else [])
     cfg = compose_config(primary, overrides, output_dir=tmp_path)
     assert cfg.task_name == experiment
     OmegaConf.to_container(cfg, resolve=True)

@@ -24,8 +24,8 @@ from gageo.models import build_gageo
 from gageo.utils.testing import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
-SCRIPTS = ("gageo-train", "gageo-eval", "gageo-predict", "gageo-report", "gageo-synthcity", "gageo-export",
-           "gageo-demo")
+SCRIPTS = ("gageo-train", "gageo-eval", "gageo-predict", "gageo-search", "gageo-report", "gageo-synthcity",
+           "gageo-export", "gageo-demo")
 
 
 @pytest.fixture(scope="module")

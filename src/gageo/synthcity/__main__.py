@@ -8,6 +8,10 @@
 * ``stats``: prints the manifest statistics of ``out``.
 * ``cvogl``: ``out=<SynthCity folder> dest=<folder>`` writes the optional CVOGL / CVOGL-Seg-style export
   of the val / test / unseen records (``gageo.synthcity.cvogl_export``).
+* ``geotiff``: ``out=<SynthCity folder> [cities=A,B]`` writes the georeferenced ``geo/`` outputs (city
+  orthophoto GeoTIFFs, footprint GeoJSON, map-frame records) into an existing folder
+  (``gageo.synthcity.geotiff.ensure_orthophotos``; needs the ``geo`` extra). ``generate geotiff=true``
+  writes them during generation.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from pathlib import Path
 from gageo.synthcity.generate import ensure_dataset, generate, read_manifest
 from gageo.synthcity.settings import SynthCitySettings
 
-_COMMANDS = ("generate", "preview", "stats", "cvogl")
+_COMMANDS = ("generate", "preview", "stats", "cvogl", "geotiff")
 
 
 def _help() -> str:
@@ -70,6 +74,15 @@ def main(argv: list[str] | None = None) -> int:
         if "dest" not in args:
             raise SystemExit("synthcity cvogl: dest=<folder> is required")
         print(export_cvogl(out, Path(args.pop("dest"))))
+        return 0
+    if command == "geotiff":
+        from gageo.synthcity.geotiff import ensure_orthophotos
+
+        cities = [c for c in args.pop("cities", "").split(",") if c] or None
+        try:
+            print(ensure_orthophotos(out, cities))
+        except (FileNotFoundError, ValueError, ImportError) as exc:
+            raise SystemExit(f"synthcity geotiff: {exc}") from exc
         return 0
     if command == "stats":
         manifest = read_manifest(out)

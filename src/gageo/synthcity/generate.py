@@ -9,6 +9,8 @@ Output under ``root``::
     urban/<city>/ids/<file>.png     uint16 instance ids of every written view (``write_instance_ids``)
     meta/<split>.json               per record, same order: building id, exact cameras (intrinsics, poses)
     triplets/{seen,unseen}_triplets.json   ground -> drone triplets (University-1652 style; paths from root)
+    geo/                            with ``geotiff``: city orthophoto GeoTIFFs, footprints, map-frame records
+                                    (``gageo.synthcity.geotiff``)
     synthcity.json                  manifest: settings, fingerprint, statistics, ``complete`` flag
 
 Work is split into units (one city x one setup), each seeded from (seed, city, setup) only, so the
@@ -306,6 +308,10 @@ def _unit(args: tuple[dict, str, int, str]) -> dict:
             if settings.write_instance_ids:
                 _write_ids(cdir / "ids" / tile_name(col, row, "png"),
                            ctx.sat.instance[row:row + settings.raw_size, col:col + settings.raw_size])
+    if setup == "ground" and settings.geotiff:   # once per city; draws nothing from any generator
+        from gageo.synthcity.geotiff import write_city_geodata
+
+        write_city_geodata(root, settings, index, ctx)
     target = (settings.ground_pairs_per_city if setup == "ground" else settings.drone_pairs_per_city)
     if not ctx.seen:
         target = settings.unseen_pairs_per_city
@@ -463,7 +469,7 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
     _clear_previous(root)
     root.mkdir(parents=True, exist_ok=True)
     manifest = {"generator": GENERATOR_VERSION, "fingerprint": settings.fingerprint(),
-                "settings": {k: v for k, v in settings.to_dict().items() if k != "workers"},  # bytes: no worker count
+                "settings": settings.recorded_dict(),  # bytes: no worker count, no default-valued later extras
                 "complete": False}
     _dump(root / MANIFEST, manifest)
     units = [(settings.to_dict(), str(root), i, setup)
@@ -489,6 +495,10 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
     for split, fname in SPLIT_FILES.items():
         _dump(root / "json" / fname, [r for r, _ in by_split[split]])
         _dump(root / "meta" / fname, [e for _, e in by_split[split]])
+    if settings.geotiff:
+        from gageo.synthcity.geotiff import write_geo_records
+
+        write_geo_records(root, settings)
     n_triplets = {}
     if settings.triplets:
         for name, split in (("seen", "test"), ("unseen", "unseen_test")):
@@ -563,7 +573,7 @@ def _clear_previous(root: Path) -> None:
     if not (root / MANIFEST).is_file():
         raise FileExistsError(f"{root} is not empty and holds no {MANIFEST}: refusing to overwrite it with "
                               f"SynthCity (choose an empty folder)")
-    for name in ("json", "urban", "meta", "triplets", MANIFEST):
+    for name in ("json", "urban", "meta", "triplets", "geo", MANIFEST):
         p = root / name
         if p.is_dir():
             shutil.rmtree(p)

@@ -20,6 +20,9 @@ from typing import Any
 GENERATOR_VERSION = "synthcity-6"
 
 _NOT_IN_FINGERPRINT = ("workers",)
+# Added after synthcity-6 and only adding files: left out of the fingerprint and the manifest at their
+# default, so that every dataset written before keeps its fingerprint and its manifest's bytes.
+_RECORDED_UNLESS_DEFAULT = {"geotiff": False}
 RAW_TO_CROP = 2.5   # default raw-tile / crop side ratio (the paper: 1280 / 518 = 2.47)
 
 
@@ -63,6 +66,7 @@ class SynthCitySettings:
     # extras
     triplets: bool = True                # ground -> drone triplets (University-1652 style JSON)
     write_instance_ids: bool = False     # also write uint16 instance-id PNGs under urban/<city>/ids/
+    geotiff: bool = False                # also write geo/: city orthophoto GeoTIFFs + footprints (rasterio)
     workers: int = 0                     # processes; 0 = min(2, cpu count). Not in the fingerprint.
 
     def __post_init__(self) -> None:
@@ -133,9 +137,15 @@ class SynthCitySettings:
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
+    def recorded_dict(self) -> dict[str, Any]:
+        """The settings as the manifest records them: without ``workers``, and without the later extras
+        that are at their default (``_RECORDED_UNLESS_DEFAULT``)."""
+        return {k: v for k, v in self.to_dict().items() if k not in _NOT_IN_FINGERPRINT
+                and not (k in _RECORDED_UNLESS_DEFAULT and v == _RECORDED_UNLESS_DEFAULT[k])}
+
     def fingerprint(self) -> str:
         """SHA-256 (hex, 16 chars) of everything that changes the output."""
-        payload = {k: v for k, v in self.to_dict().items() if k not in _NOT_IN_FINGERPRINT}
+        payload = self.recorded_dict()
         payload["generator_version"] = GENERATOR_VERSION
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -1,0 +1,25 @@
+"""``gageo-search`` / ``python src/search.py ckpt_path=... query=... area=ortho.tif prompt.point=[x,y]``:
+Hydra around ``gageo.search.cli.run_search``; bad input ends with a one-line error and status 2."""
+
+from __future__ import annotations
+
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from gageo.inference.errors import PredictError
+from gageo.utils.config import register_resolvers
+
+register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="search")
+def main(cfg: DictConfig) -> None:
+    from gageo.search.cli import run_search
+
+    try:
+        run_search(cfg)
+    except (PredictError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,77 @@
+# Primary config of `python src/search.py`: area search of a georeferenced orthophoto (docs/search.md).
+#   one query:   python src/search.py ckpt_path=CKPT query=Q.jpg area=ORTHO.tif prompt.point=[x,y]
+#                (or prompt.box=[x,y,w,h], or prompt.mask=MASK.png the size of the query)
+#   with a prior: ... prior.x=E prior.y=N prior.radius_m=150   (map CRS; or prior.lon= prior.lat=)
+#   many:        python src/search.py ckpt_path=CKPT queries=list.json area=ORTHO.tif   (or list.csv)
+#   evaluation:  python src/search.py ckpt_path=CKPT +experiment=search_eval   (SynthCity unseen cities)
+# Prompts are in ORIGINAL query pixels; answers are in the raster's map CRS (GeoJSON geometry in WGS84 with
+# the native geometry beside it). Results go to ${output_dir}: result.geojson / result.json /
+# result_overview.png (one query) or results.jsonl + <id>.geojson / <id>.json / <id>_overview.png.
+# queries file: JSON list of {"id"?, "query", "point": [x,y] | "box": [x,y,w,h] | "mask": "m.png",
+# "prior"?: {"x", "y", "radius_m"}}, or CSV with columns id?, query, point_x, point_y | box_x, box_y, box_w,
+# box_h | mask, prior_x?, prior_y?, prior_radius_m?. Relative paths are relative to that file.
+defaults:
+  - _self_
+  - paths: default
+  - hydra: default
+  - optional local: default
+
+task_name: search
+# search | eval (eval: the SynthCity evaluation configured under search_eval; +experiment=search_eval)
+mode: search
+# a Lightning checkpoint of gageo's train job, a converted folder, or an official GAGeo checkpoint
+ckpt_path: ???
+net: {}
+allow_pickle: false
+device: cpu
+# fp32 | bf16 (autocast; on a CPU only with native bf16, see gageo.utils.precision)
+precision: fp32
+# torch CPU threads (null = torch's default); 1 avoids OpenMP spin-waiting on a shared, busy machine
+num_threads: null
+
+query: null
+area: null
+id: null
+prompt:
+  point: null
+  box: null
+  mask: null
+queries: null
+# optional search prior (a GPS fix): only the windows meeting the disc are run
+prior:
+  x: null
+  y: null
+  lon: null
+  lat: null
+  radius_m: null
+
+search:
+  # ground resolution the model was trained at, metres per pixel of its input (null = SynthCity's
+  # satellite GSD, tile_extent_m / raw_size = 0.75 m; CMA-Loc-trained weights: set it to their tiles' GSD)
+  model_gsd_m: null
+  # ground side of a window in metres (null = model input side x model_gsd_m, the training tile footprint)
+  window_m: null
+  # least overlap of neighbouring windows, as a fraction of a window
+  overlap: 0.5
+  top_k: 5
+  # footprint IoU at which a window's answer is a duplicate of a better one (NMS)
+  nms_iou: 0.3
+  # windows per forward
+  batch_size: 16
+  # rasterio resampling from raster pixels to the model's (bilinear | average | nearest | cubic ...)
+  resampling: bilinear
+  # mask logit threshold (0 = probability 0.5)
+  mask_threshold: 0.0
+  # window encoder features kept across queries (LRU)
+  cache_windows: 4096
+
+# batch mode and the evaluation: Lightning's predict loop (devices: N with strategy: ddp where available)
+trainer:
+  accelerator: cpu
+  devices: 1
+  strategy: auto
+
+output_dir: ${paths.output_dir}
+overview: true
+overview_max_side: 1600
+progress: true

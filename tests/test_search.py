@@ -1,0 +1,362 @@
+"""Area search (issue 22): pixel <-> map transforms, the window grid, a stub network that fires on one
+building of a synthetic GeoTIFF (the search, mapping, merging and caching code under test are the real
+ones), the prior, clear errors for bad rasters, the GeoJSON / overview output, batch mode through
+``Trainer.predict``, and the command line end to end on a SynthCity orthophoto with a tiny untrained
+checkpoint."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+rasterio = pytest.importorskip("rasterio")
+pytest.importorskip("shapely")
+
+from affine import Affine  # noqa: E402
+from shapely.geometry import Polygon, shape  # noqa: E402
+
+from gageo.search import (  # noqa: E402
+    AreaSearcher,
+    Prior,
+    RasterError,
+    SearchSettings,
+    axis_offsets,
+    heading_from_rotation_deg,
+    map_to_pixel,
+    open_area,
+    pixel_to_map,
+    prepare_query,
+    window_grid,
+)
+from gageo.search.output import write_result  # noqa: E402
+from gageo.search.raster import apply  # noqa: E402
+from gageo.synthcity.camera import relative_rotation  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+GSD = 0.75
+CRS = "EPSG:32632"
+ORIGIN = (400_000.0, 5_300_300.0)   # map (x, y) of the raster's top-left corner
+TARGET_PX = (250, 100, 270, 124)    # raster pixels (col0, row0, col1, row1) of the red building
+STUB_YAW = -60.0                    # degrees; heading = yaw + 90 = 30 clockwise from north
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread: the stub and the tiny network are small, and on a shared CPU extra threads only spin."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _write_tif(path: Path, rgb: np.ndarray, crs=CRS, transform=None) -> Path:
+    transform = transform or Affine(GSD, 0, ORIGIN[0], 0, -GSD, ORIGIN[1])
+    with rasterio.open(path, "w", driver="GTiff", width=rgb.shape[1], height=rgb.shape[0], count=3, dtype="uint8",
+                       crs=crs, transform=transform) as dst:
+        dst.write(np.moveaxis(rgb, -1, 0))
+    return path
+
+
+@pytest.fixture(scope="module")
+def area_tif(tmp_path_factory) -> Path:
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(60, 160, size=(300, 400, 3), dtype=np.uint8)
+    rgb[..., 0] = np.minimum(rgb[..., 0], 150)           # nothing else is "red"
+    c0, r0, c1, r1 = TARGET_PX
+    rgb[r0:r1, c0:c1] = (230, 20, 20)
+    return _write_tif(tmp_path_factory.mktemp("area") / "ortho.tif", rgb)
+
+
+@pytest.fixture(scope="module")
+def query_png(tmp_path_factory) -> Path:
+    import cv2
+
+    path = tmp_path_factory.mktemp("query") / "q.png"
+    cv2.imwrite(str(path), np.full((90, 120, 3), 128, np.uint8))
+    return path
+
+
+class RedStub(nn.Module):
+    """The GAGeo output contract (contracts §2) from a rule: the object is the red pixels of the window.
+    Object query 1 scores by the red fraction (query 0 always low, so the best-query rule is exercised);
+    its mask is the red pixels, its box their extent, the camera 10 model pixels south of the box centre,
+    and the rotation a level camera with yaw ``STUB_YAW``."""
+
+    image_size = 112
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.anchor = nn.Parameter(torch.zeros(1))
+
+    def encode(self, query_image, reference_image):
+        return {"reference_pixels": reference_image.clone(), "query_pixels": query_image.clone()}
+
+    def forward(self, inputs, return_aux=None):
+        ref = inputs["encoder_features"]["reference_pixels"]
+        b, s = ref.shape[0], ref.shape[-1]
+        red = (ref[:, 0] > 0.8) & (ref[:, 1] < 0.2) & (ref[:, 2] < 0.2)
+        frac = red.float().mean((1, 2))
+        scores = torch.stack([torch.full_like(frac, 0.01), frac.clamp(0, 1)], 1)
+        boxes = torch.zeros(b, 2, 4)
+        position = torch.full((b, 2), 0.5)
+        for i in range(b):
+            rows, cols = torch.nonzero(red[i], as_tuple=True)
+            if len(rows):
+                x0, x1, y0, y1 = cols.min(), cols.max() + 1, rows.min(), rows.max() + 1
+                boxes[i, 1] = torch.tensor([(x0 + x1) / 2, (y0 + y1) / 2, x1 - x0, y1 - y0]) / s
+                position[i] = torch.tensor([(x0 + x1) / 2 / s, min(((y0 + y1) / 2 + 10) / s, 1.0)])
+        masks = torch.full((b, 2, s, s), -10.0)
+        masks[:, 1][red] = 10.0
+        rot = torch.tensor(relative_rotation(STUB_YAW, 90.0, 0.0), dtype=torch.float32).expand(b, 3, 3)
+        return {"pred_boxes": boxes, "bbox_scores": scores, "class_logits": torch.logit(scores.clamp(1e-4, 1 - 1e-4))[..., None],
+                "mask_logits": masks, "position": position, "rotation_matrix": rot,
+                "yaw": torch.full((b,), math.radians(STUB_YAW)), "pitch": torch.full((b,), math.pi / 2),
+                "roll": torch.zeros(b)}
+
+
+@pytest.fixture()
+def searcher() -> AreaSearcher:
+    return AreaSearcher(RedStub(), SearchSettings(model_gsd_m=GSD, overlap=0.5, batch_size=8))
+
+
+def _target_polygon() -> Polygon:
+    c0, r0, c1, r1 = TARGET_PX
+    t = Affine(GSD, 0, ORIGIN[0], 0, -GSD, ORIGIN[1])
+    return Polygon([apply(t, c0, r0), apply(t, c1, r0), apply(t, c1, r1), apply(t, c0, r1)])
+
+
+# ------------------------------------------------------------------------------------------ transforms
+def test_pixel_map_round_trip_is_exact():
+    t = Affine(0.5, 0, 400_000.25, 0, -0.5, 5_300_100.0)
+    cols = np.array([0.0, 0.5, 17.25, 1023.75, 4096.0])   # dyadic: every step is exact in binary
+    rows = np.array([0.0, 3.5, 99.125, 2.0, 8191.5])
+    xs, ys = pixel_to_map(t, cols, rows)
+    np.testing.assert_array_equal(xs, 400_000.25 + 0.5 * cols)
+    np.testing.assert_array_equal(ys, 5_300_100.0 - 0.5 * rows)
+    back_c, back_r = map_to_pixel(t, xs, ys)
+    np.testing.assert_array_equal(back_c, cols)
+    np.testing.assert_array_equal(back_r, rows)
+    # pixel centres agree with rasterio's own helper
+    x, y = rasterio.transform.xy(t, [3], [17], offset="center")
+    np.testing.assert_array_equal(pixel_to_map(t, [17.5], [3.5]), (np.asarray(x), np.asarray(y)))
+    rng = np.random.default_rng(1)
+    c, r = rng.uniform(0, 5000, 100), rng.uniform(0, 5000, 100)
+    t2 = Affine(0.3, 0, 612_345.6, 0, -0.3, 4_123_456.7)
+    bc, br = map_to_pixel(t2, *pixel_to_map(t2, c, r))
+    assert np.abs(bc - c).max() < 1e-6 and np.abs(br - r).max() < 1e-6
+
+
+# ------------------------------------------------------------------------------------------ window grid
+@pytest.mark.parametrize(("length", "side", "overlap"), [(400, 112, 0.5), (300, 112, 0.25), (336, 112, 0.0),
+                                                         (112, 112, 0.5), (1000, 37, 0.6)])
+def test_window_grid_covers_with_the_stated_overlap(length, side, overlap):
+    offs = axis_offsets(length, side, overlap)
+    step = int(math.floor(side * (1 - overlap) + 1e-9))
+    assert offs[0] == 0 and offs[-1] == length - side            # flush with both edges, never outside
+    assert all(0 <= o <= length - side for o in offs)
+    gaps = np.diff(offs)
+    assert (gaps[:-1] == step).all() if len(gaps) > 1 else True   # the configured step ...
+    assert (gaps <= step).all() and (gaps > 0).all()              # ... the edge window overlaps more
+    assert ((side - gaps) >= overlap * side - 1e-9).all()         # neighbours overlap by >= overlap
+    covered = np.zeros(length, int)
+    for o in offs:
+        covered[o:o + side] += 1
+    assert (covered >= 1).all()
+
+
+def test_window_grid_2d_and_transforms(area_tif):
+    area = open_area(area_tif)
+    wins = window_grid(area, 112, 112, 0.5)
+    cover = np.zeros((area.height, area.width), int)
+    for w in wins:
+        cover[w.row_off:w.row_off + w.size_px, w.col_off:w.col_off + w.size_px] += 1
+        # model pixel (0,0) is the window's top-left corner in the map; model pixel S its bottom-right
+        assert apply(w.model_transform, 0, 0) == apply(area.transform, w.col_off, w.row_off)
+        assert apply(w.model_transform, 112, 112) == apply(area.transform, w.col_off + 112, w.row_off + 112)
+    assert (cover >= 1).all()
+    assert len(wins) == 7 * 5   # 400 px: columns 0, 56, ..., 280 and 288 flush; 300 px: rows 0 .. 168, 188
+    assert [w.col_off for w in wins[:7]] == [0, 56, 112, 168, 224, 280, 288]
+
+
+# ------------------------------------------------------------------------------------------ search
+def test_stub_finds_the_target_at_its_map_position(searcher, area_tif, query_png):
+    res = searcher.search(query_png, area_tif, point=(60, 45), top_k=3)
+    assert res.windows_total == res.windows_searched == 7 * 5
+    top = res.candidates[0]
+    target = _target_polygon()
+    assert top.footprint.symmetric_difference(target).area < 1e-6       # the exact building, in metres
+    assert top.box == pytest.approx(target.bounds, abs=1e-4)      # float32 normalised box
+    cx, cy = target.centroid.x, target.centroid.y
+    assert top.camera_xy == pytest.approx((cx, cy - 10 * GSD), abs=1e-4)  # 10 model px south
+    assert top.heading_deg == pytest.approx(STUB_YAW + 90.0)
+    assert top.object_query == 1 and top.score == pytest.approx(20 * 24 / 112 ** 2)
+    assert top.merged >= 3                     # every window holding the whole building found it
+    assert all(c.score < top.score for c in res.candidates[1:])
+    # window features are cached: a second query encodes no window again
+    encoded = searcher.encoded_windows
+    assert encoded == 35
+    searcher.search(query_png, area_tif, box=(10, 10, 50, 40))
+    assert searcher.encoded_windows == encoded and searcher.encoded_queries == 1
+
+
+def test_prior_limits_the_windows(searcher, area_tif, query_png):
+    target = _target_polygon()
+    near = Prior(target.centroid.x + 20, target.centroid.y, 30.0)
+    res = searcher.search(query_png, area_tif, point=(60, 45), prior=near)
+    assert res.windows_searched < res.windows_total
+    assert res.candidates[0].footprint.symmetric_difference(target).area < 1e-6
+    far = Prior(ORIGIN[0] + 20, ORIGIN[1] - 200, 25.0)   # south-west corner, away from the building
+    res = searcher.search(query_png, area_tif, point=(60, 45), prior=far)
+    assert res.candidates[0].footprint.intersection(target).area == 0
+    with pytest.raises(RasterError, match="prior disc"):
+        searcher.search(query_png, area_tif, point=(60, 45), prior=Prior(0.0, 0.0, 10.0))
+    # a GPS fix in longitude / latitude lands on the same map point
+    from rasterio.warp import transform
+
+    lon, lat = transform(CRS, "EPSG:4326", [near.x], [near.y])
+    again = Prior.from_lonlat(lon[0], lat[0], 30.0, open_area(area_tif).crs)
+    assert (again.x, again.y) == pytest.approx((near.x, near.y), abs=1e-3)
+
+
+def test_heading_convention_matches_synthcity():
+    for yaw in (-170.0, -90.0, 0.0, 45.0, 135.0):
+        for pitch in (90.0, 45.0, 100.0):
+            assert heading_from_rotation_deg(relative_rotation(yaw, pitch, 0.0)) == pytest.approx((yaw + 90.0) % 360.0)
+    assert heading_from_rotation_deg(relative_rotation(30.0, 0.0, 0.0)) is None   # looking straight down
+
+
+# ------------------------------------------------------------------------------------------ bad rasters
+def test_bad_rasters_give_clear_errors(tmp_path, searcher, query_png):
+    rgb = np.zeros((200, 200, 3), np.uint8)
+    no_crs = tmp_path / "no_crs.tif"
+    with rasterio.open(no_crs, "w", driver="GTiff", width=200, height=200, count=3, dtype="uint8",
+                       transform=Affine(GSD, 0, 0, 0, -GSD, 0)) as dst:
+        dst.write(np.moveaxis(rgb, -1, 0))
+    with pytest.raises(RasterError, match=r"no_crs\.tif has no CRS"):
+        open_area(no_crs)
+    junk = tmp_path / "junk.tif"
+    junk.write_bytes(b"II*\x00 this is not a tiff")
+    with pytest.raises(RasterError, match=r"junk\.tif: rasterio cannot read it"):
+        open_area(junk)
+    with pytest.raises(RasterError, match=r"missing\.tif: file not found"):
+        open_area(tmp_path / "missing.tif")
+    small = _write_tif(tmp_path / "small.tif", rgb[:100, :150])
+    with pytest.raises(RasterError, match=r"small\.tif is 150 x 100 px .* smaller than one search window of 84 m"):
+        searcher.search(query_png, small, point=(5, 5))
+    lonlat = _write_tif(tmp_path / "lonlat.tif", rgb, crs="EPSG:4326", transform=Affine(1e-5, 0, 9.0, 0, -1e-5, 47.0))
+    with pytest.raises(RasterError, match=r"lonlat\.tif is in a geographic CRS"):
+        open_area(lonlat)
+    with pytest.raises(Exception, match="outside the query image"):
+        searcher.search(query_png, small, point=(500, 5))
+
+
+# ------------------------------------------------------------------------------------------ output
+def test_geojson_output_parses_and_states_the_crs(searcher, area_tif, query_png, tmp_path):
+    res = searcher.search(query_png, area_tif, point=(60, 45))
+    files = write_result(res, tmp_path, truth={"footprint": _target_polygon(), "camera_xy": ORIGIN})
+    gj = json.loads(Path(files["geojson"]).read_text())
+    assert gj["type"] == "FeatureCollection" and gj["map_crs"] == CRS
+    assert len(gj["features"]) == len(res.candidates) and gj["features"][0]["properties"]["rank"] == 1
+    f = gj["features"][0]
+    lon, lat = np.asarray(f["geometry"]["coordinates"][0]).mean(0)
+    assert 7.0 < lon < 9.0 and 47.0 < lat < 48.5                      # UTM 32N near 47.8 N
+    native = shape(f["properties"]["map_geometry"])
+    assert native.symmetric_difference(_target_polygon()).area < 1e-6
+    assert f["properties"]["camera_map"] == pytest.approx(list(res.candidates[0].camera_xy), abs=1e-3)
+    record = json.loads(Path(files["json"]).read_text())
+    assert record["windows_total"] == 35 and record["candidates"][0]["heading_deg"] == pytest.approx(30.0)
+    import cv2
+
+    png = cv2.imread(files["overview"])
+    assert png is not None and max(png.shape[:2]) >= 800
+
+
+# ------------------------------------------------------------------------------------------ batch mode
+def test_batch_mode_through_trainer_predict(searcher, area_tif, query_png):
+    import lightning as L
+
+    queries = [prepare_query(query_png, 112, point=(60, 45), id="a"), prepare_query(query_png, 112, box=(5, 5, 30, 30), id="b")]
+    target = _target_polygon()
+    priors = [None, Prior(target.centroid.x, target.centroid.y, 20.0)]
+    class Count(L.Callback):
+        batches = 0
+
+        def on_predict_batch_end(self, *args, **kwargs):
+            Count.batches += 1
+
+    trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, callbacks=[Count()])
+    results = searcher.search_batch(queries, area_tif, priors=priors, trainer=trainer)
+    assert trainer.state.fn == "predict"
+    assert Count.batches == math.ceil(35 / 8) + math.ceil(results[1].windows_searched / 8)  # chunks per query
+    single = searcher.search(queries[0], area_tif)
+    assert [r.query.id for r in results] == ["a", "b"]
+    assert [c.score for c in results[0].candidates] == [c.score for c in single.candidates]
+    assert results[0].candidates[0].footprint.equals(single.candidates[0].footprint)
+    assert results[1].windows_searched < results[1].windows_total
+    assert results[1].candidates[0].footprint.symmetric_difference(target).area < 1e-6
+
+
+# ------------------------------------------------------------------------------------------ command line
+@pytest.fixture(scope="module")
+def synth_geo(tmp_path_factory) -> Path:
+    from gageo.synthcity import generate
+
+    root = tmp_path_factory.mktemp("synth_geo")
+    generate(root, {"cities": 1, "unseen_cities": 1, "city_size_m": 220.0, "ground_pairs_per_city": 4,
+                    "drone_pairs_per_city": 4, "unseen_pairs_per_city": 4, "workers": 1, "geotiff": True},
+             progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    """An untrained tiny network saved as gageo saves networks (a folder every checkpoint reader takes)."""
+    from gageo.models import build_gageo
+
+    torch.manual_seed(0)
+    return build_gageo("tiny", image_size=112).save_pretrained(tmp_path_factory.mktemp("tiny_net") / "net")
+
+
+def test_cli_end_to_end_and_batch(synth_geo, tiny_ckpt, tmp_path):
+    import shutil
+
+    rec = json.loads((synth_geo / "json" / "unseen_test.json").read_text())[0]
+    query = shutil.copy(synth_geo / "urban" / rec["city"] / "mono" / rec["mono_filename"], tmp_path / "q.jpg")
+    area = synth_geo / "geo" / f"{rec['city']}.tif"
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(REPO / "src" / "search.py"), f"ckpt_path={tiny_ckpt}", f"query={query}",
+                           f"area={area}", f"prompt.point=[{rec['mono_point'][0]},{rec['mono_point'][1]}]",
+                           "search.top_k=3", f"hydra.run.dir={out}"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    gj = json.loads((out / "result.geojson").read_text())
+    assert gj["map_crs"] == "EPSG:32632" and 1 <= len(gj["features"]) <= 3
+    assert (out / "result_overview.png").is_file()
+    left, bottom, right, top = open_area(area).bounds
+    for f in gj["features"]:
+        x, y = f["properties"]["camera_map"]
+        assert left - 84 <= x <= right + 84 and bottom - 84 <= y <= top + 84
+    # batch mode from a query list, in process, through the same job
+    from gageo.search.cli import run_search
+    from gageo.utils.config import compose_config
+
+    (tmp_path / "queries.json").write_text(json.dumps([{"query": "q.jpg", "point": rec["mono_point"]},
+                                                       {"id": "boxed", "query": "q.jpg", "box": rec["mono_bbox"]}]))
+    cfg = compose_config("search", [f"ckpt_path={tiny_ckpt}", f"queries={tmp_path / 'queries.json'}", f"area={area}",
+                                    "overview=false", "progress=false"], output_dir=tmp_path / "batch")
+    results = run_search(cfg)
+    lines = (tmp_path / "batch" / "results.jsonl").read_text().splitlines()
+    assert len(results) == len(lines) == 2 and json.loads(lines[1])["id"] == "boxed"
+    # a bad raster ends the command with its name and status 2, before the checkpoint is read
+    proc = subprocess.run([sys.executable, str(REPO / "src" / "search.py"), "ckpt_path=/nonexistent", f"query={query}",
+                           f"area={tmp_path / 'nope.tif'}", "prompt.point=[5,5]", f"hydra.run.dir={tmp_path / 'bad'}"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "nope.tif: file not found" in proc.stderr
