@@ -26,6 +26,9 @@ tags: []
 seed: 42
 ckpt_path: ???
 use_checkpoint_config: true
+# null: as composed (model.test_precision, default 32-true: float32, no autocast, as the official evaluator);
+# fp32 | bf16 (bf16 autocast: trainer.precision=bf16-mixed with model.test_precision=trainer)
+precision: null
 # checkpoints load without unpickling arbitrary objects; set true only for a checkpoint you trust
 allow_pickle: false
 # data keys taken from the checkpoint's config unless given here (image size must match the model)

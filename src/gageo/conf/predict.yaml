@@ -25,6 +25,9 @@ net: {}
 allow_pickle: false
 # auto = CUDA when available, else CPU
 device: cpu
+# fp32 | bf16 (bf16 autocast, several times faster on a CPU with AMX / AVX512-BF16; outputs within the
+# tolerance stated in docs/precision.md of fp32)
+precision: fp32
 
 query: null
 reference: null

@@ -399,6 +399,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     checkpoint = load_torch_file(ckpt_path, allow_pickle=bool(cfg.get("allow_pickle", False)))
     if cfg.get("use_checkpoint_config", True):
         cfg = merge_checkpoint_config(cfg, checkpoint, ckpt_path)
+    cfg = apply_eval_precision(cfg)
     out_dir = _start_run(cfg, stage="test")
 
     datamodule = build_datamodule(cfg)
@@ -416,6 +417,27 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     write_results(model.test_rows, out_dir, title=f"{cfg.task_name}: {ckpt_path.name}", data_report=data_report)
     _save_run_metrics(out_dir, metrics)
     return metrics
+
+
+def apply_eval_precision(cfg: DictConfig) -> DictConfig:
+    """``precision=fp32`` evaluates in float32 with no autocast (the official evaluator), ``precision=bf16``
+    under the trainer's bf16 autocast (``trainer.precision=bf16-mixed``, ``model.test_precision=trainer``);
+    null leaves the trainer / model settings as composed."""
+    precision = cfg.get("precision")
+    if precision is None:
+        return cfg
+    from gageo.utils.precision import INFERENCE_PRECISIONS
+
+    if precision not in INFERENCE_PRECISIONS:
+        from gageo.engine.validation import ConfigError
+
+        raise ConfigError(f"precision={precision!r} is not one of {INFERENCE_PRECISIONS} (or null)")
+    cfg = cfg.copy()
+    with open_dict(cfg):
+        cfg.model.test_precision = "32-true" if precision == "fp32" else "trainer"
+        if precision == "bf16":
+            cfg.trainer.precision = "bf16-mixed"
+    return cfg
 
 
 def merge_checkpoint_config(cfg: DictConfig, checkpoint: Mapping[str, Any], ckpt_path: Path) -> DictConfig:

@@ -50,6 +50,7 @@ def run_predict(cfg: DictConfig) -> list[dict[str, Any]]:
         allow_pickle=bool(cfg.get("allow_pickle", False)), batch_size=int(cfg.get("batch_size", 4)),
         cache_features=bool(cfg.get("cache_features", True)), cache_size=int(cfg.get("cache_size", 256)),
         mask_threshold=float(cfg.get("mask_threshold", 0.0)), overlay_height=int(cfg.get("overlay_height", 384)),
+        precision=str(cfg.get("precision", "fp32")),
     )
     out_dir = Path(str(cfg.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)

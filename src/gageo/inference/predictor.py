@@ -51,6 +51,12 @@ from gageo.inference.requests import (
     read_mask,
     validate_request,
 )
+from gageo.utils.precision import (
+    cast_for_inference,
+    check_inference_precision,
+    inference_autocast,
+    outputs_to_float32,
+)
 from gageo.viz.grid import box_iou_xyxy
 from gageo.viz.overlay import result_panel, save_png
 
@@ -123,13 +129,16 @@ class Predictor:
         cache_size: most images kept in the feature cache (least recently used dropped first).
         mask_threshold: logit threshold of the mask (0 = probability 0.5, the evaluator's rule).
         overlay_height: height in pixels of the overlay panels.
+        precision: ``fp32`` or ``bf16`` (bf16 autocast; the network's Linear / Conv weights are stored in bf16
+            once, in place, see ``gageo.utils.precision``); outputs are float32 either way.
     """
 
     def __init__(self, net: nn.Module, image_size: int | None = None, device: str | torch.device | None = None,
                  batch_size: int = 4, cache_features: bool = True, cache_size: int = 256,
-                 mask_threshold: float = 0.0, overlay_height: int = 384) -> None:
+                 mask_threshold: float = 0.0, overlay_height: int = 384, precision: str = "fp32") -> None:
         self.device = torch.device(device) if device is not None else next(net.parameters()).device
-        self.net = net.to(self.device).eval()
+        self.precision = check_inference_precision(precision, self.device.type)
+        self.net = cast_for_inference(net.to(self.device).eval(), self.precision)
         self.image_size = int(image_size or net.image_size)
         self.batch_size = max(1, int(batch_size))
         self.cache_features = bool(cache_features)
@@ -198,7 +207,8 @@ class Predictor:
         ref, qry = images[:half], images[half:]
         if qry.shape[0] < half:  # odd count: the query slot gets one image twice
             qry = torch.cat([qry, images[:1]])
-        feats = self.net.encode(qry.to(self.device), ref.to(self.device))
+        with inference_autocast(self.precision, self.device.type):
+            feats = self.net.encode(qry.to(self.device), ref.to(self.device))
         views = self._split_views(feats)
         if views is None:
             return None
@@ -258,7 +268,8 @@ class Predictor:
             self.encoded_images += 2 * len(items)
         else:
             inputs["encoder_features"] = features
-        return self.net(inputs, return_aux=False)
+        with inference_autocast(self.precision, self.device.type):
+            return outputs_to_float32(self.net(inputs, return_aux=False))
 
     def _decode(self, it: _Prepared, out: dict[str, Tensor], i: int) -> tuple[dict[str, Any], dict[str, Any]]:
         req = it.request

@@ -157,8 +157,10 @@ class Attention(nn.Module):
             k_v = F.linear(kv, weight[c:], None if bias is None else bias[c:])
             k_v = k_v.reshape(b, n, 2, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
             k, v = k_v.unbind(0)
-        q = self.q_norm(q)
-        k = self.k_norm(k)
+        # back to v's dtype: under bf16 autocast the q/k LayerNorms return float32, and the official blocks
+        # cast q and k back so that RoPE and attention run in bf16 (a no-op in float32)
+        q = self.q_norm(q).to(v.dtype)
+        k = self.k_norm(k).to(v.dtype)
         if self.rope is not None and pos is not None:
             q = self.rope(q, pos)
             k = self.rope(k, pos)

@@ -1,9 +1,12 @@
 """Inference precision: the one switch (``fp32`` | ``bf16``) that predict, eval and area search share.
 
 ``bf16`` runs the network under ``torch.autocast`` with bfloat16 (on a CPU with AVX512-BF16 / AMX the
-matmuls then use the bf16 units, several times the fp32 rate); the weights stay float32 and the parts the
-official code keeps in float32 under autocast (the camera head's orthogonalisation) stay float32. Outputs
-are cast back to float32 by the caller before any metric or pixel mapping.
+matmuls then use the bf16 units, several times the fp32 rate); the parts the official code keeps in
+float32 under autocast (the camera head's pose regression and orthogonalisation) stay float32. For repeated
+inference :func:`cast_for_inference` stores the Linear / Conv weights in bf16 once: autocast would cast
+them to bf16 at every call anyway (for ``large`` that cast alone costs seconds a forward), so the results
+are those of plain autocast. Outputs are cast back to float32 (:func:`outputs_to_float32`) before any
+metric or pixel mapping.
 """
 
 from __future__ import annotations
@@ -39,3 +42,34 @@ def inference_autocast(precision: str, device_type: str):
     if precision == "fp32":
         return contextlib.nullcontext()
     return torch.autocast(device_type=device_type, dtype=torch.bfloat16)
+
+
+_MATMUL_MODULES = (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d)
+
+
+def cast_for_inference(net: torch.nn.Module, precision: str) -> torch.nn.Module:
+    """For ``bf16``: cast, in place, the weights of the Linear / Conv modules that autocast would cast at every
+    call to bfloat16, except those a module lists in ``float32_submodules`` (layers that run with autocast
+    off). Norms, free parameters and buffers stay float32, as under autocast. ``fp32``: nothing. The network
+    must then be run under :func:`inference_autocast` of the same precision."""
+    if precision != "bf16":
+        return net
+    keep: set[int] = set()
+    for module in net.modules():
+        for name in getattr(module, "float32_submodules", ()):
+            keep.update(id(m) for m in getattr(module, name).modules())
+    for module in net.modules():
+        if isinstance(module, _MATMUL_MODULES) and id(module) not in keep:
+            module.weight.data = module.weight.data.to(torch.bfloat16)
+    return net
+
+
+def outputs_to_float32(value):
+    """Every floating tensor of a (nested dict / list / tuple of) network output(s) as float32."""
+    if isinstance(value, torch.Tensor):
+        return value.float() if value.is_floating_point() and value.dtype != torch.float32 else value
+    if isinstance(value, dict):
+        return {k: outputs_to_float32(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(outputs_to_float32(v) for v in value)
+    return value

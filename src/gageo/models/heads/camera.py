@@ -89,6 +89,8 @@ class CameraRegressor(nn.Module):
         self.more_mlps = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, dim), nn.ReLU())
         self.fc_t = nn.Linear(dim, 3)
         self.fc_rot = nn.Linear(dim, 9)
+        # fc_t / fc_rot run with autocast off: a bf16 inference path keeps their weights float32
+        self.float32_submodules = ("fc_t", "fc_rot")
         # 9-D -> SO(3); an attribute so that an ONNX export (no SVD operator) can take the raw matrix out of
         # the graph and finish it outside (gageo.export)
         self.orthogonalize = svd_orthogonalize
