@@ -123,7 +123,8 @@ class GAGeoLitModule(pl.LightningModule):
         criterion: ``criterion(outputs, batch) -> {"loss", terms..., metric entries...}`` with
             ``uses_contrastive``.
         metrics: factory returning a fresh ``GeoLocMetrics`` (one per split x setup x prompt).
-        optimizer: ``lr_backbone``, ``lr_new_tokens``, ``lr_heads``, ``weight_decay``, ``betas``.
+        optimizer: ``lr_backbone``, ``lr_new_tokens``, ``lr_heads``, ``weight_decay``, ``betas``; opt-in
+            ``fused`` (torch's fused AdamW kernel: the same update to float rounding, faster on many small tensors).
         scheduler: ``warmup_epochs`` (may be fractional; converted to optimizer steps).
         val_prompt: prompt type used in validation (official: point).
         test_prompts: prompt types evaluated in test.
@@ -354,8 +355,7 @@ class GAGeoLitModule(pl.LightningModule):
         deepspeed = self._trainer is not None and isinstance(self.trainer.strategy, pl.strategies.DeepSpeedStrategy)
         finite = True
         if not deepspeed:
-            finite = all(p.grad is None or bool(torch.isfinite(p.grad).all())
-                         for group in optimizer.param_groups for p in group["params"])
+            finite = gradients_finite([p for group in optimizer.param_groups for p in group["params"]])
         if not finite:
             for group in optimizer.param_groups:
                 for p in group["params"]:
@@ -381,11 +381,16 @@ class GAGeoLitModule(pl.LightningModule):
                 param_groups.append({"params": params, "lr": float(cfg.get(f"lr_{name}", 1e-4)), "name": name})
         if not param_groups:
             raise ValueError("the network has no trainable parameters (net.param_groups() is empty)")
+        # opt-in ``fused: true``: torch's fused AdamW kernel (one pass over all parameters, ~7x faster on the
+        # tiny preset's 377 small tensors on a CPU; the same update to float rounding). Default: torch's
+        # per-tensor loop (on a CPU ``foreach`` is slower still: torch has no CPU foreach kernels).
+        fused = bool(cfg.get("fused", False))
         optimizer = torch.optim.AdamW(
             param_groups,
             lr=param_groups[0]["lr"],
             weight_decay=float(cfg.get("weight_decay", 1e-4)),
             betas=tuple(cfg.get("betas", (0.9, 0.999))),
+            **({"fused": True} if fused else {}),
         )
         warmup_steps, total_steps, clamp = self.schedule_steps()
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(warmup_steps, total_steps, clamp))
@@ -579,6 +584,20 @@ class GAGeoLitModule(pl.LightningModule):
             return
         head.queue.copy_(per_rank["queue"][rank].to(head.queue.device, head.queue.dtype))
         head.queue_ptr.copy_(per_rank["queue_ptr"][rank].to(head.queue_ptr.device))
+
+
+def gradients_finite(params: Sequence[Tensor]) -> bool:
+    """Whether every gradient of ``params`` (``None`` skipped) is finite, in a few large ops and one host
+    sync: a NaN or an infinity anywhere makes the sum of all gradient entries non-finite, so a finite sum
+    answers True at once; only a non-finite sum (a non-finite entry, or finite entries whose sum overflows)
+    is checked entry by entry, so the answer is exactly the per-tensor ``isfinite`` check's."""
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return True
+    dense = [g.reshape(-1) for g in grads if not g.is_sparse]
+    if len(dense) == len(grads) and bool(torch.cat(dense).sum().isfinite()):
+        return True
+    return all(bool(torch.isfinite(g.coalesce().values() if g.is_sparse else g).all()) for g in grads)
 
 
 def _update_count(metric: Any) -> int:

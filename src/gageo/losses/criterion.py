@@ -10,6 +10,11 @@ group is switched off is neither computed nor returned, so the four loss-ablatio
 four constructor settings. Samples without pose ground truth (``has_pose`` / ``has_rotation`` False) add
 nothing to the pose terms, whose values stay connected to the graph.
 
+The stages (final outputs and supervised layers) are computed together: each term stacks the stages'
+tensors on a layer axis and reduces per layer, so every stage gets the value it would get alone (equal
+here to float rounding; ``tests/test_train_step_equivalence.py`` checks it against the former per-stage
+loop, kept in ``benchmarks/bench_train_step.py``) with one set of ops instead of one per stage.
+
 Inputs: the network output dict (``pred_boxes`` [B,Q,4] normalised cxcywh, ``class_logits`` [B,Q,1],
 ``mask_logits`` [B,Q,h,w], ``heatmap_logits`` [B,P,P], ``position`` [B,2], ``rotation_matrix`` [B,3,3],
 optional ``contrastive_loss`` and ``aux_outputs`` = list of per-layer dicts with an int ``layer``) and the
@@ -28,14 +33,15 @@ from torch import Tensor, nn
 from gageo.losses.functional import (
     box_cxcywh_to_xyxy,
     box_iou_and_giou,
-    dice_loss,
-    heatmap_focal_loss,
+    dice_loss_layers,
+    heatmap_focal_loss_layers,
     masked_mean,
+    masked_mean_layers,
     resize_target_mask,
     rotation_cosine,
     sanitize_class_logits,
     sanitize_pred_boxes,
-    sigmoid_focal_loss_sum,
+    sigmoid_focal_loss,
     validate_target_boxes,
 )
 from gageo.losses.matcher import HungarianMatcher
@@ -201,121 +207,184 @@ class GAGeoCriterion(nn.Module):
         """Whether the training loop should pass the contrastive masks to the network."""
         return self.is_active("loss_contrastive")
 
-    # ------------------------------------------------------------------ one stage
-    def _stage(
-        self,
-        preds: Mapping[str, Tensor],
-        batch: Mapping,
-        terms: Sequence[str],
-        cache: dict,
-        with_metrics: bool,
-        where: str,
-    ) -> dict[str, Tensor]:
-        out: dict[str, Tensor] = {}
+    # ------------------------------------------------------------------ all stages at once
+    # The final outputs and every supervised intermediate layer ("stages") are checked one by one, in the
+    # order the official criterion visits them (so a malformed input raises the same error), then each
+    # term is computed once for all the stages that share its input shapes: the stage tensors are stacked
+    # on a leading layer axis L and every reduction keeps that axis, so each stage's value is the same
+    # number it would be alone (to float rounding) with a few large ops instead of one set per stage.
+
+    def _check_stage(self, stage: dict, batch: Mapping, cache: dict) -> None:
+        """Validate one stage's inputs (raising what the per-stage computation would) and record what it needs."""
+        preds, terms, with_metrics, where = stage["preds"], stage["terms"], stage["with_metrics"], stage["where"]
         grounding = [t for t in terms if TERM_GROUPS[t] == "grounding"]
-        needs_match = bool(grounding) or with_metrics
-        if needs_match:
+        stage["match"] = bool(grounding) or with_metrics
+        stage["mask"] = stage["heatmap"] = stage["rotation"] = False
+        if stage["match"]:
             for key in ("pred_boxes", "class_logits"):
                 if key not in preds:
                     raise KeyError(f"{where} has no {key!r}, needed by the box / class / mask terms")
-            target_box = cache["target_box"]
-            matched = self.matcher(preds["pred_boxes"], preds["class_logits"], target_box)
-            rows = torch.arange(matched.shape[0], device=matched.device)
-            boxes = sanitize_pred_boxes(preds["pred_boxes"].float())[rows, matched]
-            num_boxes = max(boxes.shape[0], 1)
-            boxes_xyxy, target_xyxy = box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(target_box)
-            if "loss_bbox" in terms:
-                out["loss_bbox"] = F.l1_loss(boxes, target_box, reduction="none").sum() / num_boxes
-            if "loss_giou" in terms or with_metrics:
-                iou, giou = box_iou_and_giou(boxes_xyxy, target_xyxy)
-                if "loss_giou" in terms:
-                    out["loss_giou"] = (1 - giou).sum() / num_boxes
-            if with_metrics:
-                with torch.no_grad():
-                    out["bbox_iou"] = iou.mean().detach()
-                    out["bbox_giou"] = giou.mean().detach()
-                    out["bbox_center_l1"] = (boxes[:, :2] - target_box[:, :2]).abs().sum(-1).mean().detach()
-                    out["bbox_size_l1"] = (boxes[:, 2:] - target_box[:, 2:]).abs().sum(-1).mean().detach()
-                    out["bbox_pred_w_mean"] = boxes[:, 2].mean().detach()
-                    out["bbox_pred_h_mean"] = boxes[:, 3].mean().detach()
-                    out["bbox_tgt_w_mean"] = target_box[:, 2].mean().detach()
-                    out["bbox_tgt_h_mean"] = target_box[:, 3].mean().detach()
-            if "loss_class" in terms:
-                logits = sanitize_class_logits(preds["class_logits"].float())
-                labels = torch.zeros_like(logits)
-                labels[rows, matched] = 1.0
-                out["loss_class"] = sigmoid_focal_loss_sum(
-                    logits.flatten(0, 1), labels.flatten(0, 1), self.focal_alpha, self.focal_gamma
-                ) / num_boxes
+            self.matcher.check_inputs(preds["pred_boxes"], preds["class_logits"])
             wants_mask = "loss_mask_bce" in terms or "loss_mask_dice" in terms
             if (wants_mask or with_metrics) and "mask_logits" in preds:
-                self._masks(preds["mask_logits"], rows, matched, terms, cache, with_metrics, out, where)
+                mask_logits = preds["mask_logits"]
+                if mask_logits.dim() != 4:
+                    raise ValueError(f"{where}['mask_logits'] must be [B,Q,H,W]; got {tuple(mask_logits.shape)}")
+                size = tuple(mask_logits.shape[-2:])
+                if size not in cache["masks"]:
+                    if "target_mask" not in batch:
+                        raise KeyError("batch has no 'target_mask', needed by the mask terms")
+                    cache["masks"][size] = resize_target_mask(batch["target_mask"].to(mask_logits.device), size)
+                stage["mask"] = True
             elif wants_mask:
                 raise KeyError(f"{where} has no 'mask_logits', needed by the mask terms")
         if "loss_heatmap" in terms or (with_metrics and "heatmap_logits" in preds and "camera_position" in batch):
-            self._heatmap(preds, batch, terms, with_metrics, out, where)
+            if "heatmap_logits" not in preds:
+                raise KeyError(f"{where} has no 'heatmap_logits', needed by the heatmap term")
+            if "camera_position" not in batch:
+                raise KeyError("batch has no 'camera_position', needed by the heatmap term")
+            logits = preds["heatmap_logits"]
+            if "has_pose" not in cache:
+                cache["has_pose"] = _flag(batch, "has_pose", logits)
+            if logits.dim() != 3:
+                raise ValueError(f"heatmap_logits must be [B,H,W]; got {tuple(logits.shape)}")
+            stage["heatmap"] = True
         if "loss_rotation" in terms or (with_metrics and "rotation_matrix" in preds and "rotation" in batch):
-            self._rotation(preds, batch, terms, with_metrics, out, where)
-        return out
+            if "rotation_matrix" not in preds:
+                raise KeyError(f"{where} has no 'rotation_matrix', needed by the rotation term")
+            if "rotation" not in batch:
+                raise KeyError("batch has no 'rotation', needed by the rotation term")
+            if "has_rotation" not in cache:
+                cache["has_rotation"] = _flag(batch, "has_rotation", preds["rotation_matrix"])
+            stage["rotation"] = True
 
-    def _masks(self, mask_logits, rows, matched, terms, cache, with_metrics, out, where) -> None:
-        if mask_logits.dim() != 4:
-            raise ValueError(f"{where}['mask_logits'] must be [B,Q,H,W]; got {tuple(mask_logits.shape)}")
-        logits = mask_logits[rows, matched].float()  # losses in float32, also under bf16 autocast
-        size = tuple(logits.shape[-2:])
-        if size not in cache["masks"]:
-            if "target_mask" not in cache["batch"]:
-                raise KeyError("batch has no 'target_mask', needed by the mask terms")
-            cache["masks"][size] = resize_target_mask(cache["batch"]["target_mask"].to(logits.device), size)
-        target = cache["masks"][size]
-        prob = logits.sigmoid()
-        if "loss_mask_bce" in terms:
-            out["loss_mask_bce"] = F.binary_cross_entropy_with_logits(logits, target, reduction="mean")
-        if "loss_mask_dice" in terms:
-            out["loss_mask_dice"] = dice_loss(prob, target, self.dice_smooth)
-        if with_metrics:
+    def _stages(self, stages: list[dict], batch: Mapping, cache: dict) -> list[dict[str, Tensor]]:
+        """Loss terms (and, for the stage with ``with_metrics``, the metric entries) of every stage."""
+        for stage in stages:
+            self._check_stage(stage, batch, cache)
+        found: list[dict[str, Tensor]] = [{} for _ in stages]
+        matched: dict[int, Tensor] = {}
+        target_box = cache["target_box"]
+        for group in _groups(stages, "match", lambda st: (st["preds"]["pred_boxes"], st["preds"]["class_logits"])):
+            self._box_terms(stages, group, target_box, found, matched)
+        for group in _groups(stages, "mask", lambda st: (st["preds"]["mask_logits"],)):
+            self._mask_terms(stages, group, cache, found, matched)
+        for group in _groups(stages, "heatmap", lambda st: (st["preds"]["heatmap_logits"],)):
+            self._heatmap_terms(stages, group, batch, cache, found)
+        for group in _groups(stages, "rotation", lambda st: (st["preds"]["rotation_matrix"],)):
+            self._rotation_terms(stages, group, batch, cache, found)
+        # every stage's entries in the order the per-stage computation produced them
+        return [{k: f[k] for k in _ENTRY_ORDER if k in f} for f in found]
+
+    def _box_terms(self, stages, group, target_box, found, matched) -> None:
+        boxes_raw = _stack([stages[i]["preds"]["pred_boxes"] for i in group])  # [L,B,Q,4]
+        logits_raw = _stack([stages[i]["preds"]["class_logits"] for i in group])  # [L,B,Q,1]
+        n_layers, b, q = boxes_raw.shape[:3]
+        index = self.matcher(boxes_raw.flatten(0, 1), logits_raw.flatten(0, 1),
+                             target_box.repeat(n_layers, 1)).view(n_layers, b)
+        num_boxes = max(b, 1)
+        pred = sanitize_pred_boxes(boxes_raw.float())
+        boxes = pred.gather(2, index[:, :, None, None].expand(n_layers, b, 1, 4)).squeeze(2)  # [L,B,4]
+        target = target_box[None].expand(n_layers, b, 4)
+        needs = set().union(*(stages[i]["terms"] for i in group))
+        metrics_at = [j for j, i in enumerate(group) if stages[i]["with_metrics"]]
+        values: dict[str, Tensor] = {}
+        if "loss_bbox" in needs:
+            values["loss_bbox"] = F.l1_loss(boxes, target, reduction="none").sum((1, 2)) / num_boxes
+        if "loss_giou" in needs or metrics_at:
+            iou, giou = box_iou_and_giou(box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(target))
+            if "loss_giou" in needs:
+                values["loss_giou"] = (1 - giou).sum(1) / num_boxes
+        if "loss_class" in needs:
+            logits = sanitize_class_logits(logits_raw.float())
+            labels = torch.zeros_like(logits).scatter_(2, index[:, :, None, None], 1.0)
+            values["loss_class"] = sigmoid_focal_loss(
+                logits, labels, self.focal_alpha, self.focal_gamma
+            ).sum((1, 2, 3)) / num_boxes
+        for j, i in enumerate(group):
+            matched[i] = index[j]
+            out = found[i]
+            for term, value in values.items():
+                if term in stages[i]["terms"]:
+                    out[term] = value[j]
+        for j in metrics_at:
+            out = found[group[j]]
             with torch.no_grad():
-                pred = (prob > 0.5).float()
-                inter = (pred * target).sum(dim=(-2, -1))
-                union = pred.sum(dim=(-2, -1)) + target.sum(dim=(-2, -1)) - inter
-                out["mask_iou"] = (inter / (union + 1e-8)).mean().detach()
+                box = boxes[j]
+                out["bbox_iou"] = iou[j].mean().detach()
+                out["bbox_giou"] = giou[j].mean().detach()
+                out["bbox_center_l1"] = (box[:, :2] - target_box[:, :2]).abs().sum(-1).mean().detach()
+                out["bbox_size_l1"] = (box[:, 2:] - target_box[:, 2:]).abs().sum(-1).mean().detach()
+                out["bbox_pred_w_mean"] = box[:, 2].mean().detach()
+                out["bbox_pred_h_mean"] = box[:, 3].mean().detach()
+                out["bbox_tgt_w_mean"] = target_box[:, 2].mean().detach()
+                out["bbox_tgt_h_mean"] = target_box[:, 3].mean().detach()
 
-    def _heatmap(self, preds, batch, terms, with_metrics, out, where) -> None:
-        if "heatmap_logits" not in preds:
-            raise KeyError(f"{where} has no 'heatmap_logits', needed by the heatmap term")
-        if "camera_position" not in batch:
-            raise KeyError("batch has no 'camera_position', needed by the heatmap term")
-        logits = preds["heatmap_logits"]
+    def _mask_terms(self, stages, group, cache, found, matched) -> None:
+        raw = [stages[i]["preds"]["mask_logits"] for i in group]
+        if raw[0].shape[1] == 1:  # one query: the matched mask is a view, no gather
+            logits = _stack([m[:, 0] for m in raw])
+        else:
+            rows = torch.arange(raw[0].shape[0], device=raw[0].device)
+            logits = _stack([m[rows, matched[i]] for m, i in zip(raw, group)])
+        logits = logits.float()  # [L,B,h,w]; losses in float32, also under bf16 autocast
+        target = cache["masks"][tuple(logits.shape[-2:])]
+        needs = set().union(*(stages[i]["terms"] for i in group))
+        prob = logits.sigmoid()
+        values: dict[str, Tensor] = {}
+        if "loss_mask_bce" in needs:
+            values["loss_mask_bce"] = F.binary_cross_entropy_with_logits(
+                logits, target.expand_as(logits), reduction="none").mean((1, 2, 3))
+        if "loss_mask_dice" in needs:
+            values["loss_mask_dice"] = dice_loss_layers(prob, target, self.dice_smooth)
+        for j, i in enumerate(group):
+            out = found[i]
+            for term, value in values.items():
+                if term in stages[i]["terms"]:
+                    out[term] = value[j]
+            if stages[i]["with_metrics"]:
+                with torch.no_grad():
+                    pred = (prob[j] > 0.5).float()
+                    inter = (pred * target).sum(dim=(-2, -1))
+                    union = pred.sum(dim=(-2, -1)) + target.sum(dim=(-2, -1)) - inter
+                    out["mask_iou"] = (inter / (union + 1e-8)).mean().detach()
+
+    def _heatmap_terms(self, stages, group, batch, cache, found) -> None:
+        logits = _stack([stages[i]["preds"]["heatmap_logits"] for i in group])  # [L,B,P,P]
         target_pos = batch["camera_position"].to(logits.device, torch.float32)
-        valid = _flag(batch, "has_pose", logits)
-        loss, _, row, col = heatmap_focal_loss(
+        valid = cache["has_pose"]
+        loss, _, row, col = heatmap_focal_loss_layers(
             logits, target_pos, valid, self.heatmap_sigma, self.heatmap_focal_alpha, self.heatmap_focal_beta
         )
-        if "loss_heatmap" in terms:
-            out["loss_heatmap"] = loss
-        if with_metrics:
-            with torch.no_grad():
-                rows = torch.arange(logits.shape[0], device=logits.device)
-                center_prob = torch.sigmoid(logits.float())[rows, row, col]
-                out["heatmap_center_prob"] = masked_mean(center_prob, valid).detach()
-                if "position" in preds:
-                    error = (preds["position"].float() - target_pos).norm(dim=-1)
-                    out["pos_error"] = masked_mean(error, valid).detach()
+        for j, i in enumerate(group):
+            out = found[i]
+            if "loss_heatmap" in stages[i]["terms"]:
+                out["loss_heatmap"] = loss[j]
+            if stages[i]["with_metrics"]:
+                preds = stages[i]["preds"]
+                with torch.no_grad():
+                    rows = torch.arange(logits.shape[1], device=logits.device)
+                    center_prob = torch.sigmoid(preds["heatmap_logits"].float())[rows, row, col]
+                    out["heatmap_center_prob"] = masked_mean(center_prob, valid).detach()
+                    if "position" in preds:
+                        error = (preds["position"].float() - target_pos).norm(dim=-1)
+                        out["pos_error"] = masked_mean(error, valid).detach()
 
-    def _rotation(self, preds, batch, terms, with_metrics, out, where) -> None:
-        if "rotation_matrix" not in preds:
-            raise KeyError(f"{where} has no 'rotation_matrix', needed by the rotation term")
-        if "rotation" not in batch:
-            raise KeyError("batch has no 'rotation', needed by the rotation term")
-        pred = preds["rotation_matrix"].float()
-        cos = rotation_cosine(pred, batch["rotation"].to(pred.device, pred.dtype))
-        valid = _flag(batch, "has_rotation", pred)
-        if "loss_rotation" in terms:
+    def _rotation_terms(self, stages, group, batch, cache, found) -> None:
+        pred = _stack([stages[i]["preds"]["rotation_matrix"] for i in group]).float()  # [L,B,3,3]
+        cos = rotation_cosine(pred, batch["rotation"].to(pred.device, pred.dtype))  # [L,B]
+        valid = cache["has_rotation"]
+        needs_loss = any("loss_rotation" in stages[i]["terms"] for i in group)
+        if needs_loss:
             per_sample = (1.0 - cos) if self.smooth_rotation else torch.acos(cos)
-            out["loss_rotation"] = masked_mean(per_sample, valid)
-        if with_metrics:
-            with torch.no_grad():
-                out["rotation_error_deg"] = masked_mean(torch.rad2deg(torch.acos(cos)), valid).detach()
+            loss = masked_mean_layers(per_sample, valid)
+        for j, i in enumerate(group):
+            out = found[i]
+            if "loss_rotation" in stages[i]["terms"]:
+                out["loss_rotation"] = loss[j]
+            if stages[i]["with_metrics"]:
+                with torch.no_grad():
+                    out["rotation_error_deg"] = masked_mean(torch.rad2deg(torch.acos(cos[j])), valid).detach()
 
     # ------------------------------------------------------------------ whole objective
     def forward(self, outputs: Mapping, batch: Mapping) -> dict[str, Tensor]:
@@ -324,13 +393,11 @@ class GAGeoCriterion(nn.Module):
         reference = outputs.get("pred_boxes")
         device = reference.device if isinstance(reference, Tensor) else batch["target_box"].device
         cache = {
-            "batch": batch,
             "target_box": validate_target_boxes(batch["target_box"].to(device, torch.float32)),
             "masks": {},
         }
-        losses = self._stage(outputs, batch, self.active_terms, cache, with_metrics=True, where="outputs")
-        if self.is_active("loss_contrastive") and "contrastive_loss" in outputs:
-            losses["loss_contrastive"] = outputs["contrastive_loss"]
+        stages = [{"preds": outputs, "terms": self.active_terms, "with_metrics": True, "where": "outputs",
+                   "layer": None}]
         if self.use_deep_supervision and self.layer_weights:
             for index, aux in enumerate(outputs.get("aux_outputs") or ()):
                 if "layer" not in aux:
@@ -338,12 +405,17 @@ class GAGeoCriterion(nn.Module):
                 layer = int(aux["layer"])
                 if layer not in self.layer_weights:
                     continue
-                terms = self.layer_terms(layer)
-                stage = self._stage(aux, batch, terms, cache, with_metrics=False,
-                                    where=f"outputs['aux_outputs'][{index}] (layer {layer})")
-                weight = self.layer_weights[layer]
-                for term, value in stage.items():
-                    losses[f"inter_{layer}_{term}"] = weight * value
+                stages.append({"preds": aux, "terms": self.layer_terms(layer), "with_metrics": False,
+                               "where": f"outputs['aux_outputs'][{index}] (layer {layer})", "layer": layer})
+        found = self._stages(stages, batch, cache)
+        losses = found[0]
+        if self.is_active("loss_contrastive") and "contrastive_loss" in outputs:
+            losses["loss_contrastive"] = outputs["contrastive_loss"]
+        for stage, values in zip(stages[1:], found[1:]):
+            layer = stage["layer"]
+            weight = self.layer_weights[layer]
+            for term, value in values.items():
+                losses[f"inter_{layer}_{term}"] = weight * value
         losses["loss"] = self.total(losses, device)
         return losses
 
@@ -382,3 +454,27 @@ def _flag(batch: Mapping, key: str, like: Tensor) -> Tensor | None:
     if flag.shape[0] != like.shape[0]:
         raise ValueError(f"batch[{key!r}] has {flag.shape[0]} entries for a batch of {like.shape[0]}")
     return flag
+
+
+# Entries of one stage, in the order the official per-stage computation produces them.
+_ENTRY_ORDER: tuple[str, ...] = (
+    "loss_bbox", "loss_giou", "bbox_iou", "bbox_giou", "bbox_center_l1", "bbox_size_l1", "bbox_pred_w_mean",
+    "bbox_pred_h_mean", "bbox_tgt_w_mean", "bbox_tgt_h_mean", "loss_class", "loss_mask_bce", "loss_mask_dice",
+    "mask_iou", "loss_heatmap", "heatmap_center_prob", "pos_error", "loss_rotation", "rotation_error_deg",
+)
+
+
+def _groups(stages: Sequence[dict], flag: str, tensors) -> list[list[int]]:
+    """Indices of the stages with ``flag`` set, grouped by the shapes / dtypes / devices of ``tensors(stage)``
+    (stages in a group can be stacked); in stage order. One group in practice."""
+    groups: dict[tuple, list[int]] = {}
+    for i, stage in enumerate(stages):
+        if stage[flag]:
+            key = tuple((tuple(t.shape), t.dtype, t.device) for t in tensors(stage))
+            groups.setdefault(key, []).append(i)
+    return list(groups.values())
+
+
+def _stack(tensors: Sequence[Tensor]) -> Tensor:
+    """Stack on a new leading layer axis (a view for a single stage)."""
+    return tensors[0].unsqueeze(0) if len(tensors) == 1 else torch.stack(list(tensors))

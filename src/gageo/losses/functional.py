@@ -71,15 +71,20 @@ def sanitize_class_logits(logits: Tensor) -> Tensor:
     return torch.nan_to_num(logits, nan=0.0, posinf=30.0, neginf=-30.0)
 
 
-def sigmoid_focal_loss_sum(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
-    """Sigmoid focal loss (RetinaNet), **summed** over all elements; the caller divides by the box count."""
+def sigmoid_focal_loss(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
+    """Sigmoid focal loss (RetinaNet) per element, same shape as ``logits`` (reduce it as the caller needs)."""
     prob = logits.sigmoid()
     ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     p_t = prob * targets + (1 - prob) * (1 - targets)
     loss = ce * ((1 - p_t) ** gamma)
     if alpha >= 0:
         loss = (alpha * targets + (1 - alpha) * (1 - targets)) * loss
-    return loss.sum()
+    return loss
+
+
+def sigmoid_focal_loss_sum(logits: Tensor, targets: Tensor, alpha: float = 0.25, gamma: float = 2.0) -> Tensor:
+    """Sigmoid focal loss (RetinaNet), **summed** over all elements; the caller divides by the box count."""
+    return sigmoid_focal_loss(logits, targets, alpha, gamma).sum()
 
 
 def resize_target_mask(target_mask: Tensor, size: tuple[int, int]) -> Tensor:
@@ -99,9 +104,14 @@ def resize_target_mask(target_mask: Tensor, size: tuple[int, int]) -> Tensor:
 
 def dice_loss(prob: Tensor, target: Tensor, smooth: float = 1.0) -> Tensor:
     """Mean over the batch of 1 - (2 sum(p t) + smooth) / (sum(p) + sum(t) + smooth); inputs [B,H,W]."""
-    prob, target = prob.flatten(1), target.flatten(1)
-    dice = (2.0 * (prob * target).sum(1) + smooth) / (prob.sum(1) + target.sum(1) + smooth)
-    return (1.0 - dice).mean()
+    return dice_loss_layers(prob[None], target, smooth)[0]
+
+
+def dice_loss_layers(prob: Tensor, target: Tensor, smooth: float = 1.0) -> Tensor:
+    """:func:`dice_loss` of each layer at once: ``prob`` [L,B,H,W], ``target`` [B,H,W] (or [L,B,H,W]) -> [L]."""
+    prob, target = prob.flatten(2), target.flatten(-2)
+    dice = (2.0 * (prob * target).sum(-1) + smooth) / (prob.sum(-1) + target.sum(-1) + smooth)
+    return (1.0 - dice).mean(-1)
 
 
 def heatmap_target(position: Tensor, height: int, width: int, sigma: float) -> tuple[Tensor, Tensor, Tensor]:
@@ -138,10 +148,26 @@ def heatmap_focal_loss(
     ``valid`` [B] bool (samples without pose GT add nothing). Computed in float32 with log-sigmoid via
     softplus. Returns (loss, target [B,H,W], center_row [B], center_col [B]).
     """
-    logits = logits.float()
     if logits.dim() != 3:
         raise ValueError(f"heatmap_logits must be [B,H,W]; got {tuple(logits.shape)}")
-    batch, height, width = logits.shape
+    loss, target, row, col = heatmap_focal_loss_layers(logits[None], position, valid, sigma, alpha, beta)
+    return loss[0], target, row, col
+
+
+def heatmap_focal_loss_layers(
+    logits: Tensor,
+    position: Tensor,
+    valid: Tensor | None = None,
+    sigma: float = 0.05,
+    alpha: float = 2.0,
+    beta: float = 4.0,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`heatmap_focal_loss` of L layers at once: ``logits`` [L,B,H,W] -> (loss [L], target [B,H,W],
+    center_row [B], center_col [B]); the target and its positive count are built once for all layers."""
+    logits = logits.float()
+    if logits.dim() != 4:
+        raise ValueError(f"heatmap_logits must be [L,B,H,W]; got {tuple(logits.shape)}")
+    _, batch, height, width = logits.shape
     target, row, col = heatmap_target(position.float(), height, width, sigma)
     pred = torch.sigmoid(logits)
     pos_inds = (target >= 1.0).float()
@@ -154,9 +180,9 @@ def heatmap_focal_loss(
     log_p = -F.softplus(-logits)
     log_not_p = -F.softplus(logits)
     pos_loss = log_p * torch.pow(1.0 - pred, alpha) * pos_inds
-    neg_loss = log_not_p * torch.pow(pred, alpha) * neg_weights * neg_inds
+    neg_loss = log_not_p * torch.pow(pred, alpha) * (neg_weights * neg_inds)
     num_pos = pos_inds.sum().clamp_min(1.0)
-    focal = -(pos_loss.sum() + neg_loss.sum()) / num_pos
+    focal = -(pos_loss.sum((1, 2, 3)) + neg_loss.sum((1, 2, 3))) / num_pos
     return torch.log1p(focal), target, row, col
 
 
@@ -178,4 +204,13 @@ def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
         return values.mean()
     valid = valid.to(values.device)
     total = torch.where(valid, values, torch.zeros_like(values)).sum()
+    return total / valid.sum().clamp_min(1).to(values.dtype)
+
+
+def masked_mean_layers(values: Tensor, valid: Tensor | None) -> Tensor:
+    """:func:`masked_mean` of each layer at once: ``values`` [L,B] -> [L]."""
+    if valid is None:
+        return values.mean(-1)
+    valid = valid.to(values.device)
+    total = torch.where(valid, values, torch.zeros_like(values)).sum(-1)
     return total / valid.sum().clamp_min(1).to(values.dtype)

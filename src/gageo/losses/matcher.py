@@ -1,9 +1,12 @@
 """Hungarian matching of the box queries to the single target object of each sample (DETR-style).
 
-Cost per query = ``cost_bbox`` * L1(cxcywh) - ``cost_giou`` * GIoU - ``cost_class`` * sigmoid(objectness),
-solved per sample with ``scipy.optimize.linear_sum_assignment`` as in the official code. With one GT per
-sample the assignment picks one query; with one query it is trivially query 0. Costs are built for the
-whole batch at once and moved to the CPU in one transfer.
+Cost per query = ``cost_bbox`` * L1(cxcywh) - ``cost_giou`` * GIoU - ``cost_class`` * sigmoid(objectness).
+The official code solves each sample with ``scipy.optimize.linear_sum_assignment``. With one target per
+sample the cost matrix is Q x 1, and its optimal assignment is the query of least cost; among equal costs
+scipy's solver keeps the lowest query index (it scans the queries from the last one and takes a tie over an
+unassigned one), which is ``argmin``'s first minimum. So the whole batch is matched with one ``argmin`` on
+the device, with no transfer; scipy is used only where a cost is not finite (where it raises, as the
+official code would). With one query the match is trivially query 0.
 """
 
 from __future__ import annotations
@@ -41,19 +44,32 @@ class HungarianMatcher(nn.Module):
         prob = sanitize_class_logits(class_logits).float().sigmoid()[..., 0]
         return self.cost_bbox * cost_bbox - self.cost_giou * giou - self.cost_class * prob
 
-    @torch.no_grad()
-    def forward(self, pred_boxes: Tensor, class_logits: Tensor, target_box: Tensor) -> Tensor:
+    @staticmethod
+    def check_inputs(pred_boxes: Tensor, class_logits: Tensor) -> None:
+        """Raise ``ValueError`` unless ``pred_boxes`` is [B,Q,4] and ``class_logits`` [B,Q,...]."""
         if pred_boxes.dim() != 3 or pred_boxes.shape[-1] != 4:
             raise ValueError(f"pred_boxes must be [B,Q,4]; got {tuple(pred_boxes.shape)}")
         if class_logits.shape[:2] != pred_boxes.shape[:2]:
             raise ValueError(
                 f"class_logits {tuple(class_logits.shape)} does not match pred_boxes {tuple(pred_boxes.shape)}"
             )
+
+    @torch.no_grad()
+    def forward(self, pred_boxes: Tensor, class_logits: Tensor, target_box: Tensor) -> Tensor:
+        self.check_inputs(pred_boxes, class_logits)
         if pred_boxes.shape[1] == 1:
             return torch.zeros(pred_boxes.shape[0], dtype=torch.long, device=pred_boxes.device)
-        costs = self.cost_matrix(pred_boxes, class_logits, target_box).cpu().numpy()
+        costs = self.cost_matrix(pred_boxes, class_logits, target_box)
+        if bool(torch.isfinite(costs).all()):
+            return costs.argmin(dim=1)
+        return self.scipy_assignment(costs).to(pred_boxes.device)
+
+    @staticmethod
+    def scipy_assignment(costs: Tensor) -> Tensor:
+        """The official per-sample ``linear_sum_assignment`` of a [B,Q] cost (one target per sample) -> [B]."""
+        costs = costs.cpu().numpy()
         matched = np.empty(costs.shape[0], dtype=np.int64)
         for sample, cost in enumerate(costs):
             rows, _ = linear_sum_assignment(cost[:, None])
             matched[sample] = rows[0]
-        return torch.from_numpy(matched).to(pred_boxes.device)
+        return torch.from_numpy(matched)
