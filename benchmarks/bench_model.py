@@ -1,15 +1,19 @@
-"""Model forward benchmarks: latency, peak memory, FLOPs and achieved FLOP/s, side by side.
+"""Model forward benchmarks: gageo against the official release in the same run, fp32 and bf16.
 
-For each (size preset, resolution, prompt type) the GAGeo forward runs in inference mode, batch 1 by
-default, fp32, in a fresh process (so peak RSS belongs to that case). FLOPs come from
-``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is compared with this machine's
-measured fp32 matmul throughput (``bench_matmul``). Also measured: the cost of evaluating three prompt
-types on the same pair with the encoder features reused vs three independent forwards, and the
-scaling of forward time with resolution (tokens) and batch size. The official implementation's
-figures on this machine (issue 10) are printed beside ours where they exist.
+For each (size preset, resolution, prompt type) the GAGeo forward runs in inference mode, batch 1, in a
+fresh process (so peak RSS belongs to that case): fp32, and bf16 (``precision=bf16``: bf16 autocast with
+the Linear / Conv weights stored in bf16 once, ``gageo.utils.precision``). For ``large`` the official
+implementation (``benchmarks/official.py``; ``GAGEO_OFFICIAL_DIR`` or ``../shared/official``) runs the same
+inputs in its own process, fp32 as its evaluator does, and the ratios are printed beside: nothing is
+quoted from another day. Times are the minimum over ``--repeats`` calls after one warm-up call, for both.
+FLOPs come from ``torch.utils.flop_counter.FlopCounterMode``; the achieved FLOP/s is compared with this
+machine's fp32 matmul throughput measured at the start (``bench_matmul``). Also measured: the cost of
+three prompt types on one pair with the encoder features reused vs three forwards, and the scaling of
+forward time with resolution and batch size.
 
-    python benchmarks/bench_model.py                 # tiny + large at 224 and 518, all prompts
-    python benchmarks/bench_model.py --quick         # skip the large 518 cases
+    python benchmarks/bench_model.py                          # tiny + large at 224 and 518, all prompts
+    python benchmarks/bench_model.py --quick                  # skip the large 518 cases
+    python benchmarks/bench_model.py --prompts point mask --only-large-518 --repeats 1
 """
 
 from __future__ import annotations
@@ -21,9 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
-
-# Official GAGeo (release f6585cb) on this 2-core machine, fp32, 2 threads, batch 1 (issue 10).
-OFFICIAL = {("large", 518, "point"): (56.0, 5.4 * 1024), ("large", 518, "mask"): (65.0, None)}
+from official import official_dir, official_forward_case  # noqa: E402
 
 
 def _inputs(image_size: int, batch: int, prompt: str):
@@ -44,16 +46,17 @@ def _inputs(image_size: int, batch: int, prompt: str):
 
 
 def forward_case(size: str, image_size: int, prompt: str, batch: int = 1, repeats: int = 2,
-                 count_flops: bool = True) -> dict:
+                 count_flops: bool = True, precision: str = "fp32") -> dict:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
     from gageo.models import build_gageo
+    from gageo.utils.precision import cast_for_inference, inference_autocast
 
     torch.manual_seed(0)
-    net = build_gageo(size=size, image_size=image_size).eval()
+    net = cast_for_inference(build_gageo(size=size, image_size=image_size).eval(), precision)
     inputs = _inputs(image_size, batch, prompt)
-    with torch.inference_mode():
+    with torch.inference_mode(), inference_autocast(precision, "cpu"):
         timing = time_call(lambda: net(inputs), repeats=repeats, warmup=1)
         flops = None
         if count_flops:
@@ -62,7 +65,28 @@ def forward_case(size: str, image_size: int, prompt: str, batch: int = 1, repeat
                 net(inputs)
             flops = counter.get_total_flops()
     params = sum(p.numel() for p in net.parameters())
-    return {"latency_s": timing["median_s"], "flops": flops, "params_m": params / 1e6}
+    return {"latency_s": timing["min_s"], "flops": flops, "params_m": params / 1e6}
+
+
+def bf16_accuracy_case(size: str, image_size: int, prompt: str) -> dict:
+    """Largest |bf16 - fp32| of the box (normalised cxcywh), position (normalised) and rotation entries, and
+    of the camera position in pixels, for one forward on the benchmark inputs (same random weights)."""
+    import torch
+
+    from gageo.models import build_gageo
+    from gageo.utils.precision import cast_for_inference, inference_autocast, outputs_to_float32
+
+    torch.manual_seed(0)
+    net = build_gageo(size=size, image_size=image_size).eval()
+    inputs = _inputs(image_size, 1, prompt)
+    with torch.inference_mode():
+        ref = net(inputs)
+        cast_for_inference(net, "bf16")
+        with inference_autocast("bf16", "cpu"):
+            low = outputs_to_float32(net(inputs))
+    delta = {k: float((low[k] - ref[k]).abs().max()) for k in ("pred_boxes", "position", "rotation_matrix")}
+    return {"box_delta": delta["pred_boxes"], "position_delta": delta["position"],
+            "position_delta_px": delta["position"] * image_size, "rotation_delta": delta["rotation_matrix"]}
 
 
 def multi_prompt_case(size: str, image_size: int, repeats: int = 2) -> dict:
@@ -93,6 +117,9 @@ def multi_prompt_case(size: str, image_size: int, repeats: int = 2) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the large 518 cases")
+    parser.add_argument("--only-large-518", action="store_true", help="only the large 518 cases (no scaling)")
+    parser.add_argument("--prompts", nargs="+", default=["point", "box", "mask"])
+    parser.add_argument("--repeats", type=int, default=2, help="timed calls of large after one warm-up")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--matmul-gflops", type=float, default=None,
                         help="measured fp32 matmul GFLOP/s (default: measure now)")
@@ -103,29 +130,56 @@ def main() -> None:
 
         args.matmul_gflops = run_isolated(matmul_case, threads=args.threads)["gflops"]
     peak = args.matmul_gflops
+    official = official_dir()
 
     cases = [("tiny", 112), ("tiny", 224), ("large", 224)] + ([] if args.quick else [("large", 518)])
+    if args.only_large_518:
+        cases = [("large", 518)]
     rows = []
     for size, res in cases:
-        for prompt in ("point", "box", "mask"):
+        repeats = args.repeats if size == "large" else 5
+        for prompt in args.prompts:
             r = run_isolated(forward_case, threads=args.threads, size=size, image_size=res, prompt=prompt,
-                             repeats=1 if size == "large" else 5)
+                             repeats=repeats)
             row = {"size": size, "res": res, "prompt": prompt, **r}
-            if "flops" in r and r["flops"]:
+            if r.get("flops"):
                 row["gflop"] = r["flops"] / 1e9
                 row["achieved_gflops"] = row["gflop"] / r["latency_s"]
                 row["frac_of_matmul"] = row["achieved_gflops"] / peak
-            off = OFFICIAL.get((size, res, prompt))
-            if off:
-                row["official_s"] = off[0]
-                row["vs_official"] = r.get("latency_s", float("nan")) / off[0]
-                row["official_rss_mb"] = off[1]
+            b = run_isolated(forward_case, threads=args.threads, size=size, image_size=res, prompt=prompt,
+                             repeats=repeats, count_flops=False, precision="bf16")
+            row["bf16_s"], row["bf16_rss_mb"] = b.get("latency_s"), b.get("peak_rss_mb")
+            if size == "large" and official is not None:
+                off = run_isolated(official_forward_case, threads=args.threads, path=str(official),
+                                   image_size=res, prompt=prompt, repeats=repeats)
+                row["official_s"], row["official_rss_mb"] = off.get("latency_s"), off.get("peak_rss_mb")
+                if off.get("latency_s") and r.get("latency_s"):
+                    row["fp32_vs_official"] = r["latency_s"] / off["latency_s"]
+                    row["rss_vs_official"] = r["peak_rss_mb"] / off["peak_rss_mb"]
+                    if b.get("latency_s"):
+                        row["bf16_speedup_vs_official_fp32"] = off["latency_s"] / b["latency_s"]
+                row["error"] = r.get("error") or b.get("error") or off.get("error")
+            else:
+                row["error"] = r.get("error") or b.get("error")
             rows.append(row)
     write_table("model_forward", rows,
-                ["size", "res", "prompt", "params_m", "latency_s", "official_s", "vs_official", "peak_rss_mb",
-                 "official_rss_mb", "gflop", "achieved_gflops", "frac_of_matmul", "error"],
-                f"GAGeo forward, batch 1, fp32, {args.threads} threads ({machine_note()}); "
-                f"matmul peak {peak:.1f} GFLOP/s")
+                ["size", "res", "prompt", "params_m", "latency_s", "official_s", "fp32_vs_official", "bf16_s",
+                 "bf16_speedup_vs_official_fp32", "peak_rss_mb", "official_rss_mb", "rss_vs_official",
+                 "bf16_rss_mb", "gflop", "achieved_gflops", "frac_of_matmul", "error"],
+                f"GAGeo forward, batch 1, {args.threads} threads ({machine_note()}); latency_s = gageo fp32, "
+                f"official_s = official fp32 in the same run"
+                + ("" if official else " (official release not found: gageo only)")
+                + f"; fp32 matmul peak {peak:.1f} GFLOP/s")
+    if ("large", 518) in cases:
+        acc_rows = []
+        for prompt in args.prompts:
+            r = run_isolated(bf16_accuracy_case, threads=args.threads, size="large", image_size=518, prompt=prompt)
+            acc_rows.append({"case": f"large 518 {prompt}", **r})
+        write_table("bf16_accuracy", acc_rows, ["case", "box_delta", "position_delta", "position_delta_px",
+                                                "rotation_delta", "error"],
+                    "bf16 against fp32, large 518, random weights (max |delta|)")
+    if args.only_large_518:
+        return
 
     scale_rows = []
     for res in (112, 224, 336):

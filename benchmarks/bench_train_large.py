@@ -1,0 +1,97 @@
+"""Training step of ``large`` at 224², batch 1: gageo against the official release, in the same run.
+
+Forward + criterion + backward + AdamW step with the paper's frozen / trainable split (DINOv2 encoder and
+the SAM prompt encoder's frozen parts frozen; decoder, task tokens and heads trained in the three official
+learning-rate groups), point prompt, contrastive head on, deep supervision at pair-layers 4 / 11 / 17, fp32.
+gageo runs with and without activation checkpointing (``activation_checkpointing=true`` recomputes the
+decoder blocks in the backward pass). Each case runs in its own process: time is the minimum of
+``--steps`` steps after one warm-up step; memory is the process's peak RSS (weights, AdamW state and
+activations together). The official column needs the release (``GAGEO_OFFICIAL_DIR`` or
+``../shared/official``); without it only gageo's rows are printed.
+
+    python benchmarks/bench_train_large.py              # ~8 min on a 2-core CPU, ~15 GB peak
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
+from official import official_dir, official_train_step_case  # noqa: E402
+
+
+def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
+                          activation_checkpointing: bool = False) -> dict:
+    import hydra
+    import torch
+
+    from gageo.utils.config import compose_config
+
+    # the paper-scale network and criterion, built from the same config as `scale=paper` at 224 px
+    cfg = compose_config("train", ["scale=paper", f"data.image_size={image_size}",
+                                   f"model.net.activation_checkpointing={str(activation_checkpointing).lower()}"])
+    torch.manual_seed(0)
+    net = hydra.utils.instantiate(cfg.model.net, _convert_="partial").train()
+    criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")
+    lrs = cfg.model.optimizer
+    groups = [{"params": [p for p in params if p.requires_grad], "lr": float(lrs[f"lr_{name}"])}
+              for name, params in net.param_groups().items()]
+    opt = torch.optim.AdamW([g for g in groups if g["params"]], weight_decay=float(lrs.weight_decay))
+    s = image_size
+    g = torch.Generator().manual_seed(0)
+    mask = torch.zeros(batch, 1, s, s)
+    mask[:, :, s // 3 : s // 2, s // 3 : s // 2] = 1.0
+    batch_dict = {
+        "query_image": torch.rand(batch, 3, s, s, generator=g),
+        "reference_image": torch.rand(batch, 3, s, s, generator=g),
+        "prompt_type": "point", "prompt_point": torch.full((batch, 2), s * 0.4),
+        "contrastive_query_mask": mask, "contrastive_reference_mask": mask,
+        "target_box": torch.tensor([[0.4, 0.4, 0.2, 0.2]]).repeat(batch, 1), "target_mask": mask.clone(),
+        "camera_position": torch.rand(batch, 2, generator=g), "rotation": torch.eye(3).repeat(batch, 1, 1),
+        "has_pose": torch.ones(batch, dtype=torch.bool), "has_rotation": torch.ones(batch, dtype=torch.bool),
+    }
+
+    def step():
+        loss = criterion(net(batch_dict), batch_dict)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    timing = time_call(step, repeats=steps, warmup=1)
+    trainable = sum(p.numel() for p in net.parameters() if p.requires_grad)
+    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    official = official_dir()
+    rows = []
+    off = None
+    if official is not None:
+        off = run_isolated(official_train_step_case, threads=args.threads, timeout_s=3600, path=str(official),
+                           image_size=args.image_size, steps=args.steps)
+        rows.append({"case": "official", **off})
+    for ckpt in (False, True):
+        r = run_isolated(gageo_train_step_case, threads=args.threads, timeout_s=3600, image_size=args.image_size,
+                         steps=args.steps, activation_checkpointing=ckpt)
+        row = {"case": f"gageo{' + activation checkpointing' if ckpt else ''}", **r}
+        if off and "step_s" in off and "step_s" in r:
+            row["time_vs_official"] = r["step_s"] / off["step_s"]
+            row["memory_vs_official"] = r["peak_rss_mb"] / off["peak_rss_mb"]
+        rows.append(row)
+    write_table("train_step_large", rows,
+                ["case", "trainable_m", "step_s", "peak_rss_mb", "time_vs_official", "memory_vs_official", "error"],
+                f"large training step, {args.image_size}², batch 1, fp32, {args.threads} threads, paper split "
+                f"({machine_note()})" + ("" if official else "; official release not found"))
+
+
+if __name__ == "__main__":
+    main()
