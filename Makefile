@@ -30,8 +30,13 @@ setup: $(BIN)/.installed ## create .venv and install gageo with its dev tools
 train: setup ## the main job: train tiny GAGeo on SynthCity, validate, test, print the metrics table
 	$(BIN)/python src/train.py $(ARGS)
 
+# the test files shared between two pytest-xdist workers (one file stays in one worker, so its module
+# fixtures are built once), one torch thread each: on a 2-core machine both cores stay busy through the
+# single-threaded parts (subprocess runs, data generation) instead of one
+TEST_PARALLEL ?= -n 2 --dist loadfile
+
 test: setup ## run the test suite (fast set; slow tests with `make test-all`)
-	$(BIN)/python -m pytest -q $(ARGS)
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q $(TEST_PARALLEL) $(ARGS)
 
 test-all: setup ## run every test, slow ones included
 	$(BIN)/python -m pytest -q -m "not gpu" $(ARGS)
