@@ -29,6 +29,9 @@ optimizer:
   lr_heads: 1.0e-4
   weight_decay: 1.0e-4
   betas: [0.9, 0.999]
+  # torch's fused AdamW kernel (the same update to float rounding; 3.4 ms vs 23.6 ms a step for the tiny
+  # preset's 377 tensors on a CPU); off = the per-tensor loop the official recipe uses
+  fused: false
 
 scheduler:
   # per optimizer step: linear warm-up then cosine to 0 over the true number of optimizer steps
