@@ -162,6 +162,19 @@ def make_request(query: Any, reference: Any, point: Any = None, box: Any = None,
     return req
 
 
+def read_json_records(path: Path, list_key: str, noun: str) -> list:
+    """The records of a JSON list file, or of ``{list_key: [...]}``; a clear error names the file."""
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise PredictInputError(f"{path}: not valid JSON ({err})") from err
+    if isinstance(data, Mapping) and isinstance(data.get(list_key), list):
+        data = data[list_key]
+    if not isinstance(data, list):
+        raise PredictInputError(f"{path}: expected a JSON list of {noun} records (or {{'{list_key}': [...]}})")
+    return data
+
+
 def read_pair_list(path: str | Path) -> list[PairRequest]:
     """Requests from a JSON (list of records, or ``{"pairs": [...]}``) or CSV file; ids made unique."""
     path = Path(str(path)).expanduser()
@@ -190,15 +203,7 @@ def read_pair_list(path: str | Path) -> list[PairRequest]:
                     del rec[key]
                 records.append(rec)
     else:
-        try:
-            data = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise PredictInputError(f"{path}: not valid JSON ({err})") from err
-        if isinstance(data, Mapping) and isinstance(data.get("pairs"), list):
-            data = data["pairs"]
-        if not isinstance(data, list):
-            raise PredictInputError(f"{path}: expected a JSON list of pair records (or {{'pairs': [...]}})")
-        records = data
+        records = read_json_records(path, "pairs", "pair")
     if not records:
         raise PredictInputError(f"{path}: no pairs listed")
     requests, seen = [], set()

@@ -128,10 +128,10 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
     or ``box_x, box_y, box_w, box_h`` or ``mask``, optional ``id``, ``prior_x, prior_y, prior_radius_m``.
     Relative paths are relative to the list's folder; every record is checked before any compute."""
     import csv
-    import json
     from pathlib import Path
 
     from gageo.inference.errors import PredictInputError
+    from gageo.inference.requests import read_json_records
     from gageo.search.searcher import Prior, prepare_query
 
     p = Path(str(path)).expanduser()
@@ -158,15 +158,7 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
                     raise PredictInputError(f"{p}: unknown CSV column(s) {sorted(unknown)}")
                 records.append(out)
     else:
-        try:
-            data = json.loads(p.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise PredictInputError(f"{p}: not valid JSON ({err})") from err
-        if isinstance(data, dict) and isinstance(data.get("queries"), list):
-            data = data["queries"]
-        if not isinstance(data, list):
-            raise PredictInputError(f"{p}: expected a JSON list of query records (or {{'queries': [...]}})")
-        records = data
+        records = read_json_records(p, "queries", "query")
     if not records:
         raise PredictInputError(f"{p}: no queries listed")
     queries, priors, seen = [], [], set()
