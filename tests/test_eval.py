@@ -8,9 +8,11 @@ import json
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from gageo.engine.run import evaluate, load_model, train
 from gageo.utils.config import compose_config
+from gageo.utils.precision import cpu_supports_bf16
 from gageo.utils.testing import tiny_dataset, tiny_overrides
 
 EVAL_QUIET = ["+trainer.enable_progress_bar=false", "+trainer.enable_model_summary=false", "print_config=false"]
@@ -211,3 +213,33 @@ def test_best_checkpoint_is_preferred_over_last(tmp_path):
     assert _best_checkpoint(SimpleNamespace(checkpoint_callback=callback)) is None
     assert _best_checkpoint(SimpleNamespace(checkpoint_callback=None)) is None
 
+
+
+@pytest.mark.skipif(not cpu_supports_bf16(),
+                    reason="this CPU has no native bf16")
+def test_eval_in_bf16_is_within_the_stated_tolerance_of_fp32(trained, tmp_path):
+    """``eval.py precision=bf16`` runs the test phase under bf16 autocast, and its tables stay close to fp32's:
+    accuracies within one sample's flip, mIoU within 0.2 points, rotation within 1 degree, camera position
+    within 3 px. The position bound is wider than docs/precision.md's 0.1 px for the trained laptop
+    checkpoint (0.014 px measured there): this network has seen a few batches, its position heatmap is
+    nearly flat and its soft-argmax moves by up to 2.1 px (measured) with bf16 rounding."""
+    run, _ = trained
+    best = next((run / "checkpoints").glob("best_*.ckpt"))
+    tables = {}
+    for precision in ("fp32", "bf16"):
+        out = tmp_path / precision
+        cfg = compose_config("eval", [*EVAL_QUIET, "debug=limit", "trainer.limit_test_batches=1",
+                                      f"ckpt_path={best}", f"precision={precision}"], output_dir=out)
+        evaluate(cfg)
+        assert OmegaConf.load(out / "config_resolved.yaml").model.test_precision == (
+            "32-true" if precision == "fp32" else "trainer")
+        tables[precision] = _rows(out / "results.json")
+    assert tables["fp32"].keys() == tables["bf16"].keys()
+    for key, fp32 in tables["fp32"].items():
+        bf16 = tables["bf16"][key]
+        one_sample = 100.0 / max(fp32["count"], 1)
+        for name in ("macc", "acc50", "acc75"):
+            assert abs(bf16[name] - fp32[name]) * 100 <= max(1.0, one_sample) + 1e-6, (key, name)
+        for name in ("box_miou", "mask_miou"):
+            assert abs(bf16[name] - fp32[name]) * 100 <= 0.2, (key, name)
+        assert abs(bf16["pos_err"] - fp32["pos_err"]) <= 3.0 and abs(bf16["rot_err"] - fp32["rot_err"]) <= 1.0, key

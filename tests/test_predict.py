@@ -30,6 +30,7 @@ from gageo.inference import (
 )
 from gageo.inference.cli import run_predict
 from gageo.utils.config import compose_config
+from gageo.utils.precision import cpu_supports_bf16
 from gageo.utils.testing import tiny_dataset, tiny_overrides
 from gageo.viz.overlay import CAPTION_HEIGHT
 
@@ -417,3 +418,22 @@ def test_grid_callback_in_an_evaluation_run(trained_ckpt, data_root, tmp_path):
     assert grid.shape[0] == 3 * (192 + CAPTION_HEIGHT + 4) and grid.shape[1] == 3 * 192 + 2 * 4
     logger.experiment.flush()
     assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
+
+
+@pytest.mark.skipif(not cpu_supports_bf16(), reason="this CPU has no native bf16")
+def test_precision_bf16_through_the_command_line_config(trained_ckpt, pairs, tmp_path):
+    """``predict.py precision=bf16`` reaches the Predictor; the answer is within docs/precision.md's per-pair
+    tolerance of the fp32 one (1.5 px on the box corners and the camera, 3 degrees)."""
+    pair = pairs[0]
+    answers = {}
+    for precision in ("fp32", "bf16"):
+        cfg = compose_config("predict", [f"ckpt_path={trained_ckpt}", f"query='{pair['query']}'",
+                                         f"reference='{pair['reference']}'",
+                                         f"prompt.point=[{pair['point'][0]},{pair['point'][1]}]", "overlay=false",
+                                         f"precision={precision}"], output_dir=tmp_path / precision)
+        answers[precision] = run_predict(cfg)[0]
+    a, b = answers["fp32"], answers["bf16"]
+    assert (a["box_xyxy"], a["camera_position"]) != (b["box_xyxy"], b["camera_position"])  # bf16 did run
+    assert np.abs(np.subtract(a["box_xyxy"], b["box_xyxy"])).max() <= 1.5
+    assert np.abs(np.subtract(a["camera_position"], b["camera_position"])).max() <= 1.5
+    assert all(abs(a[k] - b[k]) <= 3.0 for k in ("yaw_deg", "pitch_deg", "roll_deg"))

@@ -360,3 +360,30 @@ def test_cli_end_to_end_and_batch(synth_geo, tiny_ckpt, tmp_path):
                            f"area={tmp_path / 'nope.tif'}", "prompt.point=[5,5]", f"hydra.run.dir={tmp_path / 'bad'}"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "nope.tif: file not found" in proc.stderr
+
+
+def test_search_eval_experiment_runs_both_precisions(synth_geo, tiny_ckpt, tmp_path):
+    """``+experiment=search_eval`` end to end on the unseen cities (one query per city and setup)."""
+    from gageo.search.cli import run_search
+    from gageo.utils.config import compose_config
+    from gageo.utils.precision import cpu_supports_bf16
+
+    precisions = ["fp32", "bf16"] if cpu_supports_bf16() else ["fp32"]
+    cfg = compose_config("search", ["+experiment=search_eval", f"ckpt_path={tiny_ckpt}",
+                                    f"search_eval.data_root={synth_geo}", "search_eval.max_queries_per_city=1",
+                                    f"search_eval.precisions=[{','.join(precisions)}]", "search_eval.overviews=1"],
+                         output_dir=tmp_path)
+    run_search(cfg)
+    summary = json.loads((tmp_path / "search_eval.json").read_text())
+    assert list(summary["precisions"]) == precisions
+    queries = summary["queries"]
+    assert queries == 2 * len(summary["cities"])  # one per city and setup
+    for block in summary["precisions"].values():
+        metrics = block["metrics"]
+        assert metrics["all"]["queries"] == queries == metrics["ground"]["queries"] + metrics["drone"]["queries"]
+        assert 0.0 <= metrics["all"]["top1_hit"] <= metrics["all"]["top5_hit"] <= 100.0
+        assert metrics["all"]["centre_dist_m_median"] >= 0.0 and len(block["rows"]) == queries
+        assert block["seconds_per_query"] > 0.0
+    table = (tmp_path / "search_eval.md").read_text()
+    assert all(f"| {p} | all |" in table for p in precisions)
+    assert list((tmp_path / "overviews").glob("*_overview.png"))
