@@ -17,18 +17,19 @@ from pathlib import Path
 import pytest
 import torch
 
+from gageo.config import compose_config
 from gageo.engine.checkpoint_io import AtomicCheckpointIO
 from gageo.engine.run import build_lit_module, evaluate, load_model, train
 from gageo.inference import CheckpointMismatchError, Predictor, load_network
-from gageo.models.weights import WeightsError, read_weights_file
-from gageo.utils.config import compose_config
-from gageo.utils.testing import tiny_dataset, tiny_overrides
-from gageo.utils.torch_files import (
+from gageo.weights import (
     CheckpointReadError,
     UnsafeCheckpointError,
+    WeightsError,
     load_torch_file,
+    read_weights_file,
     verify_checkpoint,
 )
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 QUIET = ["print_config=false"]

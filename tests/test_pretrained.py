@@ -13,8 +13,8 @@ import torch
 from safetensors.torch import save_file
 
 from gageo.models import GAGeo, build_gageo
-from gageo.models.weights import PI3_KEY_MAP
 from gageo.pretrained import backbone_of_file
+from gageo.weights import PI3_KEY_MAP
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
 
@@ -49,8 +49,8 @@ def test_save_then_load_round_trips(net, tmp_path):
 
 
 def test_a_gageo_lightning_checkpoint(net, tmp_path):
+    from gageo.config import compose_config
     from gageo.engine.run import build_lit_module, resolved_config
-    from gageo.utils.config import compose_config
 
     cfg = compose_config("train", ["size=tiny"])
     module = build_lit_module(cfg.model)

@@ -1,4 +1,4 @@
-"""Checkpoint loading (``gageo.models.weights``) and conversion (``gageo.models.convert``).
+"""Checkpoint loading (``gageo.weights``) and conversion (``gageo.models.convert``).
 
 No official weights exist here, so every official format is faked from small tensors with the official key
 names: the reduced official GAGeo model's own weights (``vectors/tiny_model_weights.safetensors``) give the
@@ -17,8 +17,9 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from gageo.models import convert, weights
-from gageo.models.weights import (
+from gageo import weights
+from gageo.models import convert
+from gageo.weights import (
     PI3_KEY_MAP,
     VGGT_KEY_MAP,
     WORLDMIRROR_KEY_MAP,
@@ -514,8 +515,8 @@ def test_task_token_split_from_config_reads_the_official_keys(tmp_path, model_cf
 @pytest.mark.parametrize(("n_object", "n_position"), [(2, 2), (3, 1)], ids=["2+2", "3+1"])
 def test_official_run_config_beside_the_checkpoint_fixes_the_split(tmp_path, n_object, n_position):
     from gageo.inference.errors import CheckpointMismatchError
-    from gageo.inference.loading import load_network
     from gageo.models.presets import preset_kwargs
+    from gageo.weights import load_network
 
     torch.manual_seed(0)
     net = tiny_gageo(n_object, n_position).eval()
@@ -676,6 +677,31 @@ def test_engine_loader_names_exist():
     for name in ("load_gageo_checkpoint", "load_backbone_weights", "load_encoder_weights",
                  "load_sam2_prompt_encoder_weights"):
         assert callable(getattr(weights, name)) and name in weights.__all__
+
+
+def test_one_generic_loader_reads_the_sources_table(tmp_path, tiny_state):
+    """Every per-source loader is ``load_source_weights`` with that source's row of ``SOURCES``; the table
+    also names the backbone files (``BACKBONE_FILE_MARKERS``) and the network prefixes conversion reads."""
+    assert set(weights.SOURCES) == {"pi3", "vggt", "worldmirror", "sam2", "encoder"}
+    assert set(weights.BACKBONE_SOURCES) == {"pi3", "vggt", "worldmirror"}
+    assert weights.BACKBONE_FILE_MARKERS == {"visual_geometry_transformer": "worldmirror", "aggregator": "vggt",
+                                             "point_decoder": "pi3", "camera_decoder": "pi3"}
+    assert weights.SOURCES["pi3"].network_prefix("decoder") == "backbone.decoder."
+    pi3 = pi3_file_from_tiny(tiny_state)
+    a, b = TensorTree(tiny_state), TensorTree(tiny_state)
+    ra = load_pi3_weights(a, pi3, camera_head=False)
+    rb = weights.load_source_weights(b, "pi3", pi3, parts={"camera_head": False})
+    assert ra == rb and all(torch.equal(a.state_dict()[k], b.state_dict()[k]) for k in ra.loaded)
+    with pytest.raises(WeightsError, match="unknown weights source 'dust3r'"):
+        weights.load_source_weights(a, "dust3r", pi3)
+    with pytest.raises(WeightsError, match=r"no optional part\(s\) \['priors'\]"):
+        weights.load_source_weights(a, "pi3", pi3, parts={"priors": True})
+
+
+def test_one_error_family():
+    """Every weight / checkpoint error is a ``WeightsError``; the file-reading ones keep their own types."""
+    for err in (weights.CheckpointFileError, weights.UnsafeCheckpointError, weights.CheckpointReadError):
+        assert issubclass(err, WeightsError)
 
 
 def test_convert_command_takes_the_task_token_split(tmp_path, capsys):

@@ -8,7 +8,7 @@ is one too. ``from_pretrained(source)`` accepts:
 
 * a gageo folder, a gageo run folder (its best checkpoint) or a Lightning ``.ckpt`` written by gageo's train
   job, an official GAGeo checkpoint (``mp_rank_00_model_states.pt`` or a folder holding one): all through
-  ``gageo.inference.loading.load_network``, read safely (``allow_pickle`` is the opt-in);
+  ``gageo.weights.load_network``, read safely (``allow_pickle`` is the opt-in);
 * an official **backbone** file (π³ ``model.safetensors``, VGGT ``model.pt`` / ``model.safetensors``,
   WorldMirror ``model.safetensors``), recognised by its keys: a ``size`` preset network (default ``large``,
   the only one those weights fit) of that backbone with the file's weights; its GAGeo heads are untrained;
@@ -30,15 +30,22 @@ from typing import Any
 import torch
 from torch import nn
 
+from gageo.weights import (
+    BACKBONE_FILE_MARKERS,
+    CONVERTED_CONFIG_NAME,
+    CONVERTED_WEIGHTS_NAME,
+    convert_gageo_checkpoint,
+    load_backbone_weights,
+    load_network,
+    load_torch_file,
+)
+
 __all__ = ["from_pretrained", "save_pretrained", "backbone_of_file"]
 
 log = logging.getLogger(__name__)
-CONFIG_NAME = "gageo_config.json"
-WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = CONVERTED_CONFIG_NAME  # a gageo folder is laid out as a converted official checkpoint
+WEIGHTS_NAME = CONVERTED_WEIGHTS_NAME
 _REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*/[A-Za-z0-9][A-Za-z0-9_.-]*$")
-# first key segment -> backbone variant of an official backbone file (checked against the manifests)
-_BACKBONE_PREFIXES = {"visual_geometry_transformer": "worldmirror", "aggregator": "vggt", "point_decoder": "pi3",
-                      "camera_decoder": "pi3"}
 
 CARD = """# GAGeo ({size_line})
 
@@ -96,15 +103,13 @@ def backbone_of_file(path: str | Path) -> str | None:
         with safe_open(str(path), "pt") as fh:
             keys = list(fh.keys())
     else:
-        from gageo.utils.torch_files import load_torch_file
-
         raw = load_torch_file(path, mmap=True)
         raw = raw.get("model", raw) if isinstance(raw, dict) else raw
         keys = list(raw) if isinstance(raw, dict) else []
     heads = {k.split(".", 1)[0] for k in keys}
     if "bbox_head" in heads or "backbone" in heads or any(k.startswith("module.") for k in keys):
         return None  # a whole GAGeo network, not a backbone file
-    for prefix, name in _BACKBONE_PREFIXES.items():
+    for prefix, name in BACKBONE_FILE_MARKERS.items():  # first key segment -> backbone (gageo.weights.sources)
         if prefix in heads:
             return name
     return None
@@ -113,7 +118,6 @@ def backbone_of_file(path: str | Path) -> str | None:
 def _from_backbone_file(path: Path, backbone: str, size: str, image_size: int, allow_pickle: bool,
                         overrides: dict) -> nn.Module:
     from gageo.models.gageo import build_gageo
-    from gageo.models.weights import load_backbone_weights
 
     net = build_gageo(size=size, backbone=backbone, image_size=image_size, **overrides)
     report = load_backbone_weights(net, path, allow_pickle=allow_pickle)
@@ -169,8 +173,6 @@ def _resolve_hub(repo_id: str, revision: str | None, cache_dir: str | Path | Non
         return found
     converted = snapshot.parents[1] / "gageo-converted" / commit
     if not (converted / CONFIG_NAME).is_file():
-        from gageo.models.weights import convert_gageo_checkpoint
-
         log.info("%s: converting the official checkpoint %s once into %s", repo_id, official, converted)
         convert_gageo_checkpoint(official, converted, allow_pickle=allow_pickle, overwrite=True)
     return converted
@@ -187,8 +189,6 @@ def from_pretrained(source: str | Path, *, revision: str | None = None, cache_di
     ``GAGeo`` arguments that win over what the source says. ``allow_pickle``: unpickle a file that safe
     loading refuses (trusted files only). ``local_files_only``: the hub cache only (default: whatever
     ``HF_HUB_OFFLINE`` says at the call)."""
-    from gageo.inference.loading import load_network
-
     overrides = dict(net_overrides or {})
     path = Path(str(source)).expanduser()
     if not path.exists():

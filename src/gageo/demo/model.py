@@ -65,7 +65,7 @@ def no_checkpoint_message(log_dir: str | Path | None = None) -> str:
 def checkpoint_config(path: Path, allow_pickle: bool = False) -> dict[str, Any] | None:
     """The resolved run config embedded in a gageo Lightning checkpoint (None for other kinds). Read with
     memory mapping, so a second look at a large file costs little."""
-    from gageo.utils.torch_files import load_torch_file, resolve_checkpoint
+    from gageo.weights import load_torch_file, resolve_checkpoint
 
     path = resolve_checkpoint(path)
     if not path.is_file() or path.suffix == ".safetensors":
@@ -128,7 +128,7 @@ def load_model(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = 
                allow_pickle: bool = False, cache_size: int = 64, overlay_height: int = 384) -> DemoModel:
     """Load ``ckpt_path`` (a gageo ``.ckpt``, a run folder, a converted folder or an official checkpoint);
     every failure becomes a ``DemoError`` whose message says what is wrong and what to pass instead."""
-    from gageo.inference.loading import load_network, resolve_device
+    from gageo.weights import load_network, resolve_device
 
     text = str(ckpt_path or "").strip().strip("'\"")
     if not text:

@@ -4,7 +4,7 @@ Writes are atomic: the checkpoint goes to a temporary file in the target folder,
 ``os.replace``d onto the final name, so a run killed while saving never leaves a truncated ``last.ckpt``
 (the previous one stays intact); temporary files that a killed run left behind for the same name are
 removed at the next save, and the file gets the usual permissions (``0666`` less the umask) instead of
-``mkstemp``'s ``0600``. Reads go through ``gageo.utils.torch_files.load_torch_file``: ``weights_only=True``
+``mkstemp``'s ``0600``. Reads go through ``gageo.weights.load_torch_file``: ``weights_only=True``
 unless the caller asked for ``weights_only=False`` (gageo passes that only for ``allow_pickle=true``), and a
 truncated or refused file raises gageo's error naming it (and the checkpoints beside it).
 """
@@ -19,7 +19,7 @@ from typing import Any
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from gageo.utils.torch_files import load_torch_file
+from gageo.weights import load_torch_file
 
 
 def _umask() -> int:

@@ -11,7 +11,7 @@ and position tokens, which no weight shape tells, comes from ``--num-object-toke
 ``--num-position-tokens`` (one is enough: the weights give the total), else from the official run's
 ``config.yaml`` beside SRC. Unless ``--no-check`` is given, the weights
 are first checked strictly against a GAGeo network built on the meta device (no memory, no compute).
-The work is done by :func:`gageo.models.weights.convert_gageo_checkpoint`.
+The work is done by :func:`gageo.weights.convert_gageo_checkpoint`.
 """
 
 from __future__ import annotations
@@ -23,17 +23,18 @@ from typing import Any
 
 from torch import nn
 
-from gageo.models.weights import WeightsError, convert_gageo_checkpoint
+from gageo.weights import WeightsError, convert_gageo_checkpoint
 
 
 def build_network_for_settings(settings: dict[str, Any]) -> nn.Module:
     """A meta-device GAGeo network (no memory, no compute) built from converted ``settings``."""
     import torch
 
+    from gageo.config import upgrade_net_settings
     from gageo.models.gageo import GAGeo
 
     with torch.device("meta"):
-        return GAGeo(**settings["gageo_kwargs"])
+        return GAGeo(**upgrade_net_settings(settings["gageo_kwargs"]))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,6 @@
-"""The one safe way gageo reads a torch file (checkpoint, weights, DeepSpeed shard folder).
+"""The one safe way gageo reads a weights or checkpoint file (torch file, safetensors, DeepSpeed shard folder).
 
-Unpickling runs code stored in the file, so every read passes ``weights_only=True`` to ``torch.load``
+Unpickling runs code stored in the file, so every torch read passes ``weights_only=True`` to ``torch.load``
 explicitly, whatever ``TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD`` says (torch lets that variable override only
 calls that leave ``weights_only`` unset). A file that safe loading refuses is rejected with
 ``UnsafeCheckpointError`` naming the file and the one opt-in, ``allow_pickle=true``; an unreadable or
@@ -8,6 +8,8 @@ truncated file raises ``CheckpointReadError`` naming the file and, for a run's c
 checkpoints beside it. DeepSpeed reads its own shard files with full unpickling, so a DeepSpeed checkpoint
 folder is first read here file by file (with DeepSpeed's few plain state classes allow-listed) before
 DeepSpeed is let at it. ``resolve_checkpoint`` turns a gageo run folder into its best (else last) checkpoint.
+``read_weights_file`` reads a ``.safetensors`` file (tensors only) or a torch file; ``read_tensors`` turns a
+path or an in-memory state dict into a checked dict of tensors for the loaders. Nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -16,37 +18,32 @@ import importlib
 import logging
 import pickle
 import zipfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
+
+from gageo.weights.errors import CheckpointReadError, UnsafeCheckpointError, WeightsError
 
 __all__ = [
     "ALLOW_PICKLE_OPT_IN",
-    "CheckpointFileError",
-    "CheckpointReadError",
-    "UnsafeCheckpointError",
+    "WeightsSource",
     "is_deepspeed_checkpoint",
     "load_torch_file",
+    "read_tensors",
+    "read_weights_file",
     "resolve_checkpoint",
+    "tensor_dict",
     "verify_checkpoint",
 ]
 
 log = logging.getLogger(__name__)
 
 ALLOW_PICKLE_OPT_IN = "allow_pickle=true (Python: allow_pickle=True)"
-
-
-class CheckpointFileError(RuntimeError):
-    """A torch file that gageo will not (or cannot) read; the message names the file."""
-
-
-class UnsafeCheckpointError(CheckpointFileError):
-    """The file holds Python objects beyond tensors and plain values: reading it would run its pickle."""
-
-
-class CheckpointReadError(CheckpointFileError):
-    """The file is missing, truncated or not a torch file at all."""
+# what a loader takes: a local path, or a state dict already in memory
+WeightsSource = str | Path | Mapping[str, Tensor]
 
 
 def _first_line(err: BaseException) -> str:
@@ -164,3 +161,49 @@ def resolve_checkpoint(path: str | Path) -> Path:
     if (folder / "last.ckpt").exists():
         return folder / "last.ckpt"
     return path
+
+
+def read_weights_file(path: str | Path, *, allow_pickle: bool = False) -> Any:
+    """Read a ``.safetensors`` file (tensors only) or a torch file, CPU-mapped.
+
+    Torch files are read with ``weights_only=True`` (tensors, containers, plain Python values). A file
+    that needs arbitrary classes (e.g. a DeepSpeed checkpoint with config objects) only loads with
+    ``allow_pickle=True``, which runs ``pickle`` on it: use that for files you trust only.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"weights file not found: {path}")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path), device="cpu")
+        except Exception as err:  # safetensors raises its own error types
+            raise WeightsError(f"{path}: not a readable safetensors file ({err})") from err
+    try:
+        return load_torch_file(path, allow_pickle=allow_pickle)
+    except UnsafeCheckpointError as err:
+        raise UnsafeCheckpointError(f"{err} Or convert it once with `python -m gageo.models.convert SRC DST "
+                                    "--allow-pickle` and use DST.") from err
+
+
+def tensor_dict(obj: Any, path: str | Path, where: str = "") -> dict[str, Tensor]:
+    """``obj`` as a plain dict of tensors, or a ``WeightsError`` naming ``path`` (and ``where`` inside it)."""
+    if not isinstance(obj, Mapping):
+        raise WeightsError(f"{path}{where}: expected a dict of tensors, got {type(obj).__name__}")
+    bad = [k for k, v in obj.items() if not isinstance(v, Tensor)]
+    if bad:
+        raise WeightsError(f"{path}{where}: entries that are not tensors: {bad[:5]}")
+    return dict(obj)
+
+
+def read_tensors(source: WeightsSource, *, allow_pickle: bool = False,
+                 unwrap_model: bool = False) -> tuple[dict[str, Tensor], str]:
+    """(tensors, description) of a path (read from disk) or of an in-memory state dict (used as is).
+    ``unwrap_model`` takes the tensors of a ``{'model': state_dict}`` wrapper (SAM2 files, some VGGT re-saves)."""
+    if isinstance(source, Mapping):
+        return tensor_dict(source, "<state dict>"), "<state dict>"
+    raw = read_weights_file(source, allow_pickle=allow_pickle)
+    if unwrap_model and isinstance(raw, Mapping) and isinstance(raw.get("model"), Mapping):
+        raw = raw["model"]
+    return tensor_dict(raw, source), str(source)

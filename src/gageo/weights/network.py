@@ -1,13 +1,14 @@
-"""Rebuild a GAGeo network for inference from whatever checkpoint the user has.
+"""Rebuild a GAGeo network for inference from whatever checkpoint the user has: ``load_network``.
 
-Three kinds are recognised, in this order:
+The one way a trained network is rebuilt from a file (predict, the demo, export, ``gageo.pretrained`` and
+notebooks go through it). Three kinds are recognised, in this order:
 
 * a **Lightning checkpoint** written by ``gageo.engine`` (``*.ckpt``): the network is instantiated from the
   resolved run config embedded under ``gageo_config`` (``model.net``) and its ``net.*`` weights are loaded
   strictly;
 * a **converted official checkpoint** (a folder with ``gageo_config.json`` + ``model.safetensors``, written by
   ``python -m gageo.models.convert``): ``GAGeo(**gageo_kwargs)`` from the JSON, weights through
-  ``gageo.models.weights.load_gageo_checkpoint``;
+  ``gageo.weights.official.load_gageo_checkpoint``;
 * an **official GAGeo checkpoint** (``mp_rank_00_model_states.pt``, ``pytorch_model.bin``,
   ``model.safetensors`` or a folder holding one): the settings are read off the weights
   (``infer_gageo_settings``), then loaded the same way. The weights do not tell how the task tokens split
@@ -16,7 +17,9 @@ Three kinds are recognised, in this order:
   released one) can only be 1 + 1, any other count without either is refused with what to pass.
 
 ``net_overrides`` (plain ``GAGeo`` / ``build_gageo`` arguments, e.g. ``image_size``) win over what the
-checkpoint says; weights that then do not fit raise ``CheckpointMismatchError`` listing the offending keys.
+checkpoint says; weights that then do not fit raise inference's ``CheckpointMismatchError`` (a
+``gageo.inference.PredictError``: bad user input) listing the offending keys; every file is read through
+``gageo.weights.reader``.
 """
 
 from __future__ import annotations
@@ -30,10 +33,19 @@ from typing import Any
 import torch
 from torch import nn
 
-from gageo.inference.errors import CheckpointMismatchError
-from gageo.utils.torch_files import CheckpointFileError, load_torch_file, resolve_checkpoint
+from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
+from gageo.weights.errors import CheckpointFileError, WeightsError
+from gageo.weights.official import find_official_run_config, load_gageo_checkpoint, read_gageo_checkpoint
+from gageo.weights.reader import load_torch_file, resolve_checkpoint
 
-__all__ = ["LoadedNetwork", "load_network", "resolve_device", "check_state_fits"]
+__all__ = ["LoadedNetwork", "check_state_fits", "load_network", "resolve_device"]
+
+
+def _mismatch(message: str) -> Exception:
+    """inference's ``CheckpointMismatchError`` (imported at the call: ``gageo.inference`` imports this package)."""
+    from gageo.inference.errors import CheckpointMismatchError
+
+    return CheckpointMismatchError(message)
 
 
 @dataclass
@@ -76,7 +88,7 @@ def check_state_fits(net: nn.Module, state: Mapping[str, torch.Tensor], source: 
         parts.append(f"{len(unexpected)} checkpoint keys the network does not have: {listing(unexpected)}")
     if shapes:
         parts.append(f"{len(shapes)} shape mismatches (key, checkpoint, network): {listing(shapes)}")
-    raise CheckpointMismatchError(
+    raise _mismatch(
         f"checkpoint {source} does not match the network described by {described_by}:\n  " + "\n  ".join(parts)
     )
 
@@ -85,7 +97,7 @@ def _torch_load(path: Path, allow_pickle: bool) -> Any:
     try:
         return load_torch_file(path, allow_pickle=allow_pickle)
     except CheckpointFileError as err:
-        raise CheckpointMismatchError(str(err)) from err
+        raise _mismatch(str(err)) from err
 
 
 def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mapping[str, Any]) -> LoadedNetwork:
@@ -94,17 +106,19 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
 
     embedded = checkpoint.get("gageo_config")
     if not isinstance(embedded, Mapping) or "model" not in embedded or "net" not in embedded["model"]:
-        raise CheckpointMismatchError(
+        raise _mismatch(
             f"checkpoint {path} has a Lightning 'state_dict' but no embedded 'gageo_config.model.net' "
             "(not written by gageo's train job?); convert it or pass an official GAGeo checkpoint"
         )
-    net_cfg = OmegaConf.create(dict(embedded["model"]["net"]))
+    from gageo.config import upgrade_net_settings
+
+    net_cfg = OmegaConf.create(upgrade_net_settings(dict(embedded["model"]["net"])))
     for key, value in overrides.items():
         OmegaConf.update(net_cfg, key, value, force_add=True)
     net = hydra.utils.instantiate(net_cfg, _convert_="partial")
     state = {k.removeprefix("net."): v for k, v in checkpoint["state_dict"].items() if k.startswith("net.")}
     if not state:
-        raise CheckpointMismatchError(f"checkpoint {path}: 'state_dict' has no 'net.*' keys")
+        raise _mismatch(f"checkpoint {path}: 'state_dict' has no 'net.*' keys")
     described = "its embedded config (model.net)" + (f" with overrides {dict(overrides)}" if overrides else "")
     check_state_fits(net, state, str(path), described)
     net.load_state_dict(state, strict=True)
@@ -115,21 +129,13 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
 def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
                    already_read: Mapping[str, Any] | None = None) -> LoadedNetwork:
     from gageo.models.gageo import GAGeo
-    from gageo.models.weights import (
-        CONVERTED_CONFIG_NAME,
-        WeightsError,
-        find_official_run_config,
-        infer_gageo_settings,
-        load_gageo_checkpoint,
-        read_gageo_checkpoint,
-    )
 
     config_file = (path if path.is_dir() else path.parent) / CONVERTED_CONFIG_NAME
     try:
         state, notes = read_gageo_checkpoint(path if already_read is None else already_read,
                                              allow_pickle=allow_pickle)
     except WeightsError as err:
-        raise CheckpointMismatchError(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
+        raise _mismatch(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
     if config_file.is_file():
         kind, settings = "converted", json.loads(config_file.read_text())
         described = str(config_file)
@@ -144,10 +150,12 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
             file = path if already_read is not None else notes[0].removeprefix("file ")  # the resolved file
             settings = infer_gageo_settings(state, **split, run_config=run_config, source=file)
         except WeightsError as err:
-            raise CheckpointMismatchError(str(err)) from err
-    kwargs = dict(settings.get("gageo_kwargs") or {})
+            raise _mismatch(str(err)) from err
+    from gageo.config import upgrade_net_settings
+
+    kwargs = upgrade_net_settings(dict(settings.get("gageo_kwargs") or {}))
     if not kwargs:
-        raise CheckpointMismatchError(f"{described}: no 'gageo_kwargs' (network settings)")
+        raise _mismatch(f"{described}: no 'gageo_kwargs' (network settings)")
     kwargs.update(overrides)
     if overrides:
         described += f" with overrides {dict(overrides)}"
@@ -156,7 +164,7 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     try:
         load_gageo_checkpoint(net, state).raise_if_failed()
     except WeightsError as err:
-        raise CheckpointMismatchError(f"checkpoint {path} does not load into the network ({described}): {err}") from err
+        raise _mismatch(f"checkpoint {path} does not load into the network ({described}): {err}") from err
     return LoadedNetwork(net, kind, path, int(net.image_size), kwargs)
 
 
@@ -170,7 +178,7 @@ def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None 
     """
     path = Path(str(ckpt_path)).expanduser()
     if not path.exists():
-        raise CheckpointMismatchError(f"ckpt_path: no checkpoint file or folder at {path}")
+        raise _mismatch(f"ckpt_path: no checkpoint file or folder at {path}")
     path = resolve_checkpoint(path)
     overrides = dict(net_overrides or {})
     loaded: LoadedNetwork | None = None
