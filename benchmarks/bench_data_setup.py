@@ -72,7 +72,7 @@ def encoded_pool(rng: np.random.Generator, size: int, fmt: str) -> list[bytes]:
 
 def box_geometry(rng: np.random.Generator, size: int) -> tuple[list[float], dict, list[float]]:
     """(xywh box, its COCO RLE, a point inside) for a ``size``² image."""
-    from gageo.data.fixtures import rle_of
+    from gageo.synthcity.annotate import encode_rle as rle_of  # the COCO RLE of the CMA-Loc JSON
 
     w, h = (int(v) for v in rng.integers(size // 10, size // 3, size=2))
     x, y = (int(v) for v in rng.integers(0, size - max(w, h), size=2))
@@ -125,8 +125,8 @@ def construct(root: str, mode: str, cache: bool, check_threads: int | None, clea
     ``clear``: delete the image-check cache before each build (a cold cache). ``legacy_rle``: validate
     each RLE by decoding it, as the set-up did before (``transforms.decode_rle``), instead of the counts check.
     """
-    from gageo.data import validation
     from gageo.data.cmaloc import CMALocDataset
+    from gageo.data.validation import records as validation  # rle_problem lives there
 
     if legacy_rle:
         from gageo.data.transforms import decode_rle

@@ -2,7 +2,7 @@
 
 Data: SynthCity at the laptop preset when ``gageo.synthcity.ensure_dataset`` is available (generated
 once into ``--root``, reused by fingerprint), else a CMA-Loc-format folder written by
-``gageo.data.fixtures.write_cmaloc_folder`` with the same image sizes (112 px queries / crops, 280 px raw
+``write_cmaloc_folder`` (``tests/helpers/datasets.py``) with the same image sizes (112 px queries / crops, 280 px raw
 satellite). Prints one row per (loader, workers); compare with the training step rate. Example:
 
     python benchmarks/bench_dataloader.py --image-size 112 --batch-size 8 --workers 0 2 --batches 30
@@ -11,6 +11,7 @@ satellite). Prints one row per (loader, workers); compare with the training step
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -27,7 +28,8 @@ def build_folder(root: Path, use_synthcity: bool, image_size: int) -> tuple[Path
             return Path(ensure_dataset(root / "synthcity", settings)), "synthcity"
         except (ImportError, AttributeError) as exc:
             print(f"# gageo.synthcity.ensure_dataset unavailable ({exc}); using the CMA-Loc fixture writer")
-    from gageo.data.fixtures import write_cmaloc_folder
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))   # the tests' dataset writers
+    from helpers.datasets import write_cmaloc_folder
 
     folder = root / "fixture"
     if not (folder / "json" / "train_all.json").is_file():
@@ -64,7 +66,7 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     parser.add_argument("--batches", type=int, default=30)
-    parser.add_argument("--style", default="eval", choices=["eval", "crossview"])
+    parser.add_argument("--style", default="official_test", choices=["official_test", "official_train"])
     parser.add_argument("--no-synthcity", action="store_true", help="use the fixture writer even if SynthCity exists")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -11,9 +11,9 @@ import torch
 from safetensors.numpy import load_file
 
 from gageo.data.cmaloc import CMALocDataset, CMALocRecord
-from gageo.data.fixtures import write_cmaloc_folder
 from gageo.data.prompts import box_prompt_from_cxcywh, box_prompt_from_xywh
 from gageo.data.transforms import xyxy_to_cxcywh_normalised
+from helpers.datasets import write_cmaloc_folder
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def _bits(tensors, key: str, width: int) -> np.ndarray:
 
 def _dataset(vectors_dir, info, style: str, view_subset: str = "all") -> CMALocDataset:
     kwargs = info["CrossViewDataset_kwargs"]
-    size = kwargs["mono_size"] if style == "crossview" else info["EvalDataset_kwargs"]["img_size"]
+    size = kwargs["mono_size"] if style == "official_train" else info["EvalDataset_kwargs"]["img_size"]
     return CMALocDataset(
         vectors_dir / info["json"].split("/json/")[0],
         split="val",
@@ -48,7 +48,7 @@ def _dataset(vectors_dir, info, style: str, view_subset: str = "all") -> CMALocD
 
 def test_crossview_style_matches_official_crossview_dataset(vectors_dir, official):
     info, t = official
-    ds = _dataset(vectors_dir, info, "crossview")
+    ds = _dataset(vectors_dir, info, "official_train")
     assert len(ds) == len(info["samples"])
     for i, expected in enumerate(info["samples"]):
         s = ds[i]
@@ -72,7 +72,7 @@ def test_crossview_style_matches_official_crossview_dataset(vectors_dir, officia
 
 def test_eval_style_matches_official_eval_dataset(vectors_dir, official):
     info, t = official
-    ds = _dataset(vectors_dir, info, "eval")
+    ds = _dataset(vectors_dir, info, "official_test")
     for i, expected in enumerate(info["EvalDataset_samples"]):
         s = ds[i]
         p = f"evalds.{i}."
@@ -98,7 +98,7 @@ def test_eval_style_matches_official_eval_dataset(vectors_dir, official):
 
 def test_eval_and_crossview_differ_only_where_official_loaders_do(vectors_dir, official):
     info, t = official
-    crossview, evaluation = _dataset(vectors_dir, info, "crossview"), _dataset(vectors_dir, info, "eval")
+    crossview, evaluation = _dataset(vectors_dir, info, "official_train"), _dataset(vectors_dir, info, "official_test")
     for i, expected in enumerate(info["EvalDataset_samples"]):
         a, b = crossview[i], evaluation[i]
         if not expected["has_pose"]:  # crossview: unclipped default centre; eval: zeros
@@ -110,7 +110,7 @@ def test_eval_and_crossview_differ_only_where_official_loaders_do(vectors_dir, o
 @pytest.mark.parametrize("subset", ["all", "d2s", "g2s", "drone_to_satellite", "ground_to_satellite"])
 def test_view_subset_counts(vectors_dir, official, subset):
     info, _ = official
-    ds = _dataset(vectors_dir, info, "eval", view_subset=subset)
+    ds = _dataset(vectors_dir, info, "official_test", view_subset=subset)
     short = {"drone_to_satellite": "d2s", "ground_to_satellite": "g2s"}.get(subset, subset)
     assert len(ds) == info["view_subset_counts"][short]
     if short != "all":
@@ -128,7 +128,7 @@ def _raw_geometry(ds: CMALocDataset, rec):
     return box, camera
 
 
-@pytest.mark.parametrize("style", ["eval", "crossview"])
+@pytest.mark.parametrize("style", ["official_test", "official_train"])
 def test_training_crop_contains_target_and_camera(cmaloc_folder, style):
     ds = CMALocDataset(cmaloc_folder, split="train", image_size=56, crop_size=112, raw_satellite_size=280, style=style)
     assert ds.crop == "random" and ds.reference_folder == "sate"
@@ -137,7 +137,7 @@ def test_training_crop_contains_target_and_camera(cmaloc_folder, style):
     for index, rec in enumerate(ds.records):
         width, height = ds.reference_size(rec)
         box, camera = _raw_geometry(ds, rec)
-        if style == "crossview" and camera is None:
+        if style == "official_train" and camera is None:
             camera = ds._camera_px(rec)
         offsets = set()
         for _ in range(40):
@@ -242,7 +242,7 @@ def _edited_folder(tmp_path, source, split_file: str, edits: dict[int, dict]):
 def test_crossview_style_supervises_the_default_camera(vectors_dir, official):
     """Official CrossViewDataset: no notion of "no pose"; a missing camera is the (unclipped) default centre."""
     info, t = official
-    ds = _dataset(vectors_dir, info, "crossview")
+    ds = _dataset(vectors_dir, info, "official_train")
     assert ds.missing_camera == "default_centre"
     for i in range(len(info["EvalDataset_samples"])):
         s = ds[i]
@@ -251,11 +251,11 @@ def test_crossview_style_supervises_the_default_camera(vectors_dir, official):
     assert not all(e["has_pose"] for e in info["EvalDataset_samples"])  # the data really has a missing camera
 
 
-@pytest.mark.parametrize("style", ["crossview", "eval"])
+@pytest.mark.parametrize("style", ["official_train", "official_test"])
 @pytest.mark.parametrize("mode", [None, "default_centre", "unsupervised"])
 def test_missing_camera_modes(val_folder, style, mode):
     ds = CMALocDataset(val_folder, split="val", image_size=56, style=style, raw_satellite_size=280, missing_camera=mode)
-    resolved = mode or {"crossview": "default_centre", "eval": "unsupervised"}[style]
+    resolved = mode or {"official_train": "default_centre", "official_test": "unsupervised"}[style]
     assert ds.missing_camera == resolved
     missing = [i for i, r in enumerate(ds.records) if r.camera_position is None]
     assert missing and len(missing) < len(ds)
@@ -266,10 +266,10 @@ def test_missing_camera_modes(val_folder, style, mode):
             assert bool(s["has_pose"])
             # raw centre 140 px, scaled like a real camera by float32 S / W_crop, then / S in float32
             expected = np.float32(140.0) * np.array([56 / width, 56 / height], dtype=np.float32) / np.float32(56)
-            if style == "eval":
+            if style == "official_test":
                 expected = np.clip(expected, 0, 1)
             np.testing.assert_array_equal(s["camera_position"].numpy(), expected.astype(np.float32))
-            if style == "crossview":
+            if style == "official_train":
                 assert (s["camera_position"] > 1).all()  # 140 px of a 112-px crop: official, not clipped
         else:
             assert not bool(s["has_pose"]) and (s["camera_position"] == 0).all()
@@ -282,7 +282,7 @@ def test_missing_camera_modes(val_folder, style, mode):
 @pytest.mark.parametrize("mode", ["default_centre", "unsupervised"])
 def test_training_window_holds_the_default_camera_only_when_it_is_supervised(val_folder, mode):
     ds = CMALocDataset(val_folder, split="train", image_size=56, crop_size=112, raw_satellite_size=280,
-                       style="crossview", missing_camera=mode)
+                       style="official_train", missing_camera=mode)
     rec = next(r for r in ds.records if r.camera_position is None)
     generator = torch.Generator().manual_seed(0)
     windows = {ds.crop_window(rec, generator) for _ in range(200)}
@@ -307,8 +307,8 @@ def test_legacy_rotation_per_style(val_folder, tmp_path):
         3: {"rotation": 77.0},  # relative_yaw wins
         4: {"relative_yaw": None, "rotation": None},  # null = absent, not an invalid record
     })
-    evaluation = CMALocDataset(root, split="val", image_size=56, style="eval")
-    crossview = CMALocDataset(root, split="val", image_size=56, style="crossview")
+    evaluation = CMALocDataset(root, split="val", image_size=56, style="official_test")
+    crossview = CMALocDataset(root, split="val", image_size=56, style="official_train")
 
     def rz(yaw: float) -> np.ndarray:
         c, s = np.cos(yaw), np.sin(yaw)
@@ -344,7 +344,7 @@ def test_eval_style_default_pitch_tests_drone_case_blind(val_folder):
     records = json.loads((val_folder / "json" / "val_all.json").read_text())
     index = next(i for i, r in enumerate(records) if "relative_pitch" not in r and "drone" not in r["mono_filename"])
     raw = dict(records[index], mono_filename="Drone_" + records[index]["mono_filename"])
-    for style, pitch in (("eval", 45.0), ("crossview", 90.0)):
+    for style, pitch in (("official_test", 45.0), ("official_train", 90.0)):
         ds = CMALocDataset(val_folder, split="val", image_size=56, style=style, image_check="none")
         assert ds._parse(index, records[index])[0].pitch_deg == 90.0
         entry, problems = ds._parse(index, raw)
@@ -355,7 +355,7 @@ def test_crossview_crop_fallback_follows_official_arithmetic(cmaloc_folder):
     """CrossViewDataset._crop_satellite: float32 union of the *unclipped* box and camera; a fallback axis
     takes int() (towards zero) of (lo + hi) / 2 - crop / 2, clamped to [0, W - crop]."""
     ds = CMALocDataset(cmaloc_folder, split="train", image_size=60, crop_size=60, raw_satellite_size=280,
-                       style="crossview")
+                       style="official_train")
     template = ds.records[0]
     generator = torch.Generator().manual_seed(0)
 
@@ -375,13 +375,13 @@ def test_crossview_crop_fallback_follows_official_arithmetic(cmaloc_folder):
     # float32 box: 10 + 50.000001 is 60.0 in float32 (61 after ceil in float64), so offset 0 is allowed
     assert 0 in {window([10.0, 10.0, 50.000001, 10.0], [30.0, 15.0])[0] for _ in range(200)}
     # the eval style keeps the clipped, rounded rule
-    ds.style = "eval"
+    ds.style = "official_test"
     assert window([150.8, -40.6, 20.0, 50.0], [41.0, 120.0]) == (76, 30)
 
 
 def test_crossview_fallback_window_missing_the_box_gives_the_official_1px_box(cmaloc_folder):
     ds = CMALocDataset(cmaloc_folder, split="train", image_size=60, crop_size=60, raw_satellite_size=280,
-                       style="crossview")
+                       style="official_train")
     # box [0.25, 10.25] and camera 270 on x: the fallback window [105, 165] holds neither;
     # the shifted box [-104.75, -94.75] clips to nothing -> centre clamp(-99.75, 0, 59) = 0 -> [0, 0.5]
     rec = _record(ds.records[0], sate_bbox=np.array([0.25, 100.0, 10.0, 20.0]),
@@ -419,7 +419,7 @@ def test_target_box_and_camera_follow_official_operation_order(cmaloc_folder):
     template = CMALocDataset(cmaloc_folder, split="train", image_size=56, crop_size=112).records[0]
     for crop in ("none", "random"):
         size = 112 if crop == "random" else 56
-        ds = CMALocDataset(cmaloc_folder, split="train", image_size=size, style="crossview", crop_size=112,
+        ds = CMALocDataset(cmaloc_folder, split="train", image_size=size, style="official_train", crop_size=112,
                            raw_satellite_size=280)
         ds.crop = crop
         widths, heights = rng.integers(40, 300, n), rng.integers(40, 300, n)

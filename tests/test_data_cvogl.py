@@ -21,10 +21,10 @@ from gageo.data.cvogl import (
     pinhole_directions,
     project_direction,
 )
-from gageo.data.fixtures import write_cvogl_folder, write_triplets
 from gageo.data.schema import collate
 from gageo.data.university1652 import TripletDataset
 from gageo.data.validation import DataValidationError
+from helpers.datasets import write_cvogl_folder, write_triplets
 
 SIZE = 65  # odd, so the optical axis is a pixel centre
 SVI_CLICKS = ((40.0, 130.0), (300.0, 120.0), (455.0, 100.0), (200.0, 20.0))  # last: 76° up -> centre fallback

@@ -1,5 +1,6 @@
-"""GeoLocDataModule: loader names per (split, setup), the weighted G->S / D->S mix, per-batch prompt
-types (seeded, worker-independent), mean training box, SynthCity hook, prompts."""
+"""GeoLocDataModule: evaluation loaders per (split, setup), the weighted G->S / D->S mix, per-batch prompt
+types (seeded, worker-independent), the resumable training loader, mean training box, SynthCity hook,
+CVOGL settings, prompts."""
 
 from __future__ import annotations
 
@@ -9,10 +10,16 @@ import pytest
 import torch
 
 import gageo.synthcity
-from gageo.data.datamodule import GeoLocDataModule, MixedSetupSampler
-from gageo.data.fixtures import write_cmaloc_folder, write_triplets
+from gageo.data.cvogl import CVOGLSettings
+from gageo.data.datamodule import GeoLocDataModule
+from gageo.data.loaders import EvalLoader
 from gageo.data.prompts import TrainingCollate, box_prompt_from_cxcywh, box_prompt_from_xywh, draw_prompt_type
+from gageo.data.resumable_loader import ResumableDataLoader, sample_seed
+from gageo.data.samplers import EvalShardSampler, MixedSetupSampler
 from gageo.data.schema import BATCH_KEYS, META_KEYS, PROMPT_TYPES
+from gageo.engine.baseline import mean_target_box
+from gageo.synthcity.settings import SynthCitySettings
+from helpers.datasets import write_cmaloc_folder, write_triplets
 
 
 @pytest.fixture(scope="module")
@@ -28,13 +35,18 @@ def _dm(folder, **kwargs) -> GeoLocDataModule:
     return GeoLocDataModule(folder, **defaults)
 
 
-def test_loader_names_and_eval_batches(folder):
+def test_eval_loaders_and_eval_batches(folder):
     dm = _dm(folder)
+    assert dm.eval_loaders("validate") == dm.eval_loaders("fit") == [
+        EvalLoader("seen/d2s", "seen", "d2s", PROMPT_TYPES), EvalLoader("seen/g2s", "seen", "g2s", PROMPT_TYPES)]
+    assert [(x.split, x.setup) for x in dm.eval_loaders("test")] == [
+        ("seen", "d2s"), ("seen", "g2s"), ("unseen", "d2s"), ("unseen", "g2s")]
     assert dm.val_loader_names == ["seen/d2s", "seen/g2s"]
     assert dm.test_loader_names == ["seen/d2s", "seen/g2s", "unseen/d2s", "unseen/g2s"]
     loaders = dm.test_dataloader()
     assert len(loaders) == len(dm.test_loader_names)
-    for name, loader in zip(dm.test_loader_names, loaders):
+    for name, info, loader in zip(dm.test_loader_names, dm.eval_loaders("test"), loaders):
+        assert info.name == name
         batch = next(iter(loader))
         assert "prompt_type" not in batch
         assert set(batch["setup"]) == {name.split("/")[1]}
@@ -44,7 +56,9 @@ def test_loader_names_and_eval_batches(folder):
                 assert batch[key].dtype == dtype, key
         assert batch["query_image"].shape[1:] == (3, 56, 56) and batch["prompt_mask"].shape[1:] == (1, 56, 56)
         assert set(batch["meta"]) == set(META_KEYS)
-        assert dm.loader_prompt_types[name] == PROMPT_TYPES
+        assert info.prompt_types == PROMPT_TYPES
+    with pytest.raises(ValueError, match="stage must be one of"):
+        dm.eval_loaders("val")
 
 
 def test_training_mix_weights_drop_last_and_prompt_types(folder):
@@ -119,13 +133,14 @@ def test_box_prompt_clamp_follows_official_rule():
 
 def test_mean_train_box(folder):
     dm = _dm(folder, seed=3)
-    mean = dm.mean_train_box()
+    mean = mean_target_box(dm.baseline_dataset(), seed=dm.seed)  # read for its geometry only
     assert mean.shape == (4,) and ((mean > 0) & (mean < 1)).all()
     dm.setup("fit")
     generator = torch.Generator().manual_seed(3)
     ds = dm.train_dataset
     expected = torch.stack([ds.target_box(i, generator) for i in range(len(ds))]).mean(0)
     torch.testing.assert_close(mean, expected)
+    assert torch.equal(mean_target_box(dm.baseline_dataset(), seed=3), mean)  # the built training dataset
     # box sizes do not depend on the random window: their mean is the mean record size / crop
     widths = torch.tensor([r.sate_bbox[2] / 112 for r in ds.records], dtype=torch.float32)
     assert mean[2].item() == pytest.approx(widths.mean().item(), abs=1e-5)
@@ -137,8 +152,9 @@ def test_prepare_data_calls_synthcity(folder, monkeypatch):
     settings = {"seed": 1, "raw_size": 280}
     dm = _dm(folder, synthcity=settings, raw_satellite_size=None)
     dm.prepare_data()
-    assert calls == [(folder, settings)]
+    assert calls == [(folder, SynthCitySettings.from_any(settings))]  # typed settings handed to the generator
     assert dm.raw_satellite_size == 280
+    assert _dm(folder, synthcity=SynthCitySettings.from_any(settings)).synthcity == dm.synthcity
     _dm(folder).prepare_data()  # no settings: nothing generated
     assert len(calls) == 1
 
@@ -156,24 +172,25 @@ def test_triplet_loader(folder, tmp_path):
     path = write_triplets(tmp_path / "uni", count=3)
     dm = _dm(folder, triplets={"unseen": path}, triplet_root=path.parent)
     assert dm.test_loader_names[-1] == "unseen/g2d"
-    assert dm.loader_prompt_types["unseen/g2d"] == ("point",)
+    assert dm.eval_loaders("test")[-1] == EvalLoader("unseen/g2d", "unseen", "g2d", ("point",))
     batch = next(iter(dm.test_dataloader()[-1]))
     assert batch["setup"] == ["g2d"] * 2 and "prompt_type" not in batch
 
 
 def test_cvogl_loaders_and_no_baseline_without_training_split(tmp_path):
-    from gageo.data.fixtures import write_cvogl_folder
+    from helpers.datasets import write_cvogl_folder
 
     root = write_cvogl_folder(tmp_path / "CVOGL", seg_root=tmp_path / "CVOGL-Seg", drone_records=2)
     dm = GeoLocDataModule(
         root, image_size=48, batch_size=2, test_splits={}, cvogl={"subsets": ["CVOGL_SVI", "CVOGL_DroneAerial"]}
     )
     assert dm.test_loader_names == ["test/g2s", "test/d2s"]
-    assert dm.loader_prompt_types["test/g2s"] == ("point",)
+    assert [x.prompt_types for x in dm.eval_loaders("test")] == [("point",), ("point",)]
+    assert dm.cvogl == CVOGLSettings(subsets=("CVOGL_SVI", "CVOGL_DroneAerial"))
     batch = next(iter(dm.test_dataloader()[1]))
     assert batch["setup"] == ["d2s", "d2s"] and "prompt_mask" not in batch
     assert dm.test_dataloader()[0].dataset.mask_folder == tmp_path / "CVOGL-Seg" / "CVOGL_SVI" / "mask-satellite"
-    assert dm.mean_train_box() is None
+    assert dm.baseline_dataset() is None and mean_target_box(dm.baseline_dataset()) is None
     with pytest.raises(ValueError, match="unknown cvogl setting"):
         GeoLocDataModule(root, test_splits={}, cvogl={"subset": ["CVOGL_SVI"]}).setup("test")
 
@@ -195,9 +212,9 @@ def test_hydra_instantiates_the_data_configs(tmp_path, name):
     assert dm.root == tmp_path / name and dm.image_size == cfg.data.image_size
     assert dm.test_splits == dict(cfg.data.test_splits)
     # official recipe: train / val read like CrossViewDataset, the paper test like EvalDataset
-    assert (dm.train_style, dm.val_style, dm.style, dm.missing_camera) == ("crossview", "crossview", "eval", None)
+    assert (dm.train_style, dm.val_style, dm.style, dm.missing_camera) == ("official_train", "official_train", "official_test", None)
     if name == "synthcity":
-        assert dm.crop_size == cfg.data.image_size and dm.synthcity["seed"] == 0
+        assert dm.crop_size == cfg.data.image_size and dm.synthcity.seed == 0
 
 
 @pytest.mark.parametrize("length,world", [(13, 2), (12, 2), (7, 3), (2, 4), (0, 2)])
@@ -205,8 +222,6 @@ def test_eval_shard_sampler_visits_every_sample_once(length, world):
     """DDP evaluation shards: each index on exactly one rank, no padding repeats, lengths differ by <= 1;
     a DistributedSampler subclass, so Lightning keeps it instead of substituting its padding sampler."""
     from torch.utils.data.distributed import DistributedSampler
-
-    from gageo.data.datamodule import EvalShardSampler
 
     dataset = list(range(length))
     shards = [list(EvalShardSampler(dataset, num_replicas=world, rank=r)) for r in range(world)]
@@ -217,21 +232,20 @@ def test_eval_shard_sampler_visits_every_sample_once(length, world):
 
 
 def test_val_loaders_read_like_the_official_crossview_dataset(folder):
-    """val_style: the validation loaders' samples are CMALocDataset(style="crossview", crop="none") samples;
+    """val_style: the validation loaders' samples are CMALocDataset(style="official_train", crop="none") samples;
     the test loaders keep ``style`` (eval); prompt types per loader unchanged."""
     from gageo.data.cmaloc import CMALocDataset
     from gageo.data.prompts import evaluation_collate
 
-    dm = _dm(folder, val_style="crossview")
-    assert (dm.style, dm.val_style, dm.train_style) == ("eval", "crossview", "eval")
+    dm = _dm(folder, val_style="official_train")
+    assert (dm.style, dm.val_style, dm.train_style) == ("official_test", "official_train", "official_test")
     kwargs = dict(image_size=56, crop_size=112, raw_satellite_size=280)
-    reference = CMALocDataset(folder, split="val", style="crossview", crop="none", **kwargs)
+    reference = CMALocDataset(folder, split="val", style="official_train", crop="none", **kwargs)
     assert any(r.camera_position is None for r in reference.records)  # the default-centre case is covered
     names = dm.val_loader_names
     assert names == ["seen/d2s", "seen/g2s"]
     for name, loader in zip(names, dm.val_dataloader()):
-        assert dm.loader_prompt_types[name] == PROMPT_TYPES
-        assert loader.dataset.dataset.style == "crossview" and loader.dataset.dataset.crop == "none"
+        assert loader.dataset.dataset.style == "official_train" and loader.dataset.dataset.crop == "none"
         got = [b for b in loader]
         expected = evaluation_collate([reference[i] for i in loader.dataset.indices])
         assert sum(len(b["setup"]) for b in got) == len(expected["setup"])
@@ -241,15 +255,15 @@ def test_val_loaders_read_like_the_official_crossview_dataset(folder):
         assert [s for b in got for s in b["setup"]] == expected["setup"] == [name.split("/")[1]] * len(expected["setup"])
         assert bool(expected["has_pose"].all())  # official: a missing camera is the supervised default centre
     test = dm.test_dataloader()
-    assert all(loader.dataset.dataset.style == "eval" for loader in test)
-    assert all(dm.loader_prompt_types[name] == PROMPT_TYPES for name in dm.test_loader_names)
+    assert all(loader.dataset.dataset.style == "official_test" for loader in test)
+    assert all(x.prompt_types == PROMPT_TYPES for x in dm.eval_loaders("test"))
     # default (no val_style): validation follows style, as before
-    assert _dm(folder).val_dataloader()[0].dataset.dataset.style == "eval"
+    assert _dm(folder).val_dataloader()[0].dataset.dataset.style == "official_test"
 
 
 @pytest.mark.parametrize("mode,has_pose", [(None, True), ("default_centre", True), ("unsupervised", False)])
 def test_missing_camera_is_passed_to_the_datasets(folder, mode, has_pose):
-    dm = _dm(folder, val_style="crossview", train_style="crossview", missing_camera=mode)
+    dm = _dm(folder, val_style="official_train", train_style="official_train", missing_camera=mode)
     dm.setup("fit")
     resolved = mode or "default_centre"
     assert dm.train_dataset.missing_camera == resolved
@@ -259,3 +273,42 @@ def test_missing_camera_is_passed_to_the_datasets(folder, mode, has_pose):
     assert missing and all(bool(datasets[0][i]["has_pose"]) == has_pose for i in missing)
     # test loaders: eval style; None keeps its official "unsupervised"
     assert {loader.dataset.dataset.missing_camera for loader in dm.test_dataloader()} == {mode or "unsupervised"}
+
+
+def test_train_dataloader_is_the_resumable_loader(folder):
+    """``train_dataloader()`` itself: epoch-pinned order, index-level skip of the batches already done,
+    per-sample seeds; without a trainer each iterator is the sampler's next epoch."""
+    dm = _dm(folder, batch_size=2, prompt_draw="batch")
+    loader = dm.train_dataloader()
+    assert isinstance(loader, ResumableDataLoader) and loader.progress() is None  # no trainer attached
+
+    def ids(batches):
+        return [tuple(b["meta"]["index"]) for b in batches]
+
+    sampler = MixedSetupSampler({s: dm.train_dataset.indices_of_setup(s) for s in dm.setups},
+                                {s: len(dm.train_dataset.indices_of_setup(s)) for s in dm.setups}, seed=dm.seed)
+    orders = [list(sampler), list(sampler)]  # epochs 0 and 1
+    expected = [[tuple(dm.train_dataset.records[i].index for i in o[k:k + 2]) for k in range(0, len(o) - 1, 2)]
+                for o in orders]
+    first, second = ids(loader), ids(loader)
+    assert [first, second] == expected and dm.state_dict() == {"sampler_epoch": 2}
+    loader.progress = lambda: (1, 2)  # a trainer restarting epoch 1 after 2 batches
+    resumed = list(loader)
+    assert ids(resumed) == expected[1][2:] and loader.iterated_at == (1, 2)
+    # each sample under its own seed of (seed, epoch, index): the same crop whatever ran before
+    torch.manual_seed(123)
+    loader.progress = lambda: (1, 0)
+    assert torch.equal(list(loader)[2]["reference_image"], resumed[0]["reference_image"])
+    assert sample_seed(0, 1, 5) != sample_seed(0, 2, 5)
+    plain = _dm(folder, resumable=False).train_dataloader()
+    assert type(plain) is torch.utils.data.DataLoader and plain.sampler is not None
+
+
+def test_cvogl_settings_are_parsed_once():
+    assert CVOGLSettings.from_any(None) is None
+    settings = CVOGLSettings.from_any({"subsets": ["CVOGL_SVI"], "splits": ["val", "test"], "fov_deg": 60})
+    assert settings == CVOGLSettings(subsets=("CVOGL_SVI",), splits=("val", "test"), fov_deg=60.0)
+    assert CVOGLSettings.from_any(settings) is settings
+    assert CVOGLSettings.from_any({"subsets": []}).subsets == ()  # explicitly none
+    with pytest.raises(ValueError, match=r"unknown cvogl setting\(s\) \['subset'\]"):
+        CVOGLSettings.from_any({"subset": ["CVOGL_SVI"]})

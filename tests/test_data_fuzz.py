@@ -42,9 +42,9 @@ import torch
 from PIL import Image
 
 from gageo.data.cmaloc import SPLIT_FILES, CMALocDataset
-from gageo.data.fixtures import rle_of, write_cmaloc_folder
 from gageo.data.transforms import DataError
 from gageo.data.validation import DataValidationError
+from helpers.datasets import rle_of, write_cmaloc_folder
 
 MUTATIONS = int(os.environ.get("GAGEO_FUZZ_MUTATIONS", "2500"))
 SEED = int(os.environ.get("GAGEO_FUZZ_SEED", "0"))
@@ -271,7 +271,7 @@ def check_sample(sample: dict, style: str) -> None:
     assert (target >= 0).all() and (target <= 1).all() and (target[2:] > 0).all(), f"target_box {target}"
     camera = sample["camera_position"]
     assert camera.shape == (2,)
-    if style == "eval":
+    if style == "official_test":
         assert (camera >= 0).all() and (camera <= 1).all(), f"camera {camera}"
     else:
         assert camera.abs().max() < 1e4, f"camera {camera}"
@@ -334,7 +334,7 @@ def _run_one(rng: random.Random, folder: Path, originals: dict[str, list], names
         if rng.random() < 0.05:  # clean records, only an image damaged, or nothing at all
             records = copy.deepcopy(originals[split])
     json_file.write_text(text if text is not None else json.dumps(records), encoding="utf-8", errors="surrogateescape")
-    style = rng.choice(["eval", "crossview"])
+    style = rng.choice(["official_test", "official_train"])
     options = dict(
         split=split, image_size=SIZE, style=style, image_check=rng.choice(["header", "decode", "none"]),
         image_check_cache=False, image_check_threads=1, on_bad_record=rng.choice(["raise", "skip"]),

@@ -15,9 +15,9 @@ import pytest
 
 from gageo.data.cmaloc import CMALOC_FIELDS, CMALocDataset
 from gageo.data.datamodule import GeoLocDataModule
-from gageo.data.fixtures import write_cmaloc_folder, write_triplets
 from gageo.data.transforms import DataError
 from gageo.data.validation import DataValidationError
+from helpers.datasets import write_cmaloc_folder, write_triplets
 
 CONF_DATA = Path(__file__).resolve().parents[1] / "conf" / "data"
 DATA_CONFIGS = sorted(p.stem for p in CONF_DATA.glob("*.yaml"))
@@ -68,7 +68,7 @@ def test_data_configs_declare_the_reliability_keys_with_their_values(name):
 
 @pytest.mark.parametrize("name", DATA_CONFIGS)
 def test_on_bad_record_skip_overrides_without_plus(name, tmp_path):
-    from gageo.utils.config import compose_config
+    from gageo.config import compose_config
 
     cfg = compose_config("train", [f"data={name}", "data.on_bad_record=skip", "data.unknown_fields=error",
                                    "data.require_validation=false"], output_dir=tmp_path)
@@ -222,7 +222,7 @@ def test_unknown_field_is_warned_once_per_file_with_the_nearest_known_name(folde
     _write(folder, "val_all.json", val)
     with caplog.at_level(logging.WARNING, logger="gageo.data.validation"):
         ds = CMALocDataset(folder, split="val", image_size=56)
-        CMALocDataset(folder, split="val", image_size=56, style="crossview")  # same file again: no second line
+        CMALocDataset(folder, split="val", image_size=56, style="official_train")  # same file again: no second line
     assert len(ds) == 4  # warn mode: the records are read, the unknown keys ignored
     lines = [r.getMessage() for r in caplog.records if "unknown" in r.getMessage()]
     assert len(lines) == 1, lines
@@ -285,7 +285,7 @@ def test_data_checker_command_lists_unknown_fields_and_bad_records(tmp_path, cap
     import shutil
 
     from gageo.data.__main__ import main as check_data
-    from gageo.utils.testing import tiny_dataset
+    from helpers.tiny import tiny_dataset
 
     root = tmp_path / "data"
     shutil.copytree(tiny_dataset(tmp_path / "clean"), root)

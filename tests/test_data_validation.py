@@ -16,9 +16,9 @@ import torch
 
 from gageo.data.cmaloc import CMALocDataset
 from gageo.data.datamodule import GeoLocDataModule
-from gageo.data.fixtures import rle_of, write_cmaloc_folder
 from gageo.data.transforms import DataError
 from gageo.data.validation import DataValidationError
+from helpers.datasets import rle_of, write_cmaloc_folder
 
 
 @pytest.fixture(scope="module")
@@ -171,7 +171,7 @@ def test_rotation_defaults_and_legacy_yaw(folder):
     _edit(folder, "val_all.json", 0, relative_yaw=_DELETE)
     _edit(folder, "val_all.json", 1, relative_yaw=_DELETE, rotation=-35.0, relative_pitch=_DELETE)
     # the training defaults (CrossViewDataset); the eval style's own rules: test_data_cmaloc.py
-    ds = CMALocDataset(folder, split="val", image_size=56, style="crossview")
+    ds = CMALocDataset(folder, split="val", image_size=56, style="official_train")
     first, second = ds[0], ds[1]
     assert not first["has_rotation"] and second["has_rotation"]
     pitch = {"d2s": 45.0, "g2s": 90.0}
@@ -212,7 +212,7 @@ def _no_image_opened(monkeypatch) -> None:
     def refuse(*args, **kwargs):
         raise AssertionError(f"an image was opened: {args[:1]}")
 
-    monkeypatch.setattr("gageo.data.validation.Image.open", refuse)
+    monkeypatch.setattr("gageo.data.validation.images.Image.open", refuse)
 
 
 def test_header_check_catches_a_cut_file_decode_catches_inner_damage(fresh):
@@ -232,7 +232,7 @@ def test_header_check_catches_a_cut_file_decode_catches_inner_damage(fresh):
         CMALocDataset(fresh, split="val", image_size=56, image_check="decode")
 
 
-@pytest.mark.parametrize("style", ["crossview", "eval"])
+@pytest.mark.parametrize("style", ["official_train", "official_test"])
 def test_damaged_png_met_at_load_time_is_a_named_error(fresh, style):
     ds = CMALocDataset(fresh, split="val", image_size=56, image_check="header", style=style)
     png = _val_images(fresh)[1]
@@ -242,7 +242,7 @@ def test_damaged_png_met_at_load_time_is_a_named_error(fresh, style):
         ds[0]
 
 
-@pytest.mark.parametrize("style", ["crossview", "eval"])
+@pytest.mark.parametrize("style", ["official_train", "official_test"])
 def test_cut_jpeg_met_at_load_time_is_a_named_error(fresh, style):
     """OpenCV (eval style) decodes a JPEG cut short with a grey fill and a printed warning only; the reader
     must refuse it as PIL (crossview style) does."""
@@ -332,7 +332,7 @@ def test_cache_write_is_atomic_and_merges(fresh, monkeypatch):
         handle.write(json.dumps(payload)[:50])  # a writer dying half-way
         raise OSError("disk full")
 
-    monkeypatch.setattr(validation.json, "dump", crash)
+    monkeypatch.setattr(validation.store.json, "dump", crash)
     store = validation.ImageCheckStore(fresh)
     store.record("urban/x.png", 1, 2, "decode", (3, 4))
     assert store.save() is None or store.path != cache_file  # not written under the root
@@ -356,8 +356,8 @@ def test_threaded_check_matches_serial_and_reports_progress(fresh, monkeypatch, 
     rec = json.loads((fresh / "json" / "val_all.json").read_text())[1]
     (fresh / "urban" / rec["city"] / "crop_sate" / rec["sat_filename"]).unlink()
     paths = _val_images(fresh)
-    monkeypatch.setattr(validation, "_BATCH", 1)
-    monkeypatch.setattr(validation, "PROGRESS_EVERY_S", 0.0)
+    monkeypatch.setattr(validation.images, "_BATCH", 1)
+    monkeypatch.setattr(validation.images, "PROGRESS_EVERY_S", 0.0)
     results = []
     for threads in (1, 3):
         cache = validation.ImageInfoCache("header", threads=threads)
@@ -386,9 +386,9 @@ def test_prepare_data_fills_the_cache_that_every_rank_setup_reads(fresh, monkeyp
     dm = GeoLocDataModule(fresh, image_size=56, batch_size=2, image_check="header")
     dm.trainer = SimpleNamespace(state=SimpleNamespace(fn=TrainerFn.FITTING))
     assert dm._image_check_splits(dm._trainer_stage()) == [("train", "header"), ("val", "header")]
-    dm.image_check = "decode"  # a test run also header-checks the training split, for mean_train_box()
-    assert dm._image_check_splits("test") == [("test", "decode"), ("unseen_test", "decode"), ("train", "header")]
-    dm.image_check = "header"
+    # a test run also header-checks the training split, for the mean-box baseline (baseline_dataset())
+    decode = GeoLocDataModule(fresh, image_size=56, batch_size=2, image_check="decode")
+    assert decode._image_check_splits("test") == [("test", "decode"), ("unseen_test", "decode"), ("train", "header")]
     dm.prepare_data()  # local rank 0, before setup on every rank
     keys = set(json.loads((fresh / ".gageo_cache" / "image_check.json").read_text())["folders"])
     assert any(k.endswith("/sate") for k in keys) and any(k.endswith("/crop_sate") for k in keys)
@@ -423,7 +423,7 @@ def test_malformed_rle_counts_are_caught_without_decoding(folder):
 
 
 def test_rle_run_lengths_match_the_masks():
-    from gageo.data.validation import _string_runs, rle_problem
+    from gageo.data.validation.records import _string_runs, rle_problem
 
     rng = np.random.default_rng(0)
     for t in range(60):

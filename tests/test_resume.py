@@ -15,10 +15,10 @@ import pytest
 import torch
 from lightning.pytorch import Callback
 
+from gageo.config import compose_config
 from gageo.engine.checkpoint_io import AtomicCheckpointIO
 from gageo.engine.run import train
-from gageo.utils.config import compose_config
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS_PER_EPOCH = 5

@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from gageo.engine.run import finished_attempt
+from gageo.engine.jobs import finished_attempt
 from gageo.engine.validation import ConfigError
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src")}

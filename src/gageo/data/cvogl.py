@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -178,6 +180,49 @@ class CVOGLRecord:
     bbox: np.ndarray  # xyxy, bbox_reference_size pixels
     class_name: str
     mask_file: Path | None
+
+
+@dataclass(frozen=True)
+class CVOGLSettings:
+    """The zero-shot CVOGL loaders a data module adds to its test loaders (``data.cvogl``): every
+    (subset, split) of ``subsets`` x ``splits``, read from ``root`` (None: the data module's root), with
+    CVOGL-Seg masks from ``seg_root`` (None: the sibling ``CVOGL-Seg`` folder when it exists, else filled
+    boxes), pinhole views of ``fov_deg``; ``trust_pickle`` as in ``CVOGLDataset``."""
+
+    subsets: tuple[str, ...] = tuple(SUBSETS)
+    splits: tuple[str, ...] = ("test",)
+    root: Path | None = None
+    seg_root: Path | None = None
+    fov_deg: float = 90.0
+    trust_pickle: bool = False
+
+    @classmethod
+    def from_any(cls, settings: CVOGLSettings | Mapping[str, Any] | None) -> CVOGLSettings | None:
+        """Settings from a mapping (the free-form ``data.cvogl`` node; unknown keys are an error), a
+        settings object (returned as is) or None (no CVOGL loaders)."""
+        if settings is None or isinstance(settings, cls):
+            return settings
+        known = sorted(f.name for f in fields(cls))
+        unknown = sorted(set(settings) - set(known))
+        if unknown:
+            raise ValueError(f"unknown cvogl setting(s) {unknown}; known: {known}")
+        get = settings.get
+        return cls(
+            subsets=tuple(SUBSETS) if get("subsets") is None else tuple(get("subsets")),
+            splits=("test",) if get("splits") is None else tuple(get("splits")),
+            root=Path(get("root")) if get("root") else None,
+            seg_root=Path(get("seg_root")) if get("seg_root") is not None else None,
+            fov_deg=float(get("fov_deg", 90.0)),
+            trust_pickle=bool(get("trust_pickle", False)),
+        )
+
+    def roots(self, default_root: str | Path) -> tuple[Path, Path | None]:
+        """(CVOGL folder, CVOGL-Seg folder or None) with the defaults resolved against ``default_root``."""
+        root = Path(self.root or default_root)
+        seg_root = self.seg_root
+        if seg_root is None and (root.parent / "CVOGL-Seg").is_dir():
+            seg_root = root.parent / "CVOGL-Seg"
+        return root, seg_root
 
 
 class CVOGLDataset(Dataset):

@@ -21,9 +21,10 @@ from typing import Literal, TypedDict
 
 import torch
 
+from gageo.constants import PROMPT_TYPES
+
 Setup = Literal["d2s", "g2s", "g2d"]
 PromptType = Literal["point", "box", "mask"]
-PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
 SETUPS: tuple[str, ...] = ("d2s", "g2s", "g2d")
 
 # name -> (shape for a batch, dtype, meaning). Shapes use B and S; `None` dtype = python objects.

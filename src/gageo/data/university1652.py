@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from gageo.data.cmaloc import load_json_records
+from gageo.data.cmaloc_records import load_json_records
 from gageo.data.transforms import (
     clip_xywh_to_cxcywh,
     decode_rle,

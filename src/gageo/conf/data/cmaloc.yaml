@@ -9,12 +9,13 @@ num_workers: 8
 prefetch_factor: 4
 setups: [d2s, g2s]
 train_samples_per_epoch: null
-# loader styles (gageo.data.cmaloc): test = the paper-test EvalDataset; train / val = CrossViewDataset
-style: eval
-train_style: crossview
-val_style: crossview
-# record without camera_position: null = per style (crossview: supervised raw-satellite centre,
-# eval: unsupervised) | default_centre | unsupervised
+# loader styles (gageo.data.cmaloc): the arithmetic of the official test loader (EvalDataset) or of its
+# training / validation loader (CrossViewDataset)
+style: official_test
+train_style: official_train
+val_style: official_train
+# record without camera_position: null = per style (official_train: supervised raw-satellite centre,
+# official_test: unsupervised) | default_centre | unsupervised
 missing_camera: null
 raw_satellite_size: 1280
 # a record that fails validation (missing / broken image, bad RLE, NaN, box outside, ...): raise (stop at
