@@ -51,8 +51,9 @@ def render_cases(size: int) -> list[dict]:
     import numpy as np
 
     from gageo.synthcity import SynthCitySettings
-    from gageo.synthcity.generate import city_context, clear_city_cache, drone_cameras, ground_cameras
+    from gageo.synthcity.context import city_context, clear_city_cache
     from gageo.synthcity.render import render_pinhole, render_satellite
+    from gageo.synthcity.units import drone_cameras, ground_cameras
 
     settings = SynthCitySettings(query_size=size, crop_size=size, raw_size=int(round(size * 1280 / 518)))
     t_city = time_call(lambda: (clear_city_cache(), city_context(settings, 0)), repeats=1, warmup=0)["min_s"]

@@ -90,4 +90,4 @@ def test_synthcity_records_and_triplets_have_no_unknown_fields(datamodule, caplo
     assert "unknown" not in caplog.text
     report = datamodule.data_report()
     assert report == {"skipped": {}, "skipped_records": {}, "unknown_fields": {}}
-    assert len(datamodule._datasets) >= 5  # train, seen / unseen test, two triplet files
+    assert len(datamodule.builder.datasets) >= 5  # train, seen / unseen test, two triplet files

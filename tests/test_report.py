@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from gageo.engine.report import NoFinishedRuns, find_runs, write_report
 from gageo.engine.tables import write_tables
+from gageo.metrics.sweep_report import NoFinishedRuns, find_runs, write_report
 from report import main as report_main
 
 METRICS = {"macc": 0.4, "acc50": 0.6, "acc75": 0.3, "mask_miou": 0.5, "mdice": 0.6, "aae": 10.0, "me": 2.0,

@@ -2,7 +2,7 @@
 the paper's tables and the ablation figure.
 
 Writes detection / segmentation / ablation (/ per-seed mean ± std / zero-shot) tables as Markdown, CSV and
-LaTeX, and ``ablation.png``, into ``<folder>/report/`` (see ``gageo.engine.report``). Failed or unfinished
+LaTeX, and ``ablation.png``, into ``<folder>/report/`` (see ``gageo.metrics.sweep_report``). Failed or unfinished
 jobs are marked, not dropped; exits with status 2 and a message when the folder holds no finished run.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from gageo.engine.report import NoFinishedRuns, find_runs, write_report
+from gageo.metrics.sweep_report import NoFinishedRuns, find_runs, write_report
 
 
 def main(argv: list[str] | None = None) -> int:

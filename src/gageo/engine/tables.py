@@ -1,7 +1,8 @@
 """Results tables of a test / eval run: ``GAGeoLitModule.test_rows`` (one per model x split x setup x
 prompt) turned into ``gageo.metrics.results.ResultsTable`` and written as ``results.{md,csv,json}``. What
 the data left out (records skipped by ``data.on_bad_record=skip``, unknown record fields) heads the
-Markdown and is stored under ``data`` in the JSON, so a table never hides that it was computed on less."""
+Markdown and is stored under ``data`` in the JSON, so a table never hides that it was computed on less.
+The sweep report that reads these files back is ``gageo.metrics.sweep_report``."""
 
 from __future__ import annotations
 
@@ -10,16 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from gageo.metrics.results import ResultsTable
-
-RESULTS_STEM = "results"
-
-
-def results_table(rows: Sequence[dict[str, Any]]) -> ResultsTable:
-    table = ResultsTable()
-    for r in rows:
-        table.add(r["metrics"], model=r["model"], split=r["split"], setup=r["setup"], prompt=r["prompt"])
-    return table
+from gageo.metrics.results import RESULTS_STEM, ResultsTable
 
 
 def data_notes(data_report: Mapping[str, Any] | None) -> list[str]:
@@ -44,7 +36,7 @@ def write_tables(rows: Sequence[dict[str, Any]], out_dir: str | Path, title: str
                  show: bool = True, data_report: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Write Markdown (paper layouts), CSV (long) and JSON (every metric) into ``out_dir``; print them."""
     out_dir = Path(out_dir)
-    table = results_table(rows)
+    table = ResultsTable.from_rows(rows)
     paths = {kind: out_dir / f"{RESULTS_STEM}.{kind}" for kind in ("md", "csv", "json")}
     header = f"# {title}\n\n" if title else ""
     notes = data_notes(data_report)

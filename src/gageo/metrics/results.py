@@ -5,7 +5,9 @@ the setups side by side: detection = mAcc / Acc@75 / Acc@50, segmentation = mIoU
 plus the pose columns (rotation error in degrees, position error in pixels). ``model`` lets an
 evaluation print a baseline (e.g. the mean training box) beside the network. Output formats: a rich
 ``Table``, Markdown (the paper's wide layout), CSV (one row per key, long format) and JSON (every metric,
-readable back with ``ResultsTable.from_json``). Ratios are shown in percent, as in the paper.
+readable back with ``ResultsTable.from_json``). Ratios are shown in percent, as in the paper. The cell
+formatting, setup ordering, side-by-side spreading and Markdown / CSV writers are module functions shared
+with the sweep report (``gageo.metrics.sweep_report``), as are the names of a run folder's files.
 """
 
 from __future__ import annotations
@@ -14,9 +16,15 @@ import csv
 import io
 import json
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+# the files of a run folder: written by gageo.engine.run / gageo.engine.tables, read by the sweep report
+STATUS_FILE = "status.json"
+RESULTS_STEM = "results"   # results.{md,csv,json}
+RESULTS_FILE = f"{RESULTS_STEM}.json"
 
 # layout -> (metric key, column title, ratio shown in percent, decimals)
 LAYOUTS: dict[str, tuple[tuple[str, str, bool, int], ...]] = {
@@ -30,6 +38,7 @@ PAPER_TABLES = ("detection", "segmentation", "pose")
 SETUP_TITLES = {"d2s": "D→S", "g2s": "G→S", "g2d": "G→D"}
 SETUP_ORDER = ("d2s", "g2s", "g2d")
 KEY_FIELDS = ("model", "split", "setup", "prompt")
+Column = tuple[str, str, bool, int]   # (metric key, column title, ratio shown in percent, decimals)
 
 
 @dataclass
@@ -47,11 +56,60 @@ class ResultRow:
         return (self.model, self.split, self.setup, self.prompt)
 
 
-def _format(value, percent: bool, decimals: int) -> str:
+# ---------------------------------------------------------------------- rendering shared with the sweep report
+def format_value(value: Any, percent: bool, decimals: int = 2) -> str:
+    """One table cell: ``–`` for a missing or NaN value, else the value (x 100 when ``percent``)."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
     value = float(value) * (100.0 if percent else 1.0)
     return f"{value:.{decimals}f}"
+
+
+def order_setups(present: Iterable[str]) -> list[str]:
+    """The setups in the paper's order (D->S, G->S, G->D), any other after them, sorted."""
+    present = set(present)
+    return [s for s in SETUP_ORDER if s in present] + sorted(present - set(SETUP_ORDER))
+
+
+def setup_header(setups: Sequence[str], columns: Sequence[Column]) -> list[str]:
+    """Column titles of the setups side by side: ``D→S mAcc``, ``D→S Acc@75``, ..., ``G→S mAcc``, ..."""
+    return [f"{SETUP_TITLES.get(setup, setup)} {column[1]}" for setup in setups for column in columns]
+
+
+def put_metrics(line: list[str], offset: int, columns: Sequence[Column], metrics: Mapping[str, Any],
+                prefix: str = "") -> None:
+    """Write the formatted ``columns`` of ``metrics`` into ``line`` from position ``offset`` on."""
+    for i, (key, _, percent, decimals) in enumerate(columns):
+        line[offset + i] = format_value(metrics.get(prefix + key), percent, decimals)
+
+
+def spread_setups(entries: Iterable[tuple[Sequence[str], str, Mapping[str, Any]]], setups: Sequence[str],
+                  columns: Sequence[Column], prefix: str = "") -> list[list[str]]:
+    """Entries (leading cells, setup, metrics) as lines, one per distinct leading cells in first-seen
+    order: the leading cells, then the ``columns`` of every setup of ``setups`` side by side (``–`` where
+    no entry has that setup). ``prefix`` selects grouped metrics (``"size/small/"``)."""
+    lines: dict[tuple[str, ...], list[str]] = {}
+    for lead, setup, metrics in entries:
+        line = lines.setdefault(tuple(lead), [*lead] + ["–"] * (len(setups) * len(columns)))
+        put_metrics(line, len(lead) + setups.index(setup) * len(columns), columns, metrics, prefix)
+    return list(lines.values())
+
+
+def markdown_table(header: Sequence[Any], lines: Sequence[Sequence[Any]], right_from: int | None = None) -> str:
+    """A Markdown table; columns from ``right_from`` on are right-aligned (None: no alignment marks)."""
+    align = ["---:" if right_from is not None and i >= right_from else "---" for i in range(len(header))]
+    out = ["| " + " | ".join(str(x) for x in header) + " |", "|" + "|".join(align) + "|"]
+    out += ["| " + " | ".join(str(x) for x in line) + " |" for line in lines]
+    return "\n".join(out) + "\n"
+
+
+def csv_text(header: Sequence[Any], lines: Iterable[Sequence[Any]]) -> str:
+    """CSV (``\\n`` line ends) of a header and its lines."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(lines)
+    return buffer.getvalue()
 
 
 class ResultsTable:
@@ -88,8 +146,7 @@ class ResultsTable:
         return self._rows[(model, split, setup, prompt)].metrics
 
     def _setups(self) -> list[str]:
-        present = {row.setup for row in self._rows.values()}
-        return [s for s in SETUP_ORDER if s in present] + sorted(present - set(SETUP_ORDER))
+        return order_setups(row.setup for row in self._rows.values())
 
     @staticmethod
     def _columns(layout: str) -> tuple[tuple[str, str, bool, int], ...]:
@@ -104,17 +161,9 @@ class ResultsTable:
         ``group`` selects grouped metrics (e.g. ``"size/small"``) instead of the overall ones.
         """
         columns, setups = self._columns(layout), self._setups()
-        prefix = f"{group}/" if group else ""
-        header = ["model", "split", "prompt"] + [
-            f"{SETUP_TITLES.get(setup, setup)} {title}" for setup in setups for _, title, _, _ in columns]
-        lines: dict[tuple[str, str, str], list[str]] = {}
-        for row in self._rows.values():
-            line = lines.setdefault((row.model, row.split, row.prompt),
-                                    [row.model, row.split, row.prompt] + ["–"] * (len(header) - 3))
-            offset = 3 + setups.index(row.setup) * len(columns)
-            for i, (key, _, percent, decimals) in enumerate(columns):
-                line[offset + i] = _format(row.metrics.get(prefix + key), percent, decimals)
-        return header, list(lines.values())
+        header = ["model", "split", "prompt"] + setup_header(setups, columns)
+        entries = (((row.model, row.split, row.prompt), row.setup, row.metrics) for row in self._rows.values())
+        return header, spread_setups(entries, setups, columns, prefix=f"{group}/" if group else "")
 
     def to_markdown(self, layout: str | None = None, group: str | None = None) -> str:
         """Markdown of one layout, or (``layout=None``) the detection, segmentation and pose tables in turn."""
@@ -122,9 +171,7 @@ class ResultsTable:
             return "\n".join(f"### {name.capitalize()}\n\n" + self.to_markdown(name, group)
                              for name in PAPER_TABLES)
         header, lines = self.wide(layout, group)
-        out = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * 3 + ["---:"] * (len(header) - 3)) + "|"]
-        out += ["| " + " | ".join(line) + " |" for line in lines]
-        return "\n".join(out) + "\n"
+        return markdown_table(header, lines, right_from=3)
 
     def to_rich(self, layout: str = "all", group: str | None = None, title: str | None = None):
         """A ``rich.table.Table`` of the wide layout (print it with ``rich.print``)."""
@@ -155,12 +202,8 @@ class ResultsTable:
             names = sorted({name for row in self._rows.values() for name in row.metrics})
         else:
             names = [key for key, _, _, _ in self._columns(layout)] + ["count"]
-        buffer = io.StringIO()
-        writer = csv.writer(buffer, lineterminator="\n")
-        writer.writerow([*KEY_FIELDS, *names])
-        for row in self._rows.values():
-            writer.writerow([*row.key, *(row.metrics.get(name, "") for name in names)])
-        text = buffer.getvalue()
+        text = csv_text([*KEY_FIELDS, *names],
+                        ([*row.key, *(row.metrics.get(name, "") for name in names)] for row in self._rows.values()))
         if path is not None:
             Path(path).write_text(text, encoding="utf-8")
         return text
@@ -178,17 +221,25 @@ class ResultsTable:
         return text
 
     @classmethod
+    def from_rows(cls, rows: Iterable[Mapping[str, Any]]) -> ResultsTable:
+        """A table of plain rows ``{"model", "split", "setup", "prompt", "metrics"}`` (``test_rows``)."""
+        table = cls()
+        for row in rows:
+            table.add(row["metrics"], **{k: row[k] for k in KEY_FIELDS})
+        return table
+
+    @classmethod
     def from_json(cls, source: str | Path) -> ResultsTable:
         """Read a table written by ``to_json`` (a path or the JSON text itself)."""
         text = str(source)
         if not text.lstrip().startswith("{"):
             text = Path(source).read_text(encoding="utf-8")
-        payload = json.loads(text)
-        table = cls()
-        for index, entry in enumerate(payload.get("rows", [])):
-            missing = [k for k in (*KEY_FIELDS, "metrics") if k not in entry]
-            if missing:
-                raise ValueError(f"results JSON row {index} lacks {missing}")
-            metrics = {k: (float("nan") if v is None else v) for k, v in entry["metrics"].items()}
-            table.add(metrics, **{k: entry[k] for k in KEY_FIELDS})
-        return table
+
+        def rows():   # checked one at a time, as they are added
+            for index, entry in enumerate(json.loads(text).get("rows", [])):
+                missing = [k for k in (*KEY_FIELDS, "metrics") if k not in entry]
+                if missing:
+                    raise ValueError(f"results JSON row {index} lacks {missing}")
+                yield {**entry, "metrics": {k: (float("nan") if v is None else v) for k, v in entry["metrics"].items()}}
+
+        return cls.from_rows(rows())

@@ -127,14 +127,15 @@ def geo_records(meta: Iterable[Mapping[str, Any]], records: Iterable[Mapping[str
 
 
 def _city_indices(settings: Any) -> dict[str, int]:
-    from gageo.synthcity.generate import city_names
+    from gageo.synthcity.context import city_names
 
     return {name: i for i, (name, _, _) in enumerate(city_names(settings))}
 
 
 def write_geo_records(root: str | os.PathLike, settings: Any) -> None:
     """``geo/<split>.json`` for every split and ``geo/geo.json``, from ``json/`` and ``meta/`` of ``root``."""
-    from gageo.synthcity.generate import SPLIT_FILES, city_names
+    from gageo.synthcity.context import city_names
+    from gageo.synthcity.generate import SPLIT_FILES
 
     root = Path(root)
     out = geo_dir(root)
@@ -155,7 +156,7 @@ def write_geo_records(root: str | os.PathLike, settings: Any) -> None:
 
 
 def orthophoto_paths(root: str | os.PathLike, settings: Any) -> list[Path]:
-    from gageo.synthcity.generate import city_names
+    from gageo.synthcity.context import city_names
 
     return [geo_dir(root) / f"{name}.tif" for name, _, _ in city_names(settings)]
 
@@ -166,7 +167,8 @@ def ensure_orthophotos(root: str | os.PathLike, cities: Iterable[str] | None = N
     ``cities`` limits the rebuilt orthophotos to those names (e.g. the unseen ones); the records are always
     written for every split. A folder without a complete SynthCity manifest is refused with its name.
     """
-    from gageo.synthcity.generate import city_context, city_names, read_manifest
+    from gageo.synthcity.context import city_context, city_names
+    from gageo.synthcity.generate import read_manifest
     from gageo.synthcity.settings import SynthCitySettings
 
     root = Path(root)

@@ -10,24 +10,37 @@ Outputs (``<folder>/report/``): ``detection``, ``segmentation`` (every run x spl
 side by side), ``ablation`` (one row per run: the headline metrics of the seen test with point prompts,
 plus the mean-box baseline), ``ablation_seeds`` (when a sweep point ran with several ``seed=`` values: one
 row per point, mean ± sample std over its finished seeds), ``zeroshot`` (G->D rows, when present), each as
-Markdown, CSV and LaTeX (booktabs), and ``ablation.png`` (mAcc and Acc@50 per run and setup).
+Markdown, CSV and LaTeX (booktabs), and ``ablation.png`` (mAcc and Acc@50 per run and setup). It reads
+run folders only (no engine import); cells are rendered with the helpers of ``gageo.metrics.results``.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-STATUS_FILE = "status.json"
-RESULTS_FILE = "results.json"
-ABLATION_COLUMNS = (("macc", "mAcc", True), ("acc50", "Acc@50", True), ("mask_miou", "mIoU", True),
-                    ("rot_err", "RotErr°", False), ("pos_err", "PosErr px", False))
-SETUP_TITLES = {"d2s": "D→S", "g2s": "G→S", "g2d": "G→D"}
+from gageo.metrics.results import (
+    LAYOUTS,
+    RESULTS_FILE,
+    SETUP_TITLES,
+    STATUS_FILE,
+    Column,
+    csv_text,
+    format_value,
+    markdown_table,
+    order_setups,
+    put_metrics,
+    setup_header,
+    spread_setups,
+)
+
+# (metric key, column title, percent, decimals): every report cell has 2 decimals
+ABLATION_COLUMNS: tuple[Column, ...] = (("macc", "mAcc", True, 2), ("acc50", "Acc@50", True, 2),
+                                        ("mask_miou", "mIoU", True, 2), ("rot_err", "RotErr°", False, 2),
+                                        ("pos_err", "PosErr px", False, 2))
 
 
 class NoFinishedRuns(RuntimeError):
@@ -122,22 +135,6 @@ def failure_cell(run: RunRecord, limit: int = 160) -> str:
     return f"{text} ({pointer})" if text else f"({pointer})"
 
 
-def _fmt(value: Any, percent: bool) -> str:
-    if value is None or (isinstance(value, float) and value != value):
-        return "–"
-    return f"{100 * value:.2f}" if percent else f"{value:.2f}"
-
-
-def _table(header: Sequence[str], lines: Sequence[Sequence[str]]) -> tuple[str, str]:
-    md = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    md += ["| " + " | ".join(str(x) for x in line) + " |" for line in lines]
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(lines)
-    return "\n".join(md) + "\n", buf.getvalue()
-
-
 def _latex(header: Sequence[str], lines: Sequence[Sequence[str]], caption: str) -> str:
     """A booktabs ``tabular`` of the same cells (escaped; Markdown bold and escapes undone)."""
     def cell(value: Any) -> str:
@@ -172,13 +169,13 @@ def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "po
     if all(len(g) < 2 for g in groups.values()):
         return None
     setups = _setups(runs, ("g2d",))
-    header = ["run", "seeds"] + [f"{SETUP_TITLES.get(s, s)} {t}" for s in setups for _, t, _ in ABLATION_COLUMNS]
+    header = ["run", "seeds"] + setup_header(setups, ABLATION_COLUMNS)
     lines: list[list[str]] = []
     for label, members in groups.items():
         done = [r for r in members if r.finished]
         line = [label, f"{len(done)} of {len(members)}"]
         for setup in setups:
-            for key, _, percent in ABLATION_COLUMNS:
+            for key, _, percent, _ in ABLATION_COLUMNS:
                 values = [float(row["metrics"][key]) * (100 if percent else 1) for r in done for row in r.rows
                           if row["model"] == "GAGeo" and row["split"] == split and row["setup"] == setup
                           and row["prompt"] == prompt and row["metrics"].get(key) is not None]
@@ -193,37 +190,29 @@ def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "po
 
 
 def _setups(runs: Sequence[RunRecord], exclude: Sequence[str] = ()) -> list[str]:
-    present = {row["setup"] for r in runs for row in r.rows if row["setup"] not in exclude}
-    return [s for s in ("d2s", "g2s", "g2d") if s in present] + sorted(present - {"d2s", "g2s", "g2d"})
+    return order_setups(row["setup"] for r in runs for row in r.rows if row["setup"] not in exclude)
 
 
-def layout_table(runs: Sequence[RunRecord], columns: Sequence[tuple[str, str, bool]],
+def layout_table(runs: Sequence[RunRecord], columns: Sequence[Column],
                  exclude_setups: Sequence[str] = ("g2d",)) -> tuple[list[str], list[list[str]]]:
     """One line per (run, model, split, prompt), setups side by side; failed runs get a marked line."""
     setups = _setups(runs, exclude_setups)
-    header = ["run", "model", "split", "prompt"] + [f"{SETUP_TITLES.get(s, s)} {t}" for s in setups for _, t, _ in columns]
+    header = ["run", "model", "split", "prompt"] + setup_header(setups, columns)
     lines: list[list[str]] = []
     for run in runs:
         if not run.finished:
             lines.append([run.label, f"**{run.status.upper()}**", failure_cell(run), ""] + ["–"] * (len(header) - 4))
             continue
-        grouped: dict[tuple[str, str, str], list[str]] = {}
-        for row in run.rows:
-            if row["setup"] not in setups or row["split"] not in ("seen", "unseen"):
-                continue
-            line = grouped.setdefault((row["model"], row["split"], row["prompt"]),
-                                      [run.label, row["model"], row["split"], row["prompt"]] + ["–"] * (len(header) - 4))
-            offset = 4 + setups.index(row["setup"]) * len(columns)
-            for i, (key, _, percent) in enumerate(columns):
-                line[offset + i] = _fmt(row["metrics"].get(key), percent)
-        lines.extend(grouped.values())
+        entries = (((run.label, row["model"], row["split"], row["prompt"]), row["setup"], row["metrics"])
+                   for row in run.rows if row["setup"] in setups and row["split"] in ("seen", "unseen"))
+        lines.extend(spread_setups(entries, setups, columns))
     return header, lines
 
 
 def ablation_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point") -> tuple[list[str], list[list[str]]]:
     """One line per run (+ the mean-box baseline of the first finished run): headline metrics per setup."""
     setups = _setups(runs, ("g2d",))
-    header = ["run", "status"] + [f"{SETUP_TITLES.get(s, s)} {t}" for s in setups for _, t, _ in ABLATION_COLUMNS]
+    header = ["run", "status"] + setup_header(setups, ABLATION_COLUMNS)
     lines: list[list[str]] = []
     baseline: list[str] | None = None
     for run in runs:
@@ -243,9 +232,7 @@ def ablation_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str =
                 target = baseline if baseline[0] == "mean-box baseline" and run is _first_finished(runs) else None
                 if target is None:
                     continue
-            offset = 2 + setups.index(row["setup"]) * len(ABLATION_COLUMNS)
-            for i, (key, _, percent) in enumerate(ABLATION_COLUMNS):
-                target[offset + i] = _fmt(row["metrics"].get(key), percent)
+            put_metrics(target, 2 + setups.index(row["setup"]) * len(ABLATION_COLUMNS), ABLATION_COLUMNS, row["metrics"])
         lines.append(line)
     if baseline is not None:
         lines.append(baseline)
@@ -264,8 +251,8 @@ def zeroshot_table(runs: Sequence[RunRecord]) -> tuple[list[str], list[list[str]
         return None
     header = ["run", "model", "split", "setup", "prompt", "mAcc", "Acc@50", "mIoU"]
     lines = [[run.label, row["model"], row["split"], SETUP_TITLES.get(row["setup"], row["setup"]), row["prompt"],
-              _fmt(row["metrics"].get("macc"), True), _fmt(row["metrics"].get("acc50"), True),
-              _fmt(row["metrics"].get("mask_miou"), True)] for run, row in rows]
+              *(format_value(row["metrics"].get(key), True) for key in ("macc", "acc50", "mask_miou"))]
+             for run, row in rows]
     return header, lines
 
 
@@ -303,8 +290,6 @@ def ablation_figure(runs: Sequence[RunRecord], path: Path, split: str = "seen", 
 
 def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[str, Path]:
     """Write the tables and the figure for ``folder``; returns the written paths."""
-    from gageo.metrics.results import LAYOUTS
-
     runs = find_runs(folder)
     if not runs:
         raise NoFinishedRuns(f"{folder}: no run folders found (expected status.json or .hydra/ in it or its sub-folders)")
@@ -315,8 +300,8 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     tables = {
-        "detection": layout_table(runs, [(k, t, p) for k, t, p, _ in LAYOUTS["detection"]]),
-        "segmentation": layout_table(runs, [(k, t, p) for k, t, p, _ in LAYOUTS["segmentation"]]),
+        "detection": layout_table(runs, [(k, t, p, 2) for k, t, p, _ in LAYOUTS["detection"]]),
+        "segmentation": layout_table(runs, [(k, t, p, 2) for k, t, p, _ in LAYOUTS["segmentation"]]),
         "ablation": ablation_table(runs),
     }
     zeroshot = zeroshot_table(runs)
@@ -326,9 +311,9 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     if seeds is not None:
         tables["ablation_seeds"] = seeds
     for name, (header, lines) in tables.items():
-        md, text = _table(header, lines)
-        (out / f"{name}.md").write_text(f"## {name}\n\nsource: {Path(folder).resolve()}\n\n" + md)
-        (out / f"{name}.csv").write_text(text)
+        (out / f"{name}.md").write_text(f"## {name}\n\nsource: {Path(folder).resolve()}\n\n"
+                                        + markdown_table(header, lines))
+        (out / f"{name}.csv").write_text(csv_text(header, lines))
         (out / f"{name}.tex").write_text(_latex(header, lines, f"{name} ({Path(folder).name})"))
         for kind in ("md", "csv", "tex"):
             written[f"{name}.{kind}"] = out / f"{name}.{kind}"

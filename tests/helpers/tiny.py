@@ -1,5 +1,7 @@
-"""Helpers for the project's own tests and quick checks: a tiny SynthCity dataset (about 100 pairs,
-seconds to generate) and the overrides that point a composed run config at it with debug-sized limits."""
+"""Run helpers of the project's own tests: a tiny SynthCity dataset (about 100 pairs, seconds to
+generate), the overrides that point a composed run config at it with debug-sized limits, a free port for
+multi-process gloo tests, and the paper recipe shrunk to a CPU rehearsal (moved here from
+``gageo.utils.testing``: nothing in the package uses them)."""
 
 from __future__ import annotations
 
