@@ -29,7 +29,7 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
     import hydra
     import torch
 
-    from gageo.utils.config import compose_config
+    from gageo.config import compose_config
 
     # the paper-scale network and criterion, built from the same config as `scale=paper` at 224 px
     cfg = compose_config("train", ["scale=paper", f"data.image_size={image_size}",

@@ -83,7 +83,8 @@ def build_step(impl: str, batch: int = 8, image_size: int = 112, seed: int = 0, 
         net = build_gageo(size="tiny", image_size=image_size)
     net = copy.deepcopy(net).train()
     criterion_cls = LegacyGAGeoCriterion if impl == "before" else GAGeoCriterion
-    criterion = criterion_cls(supervision_layers=net.supervision_layers)
+    criterion = criterion_cls()
+    criterion.bind_network(net)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4, **({"fused": True} if impl == "after" else {}))
     data = make_batch(batch, image_size, seed)
@@ -150,11 +151,10 @@ import torch.nn.functional as F  # noqa: E402
 from scipy.optimize import linear_sum_assignment  # noqa: E402
 from torch import Tensor  # noqa: E402
 
+from gageo.box_ops import box_cxcywh_to_xyxy, box_iou_and_giou  # noqa: E402
 from gageo.engine.lit_module import GAGeoLitModule  # noqa: E402
-from gageo.losses.criterion import TERM_GROUPS, GAGeoCriterion, _flag  # noqa: E402
+from gageo.losses.criterion import GROUNDING_TERMS, GAGeoCriterion  # noqa: E402
 from gageo.losses.functional import (  # noqa: E402
-    box_cxcywh_to_xyxy,
-    box_iou_and_giou,
     heatmap_target,
     masked_mean,
     resize_target_mask,
@@ -164,6 +164,7 @@ from gageo.losses.functional import (  # noqa: E402
     validate_target_boxes,
 )
 from gageo.losses.matcher import HungarianMatcher  # noqa: E402
+from gageo.losses.stages import _flag  # noqa: E402
 
 torch = _torch
 np = _np
@@ -264,7 +265,7 @@ class LegacyGAGeoCriterion(GAGeoCriterion):
         where: str,
     ) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {}
-        grounding = [t for t in terms if TERM_GROUPS[t] == "grounding"]
+        grounding = [t for t in terms if t in GROUNDING_TERMS]
         needs_match = bool(grounding) or with_metrics
         if needs_match:
             for key in ("pred_boxes", "class_logits"):
@@ -383,17 +384,19 @@ class LegacyGAGeoCriterion(GAGeoCriterion):
         losses = self._stage(outputs, batch, self.active_terms, cache, with_metrics=True, where="outputs")
         if self.is_active("loss_contrastive") and "contrastive_loss" in outputs:
             losses["loss_contrastive"] = outputs["contrastive_loss"]
-        if self.use_deep_supervision and self.layer_weights:
-            for index, aux in enumerate(outputs.get("aux_outputs") or ()):
+        aux_outputs = list(outputs.get("aux_outputs") or ())
+        if aux_outputs:
+            for index, aux in enumerate(aux_outputs):
                 if "layer" not in aux:
                     raise KeyError(f"outputs['aux_outputs'][{index}] has no 'layer' key")
+            present = [int(aux["layer"]) for aux in aux_outputs]
+            layer_weights = self.layer_weights_for(present)
+            for index, aux in enumerate(aux_outputs):
                 layer = int(aux["layer"])
-                if layer not in self.layer_weights:
-                    continue
-                terms = self.layer_terms(layer)
+                terms = self.layer_terms(pose=self.pose_supervised(layer, present))
                 stage = self._stage(aux, batch, terms, cache, with_metrics=False,
                                     where=f"outputs['aux_outputs'][{index}] (layer {layer})")
-                weight = self.layer_weights[layer]
+                weight = layer_weights[layer]
                 for term, value in stage.items():
                     losses[f"inter_{layer}_{term}"] = weight * value
         losses["loss"] = self.total(losses, device)
@@ -429,9 +432,8 @@ class LegacyLitModule(GAGeoLitModule):
             if self._step_loss_finite:
                 self._record_nonfinite("gradient", float("nan"))
         elif self._step_loss_finite:
-            self.nonfinite_consecutive = 0
-            self._nonfinite_ids = []
-        self.log("train/nonfinite_steps", float(self.nonfinite_total), on_step=True, on_epoch=False)
+            self.nonfinite.finite_step()
+        self.log("train/nonfinite_steps", float(self.nonfinite.total), on_step=True, on_epoch=False)
 
 
 def _lit_module(impl: str, net, seed: int = 42):
@@ -446,7 +448,7 @@ def _lit_module(impl: str, net, seed: int = 42):
     # the laptop scale's optimizer (conf/scale/laptop.yaml), the fused kernel opted in after
     optimizer = {"lr_backbone": 1e-3, "lr_new_tokens": 2e-3, "lr_heads": 1e-3, "weight_decay": 1e-4,
                  "betas": (0.9, 0.999), **({"fused": True} if impl == "after" else {})}
-    return module_cls(net, criterion_cls(supervision_layers=net.supervision_layers),
+    return module_cls(net, criterion_cls(),
                       partial(GeoLocMetrics, image_size=112), optimizer=optimizer,
                       scheduler={"warmup_epochs": 0.5}, seed=seed)
 

@@ -23,7 +23,7 @@ from torch import nn
 
 from gageo.models.backbones.vggt import VGGTBackbone
 from gageo.models.backbones.worldmirror import WorldMirrorBackbone, normalize_depth_prior, pose_prior_vector
-from gageo.models.weights import load_vggt_weights, load_worldmirror_weights
+from gageo.weights import load_vggt_weights, load_worldmirror_weights
 
 
 def read_reference(vectors: Path, name: str) -> tuple[dict, dict[str, torch.Tensor], Path]:

@@ -19,7 +19,7 @@ from gageo.models.backbones.worldmirror import (
     normalize_depth_prior,
     pose_prior_vector,
 )
-from gageo.models.weights import (
+from gageo.weights import (
     VGGT_KEY_MAP,
     WORLDMIRROR_KEY_MAP,
     WeightsError,

@@ -7,8 +7,8 @@ from unittest import mock
 
 import pytest
 
+from gageo.config import compose_config
 from gageo.engine.validation import ConfigError, validate_config
-from gageo.utils.config import compose_config
 
 
 def _check(tmp_path, overrides, stage="fit"):
@@ -76,7 +76,9 @@ def test_validation_prompt_the_data_cannot_provide(tmp_path):
 
     cfg = compose_config("train", ["model.val_prompt=box"], output_dir=tmp_path)
     model = build_lit_module(cfg.model)
-    model.val_names = ["seen/d2s", "seen/g2d"]
-    model.loader_prompts = {"seen/d2s": ("point", "box", "mask"), "seen/g2d": ("point",)}
+    from gageo.data.loaders import EvalLoader
+
+    model.eval_loaders["val"] = [EvalLoader.of("seen", "d2s", ("point", "box", "mask")),
+                                 EvalLoader.of("seen", "g2d", ("point",))]
     with pytest.raises(ConfigError, match=r"model\.val_prompt='box': validation loader 'seen/g2d' only provides \['point'\]"):
         model.setup("fit")

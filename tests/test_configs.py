@@ -8,17 +8,20 @@ are composed but only instantiated where the hardware / package exists (skipped 
 from __future__ import annotations
 
 import importlib.util
+from types import SimpleNamespace
 
 import hydra
 import pytest
 import torch
 from omegaconf import OmegaConf
 
-from gageo.utils.config import CONF_DIR, compose_config, config_groups
+from gageo.config import CONF_DIR, compose_config, config_groups
 
 GROUPS = config_groups()
 # groups whose options are not selected with `group=option` on the train config
-NOT_DIRECT = {"experiment", "hydra", "hydra/launcher", "callbacks", "debug"}
+NOT_DIRECT = {"experiment", "hydra", "hydra/launcher", "callbacks", "debug", "loss_ablation"}
+# groups added with `+group=option` (not in the primary defaults)
+APPENDED = {"loss_ablation"}
 TRAIN_GROUP_OPTIONS = [(g, o) for g, opts in GROUPS.items() if g not in NOT_DIRECT for o in opts]
 EVAL_EXPERIMENTS = {"zeroshot_g2d", "zeroshot_cvogl"}
 SEARCH_EXPERIMENTS = {"search_eval"}
@@ -30,8 +33,8 @@ def _override(group: str, option: str) -> str:
 
 
 def test_groups_are_the_documented_axes():
-    for group in ("data", "model", "backbone", "size", "prompt", "task_tokens", "deep_supervision", "loss",
-                  "trainer", "callbacks", "logger", "paths", "hydra", "debug", "scale", "experiment"):
+    for group in ("data", "model", "backbone", "size", "prompt", "task_tokens", "deep_supervision",
+                  "contrastive_head", "loss", "loss_ablation", "trainer", "callbacks", "logger", "paths", "hydra", "debug", "scale", "experiment"):
         assert group in GROUPS, f"conf/{group}/ is missing"
     assert set(GROUPS["backbone"]) == {"pi3", "vggt", "worldmirror"}
     assert set(GROUPS["size"]) == {"tiny", "small", "base", "large"}
@@ -41,13 +44,16 @@ def test_groups_are_the_documented_axes():
     assert {"cpu", "gpu", "ddp", "fsdp", "deepspeed"} <= set(GROUPS["trainer"])
     assert {"fdr", "overfit", "limit"} <= set(GROUPS["debug"])
     assert {"ablation_loss", "ablation_task_tokens", "ablation_backbone", "paper"} <= set(GROUPS["experiment"])
+    assert set(GROUPS["loss"]) == {"grounding", "contrastive", "full"}
+    assert set(GROUPS["loss_ablation"]) == {"grounding", "deep_supervision", "contrastive", "full"}
 
 
 def test_experiment_not_in_primary_defaults():
-    primary = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "train.yaml"))
-    names = [next(iter(d)).split(" ")[-1] if isinstance(d, dict) else d for d in primary["defaults"]]
-    assert "experiment" not in names and "loss" in names
-    assert names.index("loss") > names.index("deep_supervision")
+    shared = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "common.yaml"))  # train.yaml and eval.yaml include it
+    names = [next(iter(d)).split(" ")[-1] if isinstance(d, dict) else d for d in shared["defaults"]]
+    for primary in ("train", "eval"):
+        assert OmegaConf.load(CONF_DIR / f"{primary}.yaml").defaults[:2] == ["_self_", "common"]
+    assert "experiment" not in names and "loss_ablation" not in names and "loss" in names
 
 
 @pytest.mark.parametrize(("group", "option"), TRAIN_GROUP_OPTIONS, ids=[f"{g}={o}" for g, o in TRAIN_GROUP_OPTIONS])
@@ -65,25 +71,29 @@ def test_axis_groups_write_into_the_model(tmp_path):
     assert cfg.model.net.size == "small"
     assert cfg.model.net.num_object_tokens == 2
     assert list(cfg.model.net.supervision_layers) == []
-    assert list(cfg.model.criterion.supervision_layers) == []  # the criterion follows the network
+    assert "supervision_layers" not in OmegaConf.to_container(cfg.model.criterion)  # the network's setting alone
     assert cfg.data.fixed_prompt_type == "box"
     assert cfg.trainer.max_epochs == 1
     on = compose_config("train", ["size=large"], output_dir=tmp_path)
-    assert list(on.model.net.supervision_layers) == list(on.model.criterion.supervision_layers) == [4, 11, 17]
-    chosen = compose_config("train", ["size=large", "model.net.supervision_layers=[2,9]"], output_dir=tmp_path)
-    assert list(chosen.model.net.supervision_layers) == list(chosen.model.criterion.supervision_layers) == [2, 9]
+    assert list(on.model.net.supervision_layers) == [4, 11, 17]
+    chosen = compose_config("train", ["size=large", "model.net.supervision_layers=[2,9]", "deep_supervision=off"],
+                            output_dir=tmp_path)  # the command line wins over any group, in any order
+    assert list(chosen.model.net.supervision_layers) == [2, 9]
+    vggt = compose_config("train", ["deep_supervision=on", "size=large", "backbone=vggt"], output_dir=tmp_path)
+    assert list(vggt.model.net.supervision_layers) == [5, 15, 23]  # the preset of this size and backbone
 
 
 @pytest.mark.parametrize("size", ["tiny", "small", "base", "large"])
 @pytest.mark.parametrize("backbone", ["pi3", "vggt", "worldmirror"])
 def test_size_configs_take_the_supervision_layers_of_the_preset(tmp_path, size, backbone):
     """The config and ``build_gageo`` agree for every size and backbone (VGGT / WorldMirror at large have 24
-    pair-layers: [5, 15, 23]); the criterion follows the network."""
+    pair-layers: [5, 15, 23]), and the criterion gets one weight per supervised layer."""
     from gageo.models.presets import preset_kwargs
 
     cfg = compose_config("train", [f"size={size}", f"backbone={backbone}"], output_dir=tmp_path)
     expected = list(preset_kwargs(size, backbone)["supervision_layers"])
-    assert list(cfg.model.net.supervision_layers) == list(cfg.model.criterion.supervision_layers) == expected
+    assert list(cfg.model.net.supervision_layers) == expected
+    assert len(cfg.model.criterion.supervision_weights) == len(expected)
     if size == "large":
         assert expected == ([4, 11, 17] if backbone == "pi3" else [5, 15, 23])
     resolved = OmegaConf.masked_copy(cfg, [key for key in cfg if key != "hydra"])
@@ -150,7 +160,7 @@ def test_experiment_composes(experiment, tmp_path):
     assert cfg.task_name == experiment
     OmegaConf.to_container(cfg, resolve=True)
     sweep = OmegaConf.select(cfg, "hydra.sweeper.params") or {}
-    expected = {"ablation_loss": ("loss", {"grounding", "deep_supervision", "contrastive", "full"}),
+    expected = {"ablation_loss": ("+loss_ablation", {"grounding", "deep_supervision", "contrastive", "full"}),
                 "ablation_task_tokens": ("task_tokens", {"obj1", "obj2", "obj4"}),
                 "ablation_backbone": ("backbone", {"pi3", "vggt", "worldmirror"})}
     if experiment in expected:
@@ -167,7 +177,7 @@ def test_hydra_folders(tmp_path):
 
 # ---------------------------------------------------------------------------- instantiation
 MODEL_AXES = [f"backbone={b}" for b in GROUPS["backbone"]] + [f"size={s}" for s in GROUPS["size"]] + \
-    [f"task_tokens={t}" for t in GROUPS["task_tokens"]] + [f"loss={x}" for x in GROUPS["loss"]] + \
+    [f"task_tokens={t}" for t in GROUPS["task_tokens"]] + [f"+loss_ablation={x}" for x in GROUPS["loss_ablation"]] + \
     [f"deep_supervision={d}" for d in GROUPS["deep_supervision"]] + ["scale=paper"]
 
 
@@ -182,9 +192,10 @@ def test_model_instantiates(override, tmp_path):
         assert net.param_groups()
         return
     torch.manual_seed(0)
-    lit = build_lit_module(cfg.model, seed=cfg.seed)
+    lit = build_lit_module(cfg.model)
     assert set(lit.net.param_groups()) <= {"backbone", "new_tokens", "heads"}
-    assert lit.uses_contrastive == bool(cfg.model.criterion.get("use_contrastive_loss", False))
+    assert lit.uses_contrastive == ("loss_contrastive" in cfg.model.criterion.terms) == cfg.model.net.contrastive
+    assert set(lit.criterion.terms) == set(cfg.model.criterion.terms)
     assert lit.metrics_factory() is not lit.metrics_factory()  # a factory: fresh metric state each call
 
 
@@ -245,19 +256,59 @@ def test_slurm_launcher_composes(tmp_path):
         _ = cfg.hydra.launcher.tasks_per_node
 
 
-def test_importing_the_engine_registers_the_preset_resolver():
-    """A launcher's worker (submitit) only imports gageo.engine.run to unpickle the task; the size presets'
-    ``${gageo_preset:...}`` must resolve there too."""
+def test_a_launchers_worker_gets_the_resolvers_by_unpickling_the_task():
+    """A launcher's worker (submitit) unpickles the task function and runs it; unpickling imports the
+    entry-point module, whose body registers the resolvers (``${gageo_preset:...}`` of the size presets,
+    ``${gageo_run_name:...}`` of the run folder) explicitly. Importing the engine registers nothing."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
-    code = ("import gageo.engine.run; from omegaconf import OmegaConf; "
-            "c = OmegaConf.create({'size': 'large', 'backbone': 'vggt', "
-            "'layers': '${gageo_preset:supervision_layers,${size},${backbone}}'}); print(list(c.layers))")
+    cloudpickle = pytest.importorskip("cloudpickle", reason="comes with the submitit extra")
+
+    from gageo.cli.eval import eval_task
+    from gageo.cli.train import train_task
+
     src = Path(__file__).resolve().parents[1] / "src"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         env={**os.environ, "PYTHONPATH": str(src)})
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.strip() == "[5, 15, 23]"
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    check = ("from omegaconf import OmegaConf; c = OmegaConf.create({'size': 'large', 'backbone': 'vggt', "
+             "'layers': '${gageo_preset:supervision_layers,${size},${backbone}}'}); print(list(c.layers))")
+    for task in (train_task, eval_task):
+        payload = cloudpickle.dumps(task)
+        assert task.__module__.encode() in payload  # by reference to its module, not by value
+        code = f"import pickle, sys; pickle.loads(sys.stdin.buffer.read()); {check}"
+        out = subprocess.run([sys.executable, "-c", code], input=payload, capture_output=True, timeout=300, env=env)
+        assert out.returncode == 0, out.stderr.decode()[-2000:]
+        assert out.stdout.decode().strip() == "[5, 15, 23]"
+    plain = subprocess.run([sys.executable, "-c", f"import gageo.engine.run; {check}"], capture_output=True,
+                           text=True, timeout=300, env=env)
+    assert plain.returncode != 0 and "gageo_preset" in plain.stderr  # no registration as an import side effect
+
+
+def test_model_nodes_of_earlier_versions_build_the_same_objective(tmp_path):
+    """A checkpoint's embedded ``model`` node from before the loss group listed terms (switches and
+    ``weight_*``; ``loss=deep_supervision`` was grounding + deep supervision) builds today's criterion."""
+    from hydra.utils import instantiate
+
+    from gageo.config import upgrade_data_config, upgrade_model_config, upgrade_net_settings
+
+    old_full = {"_target_": "gageo.losses.GAGeoCriterion", "weight_bbox": 5.0, "weight_giou": 2.0,
+                "weight_class": 2.0, "weight_mask_bce": 2.0, "weight_mask_dice": 5.0, "weight_heatmap": 0.1,
+                "weight_rotation": 0.1, "weight_contrastive": 0.1, "use_deep_supervision": True,
+                "use_contrastive_loss": True, "use_rot_pos_supervision": True, "use_heatmap_loss": True,
+                "supervision_layers": [1, 2, 3], "supervision_weights": [0.1, 0.3, 0.6], "smooth_rotation": True}
+    old_row_b = {**old_full, "use_contrastive_loss": False, "use_rot_pos_supervision": False}
+    for old, row in ((old_full, "full"), (old_row_b, "deep_supervision")):
+        cfg = compose_config("train", [f"+loss_ablation={row}"], output_dir=tmp_path)
+        today = instantiate(OmegaConf.to_container(cfg.model.criterion, resolve=True))
+        today.bind_network(SimpleNamespace(supervision_layers=list(cfg.model.net.supervision_layers)))
+        upgraded = instantiate(upgrade_model_config({"criterion": old})["criterion"])
+        assert (upgraded.terms, upgraded.weights, upgraded.supervision_weights) == \
+            (today.terms, today.weights, today.supervision_weights), row
+    current = OmegaConf.to_container(compose_config("train", [], output_dir=tmp_path).model, resolve=True)
+    assert upgrade_model_config(current) == current  # today's form is left as it is
+    assert upgrade_net_settings({"size": "tiny", "deep_supervision": False}) == {"size": "tiny",
+                                                                                 "supervision_layers": []}
+    assert upgrade_data_config({"style": "eval", "train_style": "crossview", "val_style": "crossview"}) == {
+        "style": "official_test", "train_style": "official_train", "val_style": "official_train"}

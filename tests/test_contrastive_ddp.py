@@ -14,7 +14,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from gageo.models.heads.contrastive import ContrastiveHead
-from gageo.utils.testing import free_port
+from helpers.tiny import free_port
 
 DIM, PROJ, QUEUE, BATCH, GRID = 8, 4, 16, 3, 4
 

@@ -7,12 +7,13 @@ stage weights and the pose terms at every supervised layer but the last, both br
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import lightning.pytorch as pl
 import pytest
 import torch
 
-from gageo.losses import GAGeoCriterion
+from gageo.losses import TERMS, GAGeoCriterion
 
 LN2 = math.log(2.0)
 RZ90 = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # trace 1: cos 0
@@ -62,9 +63,12 @@ WEIGHTS = {"loss_bbox": 5.0, "loss_giou": 2.0, "loss_class": 2.0, "loss_mask_bce
            "loss_rotation": 0.1, "loss_contrastive": 0.1}
 
 
-def _criterion(**kwargs) -> GAGeoCriterion:
-    base = dict(weight_heatmap=0.0, use_deep_supervision=False, use_contrastive_loss=False)
-    return GAGeoCriterion(**{**base, **kwargs})
+BASE_TERMS = ("loss_bbox", "loss_giou", "loss_class", "loss_mask_bce", "loss_mask_dice", "loss_rotation")
+
+
+def _criterion(contrastive: bool = False, **kwargs) -> GAGeoCriterion:
+    terms = (*BASE_TERMS, "loss_contrastive") if contrastive else BASE_TERMS
+    return GAGeoCriterion(**{"terms": terms, **kwargs})
 
 
 def test_every_term_and_the_weighted_total_by_hand():
@@ -90,14 +94,14 @@ def test_every_term_and_the_weighted_total_by_hand():
 @pytest.mark.parametrize("weight", [0.1, 0.25])
 def test_rotation_term_enters_the_total_with_its_positive_weight(weight):
     outputs, batch = hand_outputs()
-    only = dict(weight_bbox=0.0, weight_giou=0.0, weight_class=0.0, weight_mask_bce=0.0, weight_mask_dice=0.0)
-    losses = _criterion(weight_rotation=weight, **only)(outputs, batch)
+    only = dict(loss_bbox=0.0, loss_giou=0.0, loss_class=0.0, loss_mask_bce=0.0, loss_mask_dice=0.0)
+    losses = _criterion(weights={"loss_rotation": weight, **only})(outputs, batch)
     assert set(k for k in losses if k.startswith("loss")) == {"loss", "loss_rotation"}
     assert float(losses["loss"]) == pytest.approx(weight * ROT_SMOOTH, rel=1e-6) and float(losses["loss"]) > 0
-    weighted = _criterion(weight_rotation=weight, **only).weighted_terms(losses)
+    weighted = _criterion(weights={"loss_rotation": weight, **only}).weighted_terms(losses)
     assert float(weighted["loss_rotation"]) == pytest.approx(weight * ROT_SMOOTH, rel=1e-6)
     with pytest.raises(ValueError, match=">= 0"):
-        GAGeoCriterion(weight_rotation=-weight)
+        GAGeoCriterion(weights={"loss_rotation": -weight})
 
 
 def test_smooth_rotation_false_uses_the_angle_in_radians():
@@ -132,13 +136,13 @@ def test_no_rotation_ground_truth_gives_a_connected_zero():
 def test_deep_supervision_stage_weights_and_pose_terms_per_layer():
     outputs, batch = hand_outputs()
     aux = {k: v for k, v in outputs.items()}
-    outputs["aux_outputs"] = [{**aux, "layer": 1}, {**aux, "layer": 2}, {**aux, "layer": 5}]  # 5: not supervised
-    criterion = _criterion(use_deep_supervision=True, supervision_layers=(1, 2), supervision_weights=(0.25, 0.75))
+    outputs["aux_outputs"] = [{**aux, "layer": 1}, {**aux, "layer": 2}]
+    criterion = _criterion(supervision_weights=(0.25, 0.75))
+    criterion.bind_network(SimpleNamespace(supervision_layers=[1, 2]))
     losses = criterion(outputs, batch)
     # layer 1 carries the pose term, the last supervised layer (2) does not
     assert {k for k in losses if k.startswith("inter_1_")} == {f"inter_1_{t}" for t in (*HAND, "loss_rotation")}
     assert {k for k in losses if k.startswith("inter_2_")} == {f"inter_2_{t}" for t in HAND}
-    assert not any(k.startswith("inter_5_") for k in losses)
     for term, value in HAND.items():
         assert float(losses[f"inter_1_{term}"]) == pytest.approx(0.25 * value, rel=1e-6), term
         assert float(losses[f"inter_2_{term}"]) == pytest.approx(0.75 * value, rel=1e-6), term
@@ -146,19 +150,23 @@ def test_deep_supervision_stage_weights_and_pose_terms_per_layer():
     final = sum(WEIGHTS[t] * v for t, v in HAND.items()) + 0.1 * ROT_SMOOTH
     expected = final * (1 + 1.0) - 0.1 * ROT_SMOOTH * 0.75  # stage weights sum to 1; layer 2 has no pose
     assert float(losses["loss"]) == pytest.approx(expected, rel=1e-6)
-    assert criterion.expected_keys() == set(k for k in losses if k == "loss" or k.startswith(("loss_", "inter_")))
+    assert criterion.expected_keys([1, 2]) == set(k for k in losses if k == "loss" or k.startswith(("loss_", "inter_")))
+    # a supervised layer the weights do not name is refused, not skipped
+    outputs["aux_outputs"].append({**aux, "layer": 5})
+    with pytest.raises(ValueError, match=r"no weight for layer\(s\) \[5\]"):
+        criterion(outputs, batch)
 
 
 def test_contrastive_term_taken_from_the_network_output():
     outputs, batch = hand_outputs()
     outputs["contrastive_loss"] = torch.tensor(0.75)
-    on = _criterion(use_contrastive_loss=True)
-    off = _criterion(use_contrastive_loss=False)
+    on = _criterion(contrastive=True)
+    off = _criterion(contrastive=False)
     with_term, without = on(outputs, batch), off(outputs, batch)
     assert on.uses_contrastive and not off.uses_contrastive
     assert float(with_term["loss_contrastive"]) == 0.75 and "loss_contrastive" not in without
     assert float(with_term["loss"]) - float(without["loss"]) == pytest.approx(0.1 * 0.75, rel=1e-5)
-    assert not _criterion(use_contrastive_loss=True, weight_contrastive=0.0).uses_contrastive
+    assert not _criterion(contrastive=True, weights={"loss_contrastive": 0.0}).uses_contrastive
 
 
 def _train_one_step_without_moco_head():
@@ -181,8 +189,8 @@ def _train_one_step_without_moco_head():
     }
     batch["prompt_mask"][:, :, 10:30, 10:30] = 1
     batch["target_mask"][:, :, 20:40, 5:25] = 1
-    net = build_gageo("tiny", image_size=size, contrastive=False)
-    criterion = GAGeoCriterion(use_contrastive_loss=True, use_deep_supervision=False)
+    net = build_gageo("tiny", image_size=size, contrastive=False, supervision_layers=[])
+    criterion = GAGeoCriterion()
     module = GAGeoLitModule(net, criterion, lambda: GeoLocMetrics(image_size=size))
     recorded = []
     original = criterion.forward
@@ -212,10 +220,11 @@ def test_defaults_are_the_official_recipe():
     assert criterion.weights == {"loss_bbox": 5.0, "loss_giou": 2.0, "loss_class": 2.0, "loss_mask_bce": 2.0,
                                  "loss_mask_dice": 5.0, "loss_heatmap": 0.1, "loss_rotation": 0.1,
                                  "loss_contrastive": 0.1}
-    assert (criterion.use_deep_supervision, criterion.use_contrastive_loss, criterion.use_rot_pos_supervision,
-            criterion.use_heatmap_loss, criterion.smooth_rotation) == (True, True, True, True, True)
-    assert criterion.uses_contrastive and criterion.layer_weights == {4: 0.1, 11: 0.3, 17: 0.6}
-    assert criterion.supervised_layers == (4, 11, 17) and criterion.pose_layers == frozenset({4, 11})
+    assert criterion.terms == TERMS and criterion.smooth_rotation
+    assert criterion.uses_contrastive and criterion.supervision_weights == (0.1, 0.3, 0.6)
+    criterion.bind_network(SimpleNamespace(supervision_layers=[4, 11, 17]))  # the official layers
+    assert criterion.supervision_weights == {4: 0.1, 11: 0.3, 17: 0.6}
+    assert [criterion.pose_supervised(layer, [4, 11, 17]) for layer in (4, 11, 17)] == [True, True, False]
     m = criterion.matcher
     assert (m.cost_class, m.cost_bbox, m.cost_giou) == (1.0, 5.0, 2.0)
     assert (criterion.focal_alpha, criterion.focal_gamma, criterion.heatmap_sigma, criterion.heatmap_focal_alpha,
@@ -228,9 +237,8 @@ def test_one_mask_term_alone_is_still_computed_at_every_layer():
     outputs, batch = hand_outputs()
     outputs["aux_outputs"] = [{**{k: v for k, v in outputs.items()}, "layer": 1}]
     for term in ("loss_mask_bce", "loss_mask_dice"):
-        other = "weight_mask_dice" if term == "loss_mask_bce" else "weight_mask_bce"
-        criterion = _criterion(use_deep_supervision=True, supervision_layers=(1, 2), supervision_weights=(0.5, 0.5),
-                               **{other: 0.0})
+        other = "loss_mask_dice" if term == "loss_mask_bce" else "loss_mask_bce"
+        criterion = _criterion(supervision_weights={1: 0.5, 2: 0.5}, weights={other: 0.0})
         losses = criterion(outputs, batch)
         assert float(losses[f"inter_1_{term}"]) == pytest.approx(0.5 * HAND[term], rel=1e-6)
         assert f"inter_1_{'loss_mask_dice' if term == 'loss_mask_bce' else 'loss_mask_bce'}" not in losses
@@ -260,7 +268,7 @@ def test_metric_entries_of_non_square_boxes_masks_and_positions():
     target_mask[:, :, 0:8, 0:4] = 1  # columns 0-3: 32 px, 16 of them shared -> IoU 16 / 48
     batch = {"target_box": torch.tensor([[0.5, 0.5, 0.4, 0.3], [0.25, 0.5, 0.5, 0.125]]), "target_mask": target_mask,
              "camera_position": torch.tensor([[0.8, 0.9], [1.0, 1.0]]), "has_pose": torch.tensor([True, False])}
-    losses = _criterion(weight_rotation=0.0)(outputs, batch)
+    losses = _criterion(weights={"loss_rotation": 0.0})(outputs, batch)
     assert float(losses["bbox_size_l1"]) == pytest.approx((0.2 + 0.2 + 0.0) / 2, rel=1e-6)
     assert float(losses["bbox_center_l1"]) == pytest.approx(0.0, abs=1e-7)
     assert float(losses["bbox_pred_w_mean"]) == pytest.approx(0.35, rel=1e-6)
@@ -271,5 +279,5 @@ def test_metric_entries_of_non_square_boxes_masks_and_positions():
     assert float(losses["mask_iou"]) == pytest.approx(16 / 48, rel=1e-6)
     assert float(losses["heatmap_center_prob"]) == 0.5 and "loss_heatmap" not in losses
     assert float(losses["pos_error"]) == pytest.approx(0.5, rel=1e-6)  # (0.3, 0.4) off; sample 1 has no pose GT
-    without_position = _criterion(weight_rotation=0.0)(outputs, {k: v for k, v in batch.items() if k != "camera_position"})
+    without_position = _criterion(weights={"loss_rotation": 0.0})(outputs, {k: v for k, v in batch.items() if k != "camera_position"})
     assert "heatmap_center_prob" not in without_position and "pos_error" not in without_position

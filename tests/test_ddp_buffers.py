@@ -18,9 +18,9 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from torch.nn.parallel import DistributedDataParallel
 
+from gageo.config import compose_config
 from gageo.models import build_gageo
-from gageo.utils.config import compose_config
-from gageo.utils.testing import free_port
+from helpers.tiny import free_port
 
 SIZE, BATCH, STEPS, QUEUE = 56, 2, 3, 64
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import torch
 
+from gageo.config import compose_config
 from gageo.demo.app import DemoApp, DemoSettings, answer_fields, three_table
 from gageo.demo.examples import load_examples
 from gageo.demo.model import DemoError, load_model, no_checkpoint_message
@@ -35,8 +36,7 @@ from gageo.demo.session import (
     to_predictor_file,
 )
 from gageo.inference.requests import MIN_IMAGE_SIDE
-from gageo.utils.config import compose_config
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REQUIRE_BROWSER = os.environ.get("GAGEO_REQUIRE_BROWSER", "").strip().lower() not in ("", "0", "false", "no")
 # where to keep a copy of the page after the click (GAGEO_DEMO_SCREENSHOT=path; none by default)

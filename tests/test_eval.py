@@ -10,10 +10,10 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from gageo.config import compose_config
 from gageo.engine.run import evaluate, load_model, train
-from gageo.utils.config import compose_config
 from gageo.utils.precision import cpu_supports_bf16
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 EVAL_QUIET = ["+trainer.enable_progress_bar=false", "+trainer.enable_model_summary=false", "print_config=false"]
 
@@ -77,7 +77,7 @@ def test_zero_shot_ground_to_drone(trained, tmp_path):
 
 
 def test_zero_shot_cvogl(trained, tmp_path):
-    from gageo.data.fixtures import write_cvogl_folder
+    from helpers.datasets import write_cvogl_folder
 
     run, _ = trained
     cvogl = write_cvogl_folder(tmp_path / "CVOGL", seg_root=tmp_path / "CVOGL-Seg")

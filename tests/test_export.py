@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
+from gageo.config import compose_config
 from gageo.export import OUTPUT_NAMES, ExportedGAGeo, export_onnx, export_torch, run_onnx
 from gageo.models.layers import RoPE2D
-from gageo.utils.config import compose_config
 
 TOLERANCE = 1e-5
 

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from gageo.models import build_gageo
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPTS = ("gageo-train", "gageo-eval", "gageo-predict", "gageo-search", "gageo-report", "gageo-synthcity",

@@ -10,10 +10,11 @@ import copy
 import pytest
 import torch
 
-from gageo.engine.lit_module import GAGeoLitModule, WarmupCosine
+from gageo.config import compose_config
+from gageo.engine.lit_module import GAGeoLitModule
 from gageo.engine.run import build_datamodule, build_lit_module, build_trainer
-from gageo.utils.config import compose_config
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from gageo.engine.schedule import WarmupCosine
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def _cfg(data_root, tmp_path, *extra):
 
 def test_val_loss_is_the_full_criterion_and_moco_updates_on_validation(data_root, tmp_path):
     cfg = _cfg(data_root, tmp_path, "trainer.limit_val_batches=1")
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     reference = copy.deepcopy(model)  # the same weights and MoCo state, replayed by hand below
     head = model.net.contrastive_head
     queue_size = head.queue.shape[1]
@@ -68,7 +69,7 @@ def test_val_loss_is_the_full_criterion_and_moco_updates_on_validation(data_root
 def _recorded_prompt_types(data_root, tmp_path, rank: int, monkeypatch, seed: int = 42):
     cfg = _cfg(data_root, tmp_path, f"seed={seed}", "test=false", "trainer.max_epochs=1",
                "trainer.limit_train_batches=12", "trainer.limit_val_batches=0", "trainer.accumulate_grad_batches=2")
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     monkeypatch.setattr(GAGeoLitModule, "global_rank", property(lambda self: rank))
     types = []
     original = model.net.forward
@@ -94,7 +95,7 @@ def test_training_prompt_type_is_drawn_per_step_and_the_same_on_every_rank(data_
 
 def test_test_phase_runs_float32_without_autocast_under_bf16_training(data_root, tmp_path):
     cfg = _cfg(data_root, tmp_path, "debug=fdr", "trainer.precision=bf16-mixed")
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     seen = []
     original = model.net.forward
 
@@ -119,7 +120,7 @@ def test_test_phase_runs_float32_without_autocast_under_bf16_training(data_root,
 
 def test_test_precision_trainer_evaluates_under_autocast(data_root, tmp_path):
     cfg = _cfg(data_root, tmp_path, "debug=fdr", "trainer.precision=bf16-mixed", "model.test_precision=trainer")
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     flags = []
     original = model.net.forward
     model.net.forward = lambda inputs, *a, **k: (flags.append(torch.is_autocast_enabled("cpu")
@@ -172,7 +173,7 @@ def test_schedule_length_uses_the_official_floor(data_root, tmp_path):
                    "trainer.limit_train_batches=10", "trainer.limit_val_batches=0",
                    "trainer.accumulate_grad_batches=4", "model.scheduler.warmup_epochs=1",
                    f"model.official_schedule_length={str(official).lower()}")
-        model = build_lit_module(cfg.model, seed=cfg.seed)
+        model = build_lit_module(cfg.model)
         trainer = build_trainer(cfg)
         trainer.fit(model, datamodule=build_datamodule(cfg))
         schedule = trainer.lr_scheduler_configs[0].scheduler.lr_lambdas[0]
@@ -211,12 +212,12 @@ def test_validation_without_masks_runs_without_the_contrastive_term(data_root, t
     """Ground->drone triplet batches carry no masks: validation skips the contrastive term there instead of
     failing."""
     cfg = _cfg(data_root, tmp_path, "trainer.limit_val_batches=1")
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     dm = build_datamodule(cfg)
     dm.setup("validate")
     batch = next(iter(dm.val_dataloader()[0]))
     batch = {k: v for k, v in batch.items() if k not in ("prompt_mask",)}
-    model.val_names = ["seen/d2s"]
+    model.eval_loaders["val"] = list(dm.eval_loaders("validate"))[:1]
     model.val_metrics["seen__d2s"] = model.metrics_factory()
     ptr = int(model.net.contrastive_head.queue_ptr)
     model.eval()

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -20,15 +20,10 @@ from safetensors.torch import load_file
 from gageo.losses import GAGeoCriterion, HungarianMatcher, rotation_geodesic_angle
 from gageo.losses.criterion import TERMS
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 RTOL, ATOL = 1e-5, 1e-6
 # Official criterion kwargs that are ours too, under the same name.
-SHARED_KWARGS = (
-    "weight_bbox", "weight_giou", "weight_class", "weight_mask_bce", "weight_mask_dice", "weight_heatmap",
-    "weight_rotation", "weight_contrastive", "matcher_cost_class", "matcher_cost_bbox", "matcher_cost_giou",
-    "smooth_rotation", "supervision_layers", "supervision_weights", "use_deep_supervision",
-    "use_contrastive_loss", "use_rot_pos_supervision", "use_heatmap_loss",
-)
+SHARED_KWARGS = ("matcher_cost_class", "matcher_cost_bbox", "matcher_cost_giou", "smooth_rotation")
+GROUNDING = ["loss_bbox", "loss_giou", "loss_class", "loss_mask_bce", "loss_mask_dice"]
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +32,22 @@ def loss_vectors(vectors_dir: Path):
 
 
 def official_kwargs(spec: dict) -> dict:
-    return {k: spec["criterion_kwargs"][k] for k in SHARED_KWARGS if k in spec["criterion_kwargs"]}
+    """The official criterion's settings as ours: its switches become the list of terms, its weight_* the
+    weight per term, its (supervision_layers, supervision_weights) the weight per layer."""
+    k = spec["criterion_kwargs"]
+    terms = list(GROUNDING)
+    if k["use_rot_pos_supervision"]:
+        terms += (["loss_heatmap"] if k["use_heatmap_loss"] else []) + ["loss_rotation"]
+    if k["use_contrastive_loss"]:
+        terms.append("loss_contrastive")
+    layers = k["supervision_layers"] if k["use_deep_supervision"] else []
+    return {"terms": terms, "weights": {f"loss_{t[5:]}": k[f"weight_{t[5:]}"] for t in TERMS},
+            "supervision_weights": dict(zip(layers, k["supervision_weights"])),
+            **{name: k[name] for name in SHARED_KWARGS}}
+
+
+def without(terms: set[str]) -> dict:
+    return {"terms": [t for t in TERMS if t not in terms]}
 
 
 def case_inputs(tensors: dict, case: str) -> tuple[dict, dict]:
@@ -135,13 +145,13 @@ def test_loss_backpropagates_to_every_prediction(loss_vectors):
 @pytest.mark.parametrize(
     ("switch", "gone"),
     [
-        ({"use_rot_pos_supervision": False}, {"loss_heatmap", "loss_rotation"}),
-        ({"use_heatmap_loss": False}, {"loss_heatmap"}),
-        ({"use_contrastive_loss": False}, {"loss_contrastive"}),
-        ({"weight_giou": 0.0}, {"loss_giou"}),
-        ({"weight_class": 0.0}, {"loss_class"}),
-        ({"weight_mask_dice": 0.0, "weight_mask_bce": 0.0}, {"loss_mask_dice", "loss_mask_bce"}),
-        ({"weight_rotation": 0.0}, {"loss_rotation"}),
+        (without({"loss_heatmap", "loss_rotation"}), {"loss_heatmap", "loss_rotation"}),
+        (without({"loss_heatmap"}), {"loss_heatmap"}),
+        (without({"loss_contrastive"}), {"loss_contrastive"}),
+        ({"weights": {"loss_giou": 0.0}}, {"loss_giou"}),
+        ({"weights": {"loss_class": 0.0}}, {"loss_class"}),
+        ({"weights": {"loss_mask_dice": 0.0, "loss_mask_bce": 0.0}}, {"loss_mask_dice", "loss_mask_bce"}),
+        ({"weights": {"loss_rotation": 0.0}}, {"loss_rotation"}),
     ],
 )
 def test_switched_off_term_is_not_computed_nor_returned(loss_vectors, switch, gone):
@@ -149,7 +159,8 @@ def test_switched_off_term_is_not_computed_nor_returned(loss_vectors, switch, go
     outputs, batch = case_inputs(tensors, "A")
     reference = GAGeoCriterion(**official_kwargs(spec))
     full = reference(outputs, batch)
-    criterion = GAGeoCriterion(**{**official_kwargs(spec), **switch})
+    kwargs = official_kwargs(spec)
+    criterion = GAGeoCriterion(**{**kwargs, **switch, "weights": {**kwargs["weights"], **switch.get("weights", {})}})
     result = criterion(outputs, batch)
     dropped = {k for k in full if criterion.term_of(k) in gone}
     assert dropped and not dropped & set(result)
@@ -165,11 +176,15 @@ def test_switched_off_term_is_not_computed_nor_returned(loss_vectors, switch, go
 def test_deep_supervision_off_and_unknown_layers(loss_vectors):
     tensors, spec = loss_vectors
     outputs, batch = case_inputs(tensors, "A")
-    off = GAGeoCriterion(**{**official_kwargs(spec), "use_deep_supervision": False})(outputs, batch)
+    # No deep supervision = a network that returns no intermediate outputs.
+    off = GAGeoCriterion(**official_kwargs(spec))({k: v for k, v in outputs.items() if k != "aux_outputs"}, batch)
     assert not [k for k in off if k.startswith("inter_")]
-    # Only configured layers are supervised; pose terms skip the last configured layer.
-    criterion = GAGeoCriterion(**{**official_kwargs(spec), "supervision_layers": [4, 17],
-                                  "supervision_weights": {4: 0.5, 17: 1.0}})
+    # A layer the outputs carry but the weights do not name is an error, not silently skipped.
+    with pytest.raises(ValueError, match=r"no weight for layer\(s\) \[11\]"):
+        GAGeoCriterion(**{**official_kwargs(spec), "supervision_weights": {4: 0.5, 17: 1.0}})(outputs, batch)
+    # The supervised layers are the network's; pose terms skip the last one.
+    outputs["aux_outputs"] = [aux for aux in outputs["aux_outputs"] if aux["layer"] in (4, 17)]
+    criterion = GAGeoCriterion(**{**official_kwargs(spec), "supervision_weights": [0.5, 1.0]})
     result = criterion(outputs, batch)
     assert {k.split("_")[1] for k in result if k.startswith("inter_")} == {"4", "17"}
     assert "inter_17_loss_heatmap" not in result and "inter_4_loss_heatmap" in result
@@ -219,8 +234,10 @@ def test_missing_output_for_an_enabled_term_is_a_clear_error(loss_vectors):
     del outputs["heatmap_logits"]
     with pytest.raises(KeyError, match="heatmap_logits"):
         GAGeoCriterion(**official_kwargs(spec))(outputs, batch)
-    with pytest.raises(ValueError, match="one weight per supervision layer"):
-        GAGeoCriterion(supervision_layers=[1, 2], supervision_weights=[0.1, 0.3, 0.6])
+    with pytest.raises(ValueError, match="one weight per supervised layer of the network"):
+        GAGeoCriterion(supervision_weights=[0.1, 0.3, 0.6]).bind_network(SimpleNamespace(supervision_layers=[1, 2]))
+    with pytest.raises(ValueError, match="unknown loss term"):
+        GAGeoCriterion(terms=["loss_bbox", "loss_boxes"])
 
 
 def test_rotation_geodesic_angle():
@@ -246,17 +263,13 @@ ABLATION_ROWS = {
 }
 
 
-def compose_loss_config(tmp_path: Path, row: str, supervision_layers: list[int]):
-    from hydra import compose, initialize_config_dir
+def compose_loss_config(tmp_path: Path, row: str) -> dict:
+    """The model node of the training config with loss-ablation row ``row``."""
     from omegaconf import OmegaConf
 
-    shutil.copytree(REPO_ROOT / "conf" / "loss", tmp_path / "loss")
-    (tmp_path / "model").mkdir()
-    (tmp_path / "model" / "stub.yaml").write_text(
-        f"net:\n  _target_: gageo.models.build_gageo\n  supervision_layers: {supervision_layers}\n")
-    (tmp_path / "primary.yaml").write_text("defaults:\n  - _self_\n  - model: stub\n  - loss: full\n")
-    with initialize_config_dir(config_dir=str(tmp_path), version_base="1.3"):
-        cfg = compose("primary", overrides=[f"loss={row}"])
+    from gageo.config import compose_config
+
+    cfg = compose_config("train", [f"+loss_ablation={row}", "size=large"], output_dir=tmp_path)
     return OmegaConf.to_container(cfg.model, resolve=True)
 
 
@@ -266,13 +279,14 @@ def test_loss_ablation_configs_build_the_intended_objective(loss_vectors, tmp_pa
 
     tensors, spec = loss_vectors
     layers = spec["criterion_kwargs"]["supervision_layers"]
-    model = compose_loss_config(tmp_path, row, layers)
+    model = compose_loss_config(tmp_path, row)  # the large preset's layers are the official ones
     terms, deep, contrastive = ABLATION_ROWS[row]
     criterion = instantiate(model["criterion"])
     assert isinstance(criterion, GAGeoCriterion)
     assert model["net"]["supervision_layers"] == (layers if deep else [])
     assert model["net"]["contrastive"] is contrastive
     assert criterion.uses_contrastive is contrastive
+    criterion.bind_network(SimpleNamespace(supervision_layers=model["net"]["supervision_layers"]))
     outputs, batch = case_inputs(tensors, "A")
     if not deep:  # the network builds no intermediate heads for this row
         outputs.pop("aux_outputs")

@@ -13,15 +13,14 @@ import numpy as np
 import pytest
 import torch
 
+from gageo.box_ops import box_iou_px, sanitize_xyxy
 from gageo.metrics import GeoLocMetrics
 from gageo.metrics.functional import (
     DET_THRESHOLDS,
-    box_iou_px,
     mask_metrics,
     per_sample_metrics,
     position_error_px,
     rotation_error_deg,
-    sanitize_xyxy,
     summarize_samples,
 )
 

@@ -18,8 +18,9 @@ import pytest
 import torch
 from safetensors.numpy import load_file
 
+from gageo.box_ops import box_iou_px, cxcywh_norm_to_xyxy_px, sanitize_xyxy
 from gageo.metrics import GeoLocMetrics, per_sample_metrics, summarize_samples
-from gageo.metrics.functional import DET_THRESHOLDS, box_iou_px, cxcywh_norm_to_xyxy_px, sanitize_xyxy
+from gageo.metrics.functional import DET_THRESHOLDS
 
 GROUP_KEYS = ("task_type", "size_category", "shape_category")
 # Official summary key -> our compute() name.
@@ -82,7 +83,11 @@ def test_summary_matches_official_exactly(metric_vectors):
         assert set(summary[group]) == set(entries) - {"latency_ms"}, group
         for key, value in entries.items():
             if key != "latency_ms":
-                assert summary[group][key] == value, (group, key)
+                # Bit for bit up to np.mean's own float64 summation order, which follows the CPU's SIMD
+                # dispatch (the reference machine sums 10 values left to right, an AMD EPYC here in 8
+                # partial sums: size/medium rotation error 1 ulp apart); nothing else may differ.
+                got = summary[group][key]
+                assert got == value or abs(got - value) <= 2 * np.spacing(abs(value)), (group, key, got, value)
 
 
 def test_edge_cases_follow_the_official_conventions(metric_vectors):

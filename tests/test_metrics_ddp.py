@@ -17,7 +17,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from gageo.metrics import GeoLocMetrics
-from gageo.utils.testing import free_port
+from helpers.tiny import free_port
 
 SIZE = 20
 NUM_BATCHES = 5

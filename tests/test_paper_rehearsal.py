@@ -2,7 +2,7 @@
 ``trainer=deepspeed`` (the official Accelerate + DeepSpeed ZeRO-2 recipe), shrunk only where this machine
 cannot run the real thing.
 
-Changed from the composed paper config (``gageo.utils.testing.paper_rehearsal_overrides``): the network
+Changed from the composed paper config (``helpers.tiny.paper_rehearsal_overrides``): the network
 size (``size=tiny``), the data (a small generated SynthCity folder at 112 px instead of CMA-Loc at 518 px,
 no loader workers), the accelerator (2 CPU processes with gloo instead of 8 GPUs with NCCL), a few batches
 per epoch, 2 epochs (warm-up shrunk with them from 5 of 30 to 1 of 2, so the schedule still has both
@@ -35,7 +35,7 @@ import torch
 import yaml
 
 from gageo.engine.validation import cpu_supports_bf16
-from gageo.utils.testing import (
+from helpers.tiny import (
     REHEARSAL_ACCUMULATION,
     REHEARSAL_BATCHES_PER_EPOCH,
     REHEARSAL_EPOCHS,
@@ -136,7 +136,7 @@ def test_it_ran_the_paper_recipe(rehearsal):
                                       "data_types": {"buffer_dtype": "bf16"}, "gradient_clipping": 1.0}
         assert trainer["plugins"] is None
     assert cfg["seed"] == 42 and cfg["data"]["batch_size"] == 3 and cfg["data"]["prompt_draw"] == "step"
-    assert cfg["data"]["val_style"] == "crossview" and cfg["data"]["style"] == "eval"
+    assert cfg["data"]["val_style"] == "official_train" and cfg["data"]["style"] == "eval"
     model = cfg["model"]
     assert {k: model["optimizer"][k] for k in ("lr_backbone", "lr_new_tokens", "lr_heads", "weight_decay")} == {
         "lr_backbone": 1e-5, "lr_new_tokens": 5e-4, "lr_heads": 1e-4, "weight_decay": 1e-4}

@@ -16,12 +16,12 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from gageo.config import compose_config
 from gageo.engine.run import apply_eval_precision
 from gageo.engine.validation import ConfigError
 from gageo.inference import Predictor
 from gageo.models import build_gageo
 from gageo.models.heads.camera import CameraRegressor
-from gageo.utils.config import compose_config
 from gageo.utils.precision import (
     cast_for_inference,
     check_inference_precision,

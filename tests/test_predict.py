@@ -19,6 +19,7 @@ import pytest
 import torch
 from torch import nn
 
+from gageo.config import compose_config
 from gageo.data.transforms import decode_rle
 from gageo.inference import (
     CheckpointMismatchError,
@@ -29,10 +30,9 @@ from gageo.inference import (
     read_pair_list,
 )
 from gageo.inference.cli import run_predict
-from gageo.utils.config import compose_config
 from gageo.utils.precision import cpu_supports_bf16
-from gageo.utils.testing import tiny_dataset, tiny_overrides
 from gageo.viz.overlay import CAPTION_HEIGHT
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -302,7 +302,7 @@ def test_official_and_converted_checkpoints_load_and_agree(tmp_path, pairs):
     from safetensors.torch import save_file
 
     from gageo.models import build_gageo, preset_kwargs
-    from gageo.models.weights import convert_gageo_checkpoint, infer_gageo_settings
+    from gageo.weights import convert_gageo_checkpoint, infer_gageo_settings
 
     torch.manual_seed(0)
     net = build_gageo("tiny", image_size=112).eval()

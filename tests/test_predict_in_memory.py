@@ -12,8 +12,8 @@ import pytest
 import torch
 from PIL import Image
 
+from gageo.config import compose_config
 from gageo.inference import PredictInputError, Prediction, Predictor
-from gageo.utils.config import compose_config
 
 
 @pytest.fixture(scope="module")

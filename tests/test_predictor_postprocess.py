@@ -16,7 +16,7 @@ from torch import nn
 
 from gageo.data.transforms import decode_rle
 from gageo.inference import Predictor, make_request
-from gageo.inference.predictor import encode_rle, heading_from_rotation
+from gageo.inference.prediction import encode_rle, heading_from_rotation
 
 S = 64
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from gageo.config import compose_config
 from gageo.engine.lit_module import GAGeoLitModule
 from gageo.engine.run import build_lit_module, resolved_config
-from gageo.utils.config import compose_config
 
 
 @pytest.fixture(scope="module")

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import torch
 
+from gageo.config import run_name
 from gageo.engine.checkpoint_io import AtomicCheckpointIO
 from gageo.engine.run import load_configured_weights
 from gageo.inference import PredictInputError, make_request
 from gageo.inference.requests import MIN_IMAGE_SIDE, validate_request
-from gageo.utils.config import run_name
-from gageo.utils.torch_files import resolve_checkpoint
+from gageo.weights import resolve_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -97,9 +97,9 @@ def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_
     import json
     import shutil
 
+    from gageo.config import compose_config
     from gageo.engine.run import train
-    from gageo.utils.config import compose_config
-    from gageo.utils.testing import tiny_dataset, tiny_overrides
+    from helpers.tiny import tiny_dataset, tiny_overrides
 
     root = tmp_path / "data"
     shutil.copytree(tiny_dataset(tmp_path / "clean"), root)
@@ -142,11 +142,11 @@ def test_skipped_records_and_unknown_fields_reach_status_metrics_and_tables(tmp_
 def test_only_global_rank_zero_writes_run_files(monkeypatch, env, rank, writes):
     from lightning.fabric.utilities.rank_zero import rank_zero_only
 
-    from gageo.engine import run
+    from gageo.engine import jobs
 
     for key in ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID", "SLURM_LOCALID"):
         monkeypatch.delenv(key, raising=False)
     for key, value in env.items():
         monkeypatch.setenv(key, value)
     monkeypatch.setattr(rank_zero_only, "rank", rank, raising=False)
-    assert run._is_rank_zero() is writes
+    assert jobs.is_rank_zero() is writes

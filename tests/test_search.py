@@ -345,8 +345,8 @@ def test_cli_end_to_end_and_batch(synth_geo, tiny_ckpt, tmp_path):
         x, y = f["properties"]["camera_map"]
         assert left - 84 <= x <= right + 84 and bottom - 84 <= y <= top + 84
     # batch mode from a query list, in process, through the same job
+    from gageo.config import compose_config
     from gageo.search.cli import run_search
-    from gageo.utils.config import compose_config
 
     (tmp_path / "queries.json").write_text(json.dumps([{"query": "q.jpg", "point": rec["mono_point"]},
                                                        {"id": "boxed", "query": "q.jpg", "box": rec["mono_bbox"]}]))
@@ -364,8 +364,8 @@ def test_cli_end_to_end_and_batch(synth_geo, tiny_ckpt, tmp_path):
 
 def test_search_eval_experiment_runs_both_precisions(synth_geo, tiny_ckpt, tmp_path):
     """``+experiment=search_eval`` end to end on the unseen cities (one query per city and setup)."""
+    from gageo.config import compose_config
     from gageo.search.cli import run_search
-    from gageo.utils.config import compose_config
     from gageo.utils.precision import cpu_supports_bf16
 
     precisions = ["fp32", "bf16"] if cpu_supports_bf16() else ["fp32"]

@@ -19,10 +19,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from gageo.data.loaders import EvalLoader
 from gageo.engine.lit_module import GAGeoLitModule
 from gageo.losses import GAGeoCriterion
 from gageo.metrics import GeoLocMetrics
-from gageo.models import build_gageo
+from gageo.models import PROMPT_TYPES, build_gageo
 
 S = 56
 VAL_LOADERS = ("seen/d2s", "seen/g2s")
@@ -72,15 +73,34 @@ VAL_BATCHES = {"seen/d2s": [make_batch(10), make_batch(11, b=2)], "seen/g2s": [m
 TEST_BATCHES = {name: [make_batch(100 + 10 * k), make_batch(101 + 10 * k, b=2)] for k, name in enumerate(TEST_LOADERS)}
 
 
+class FixedBoxes(torch.utils.data.Dataset):
+    """A training set whose every sample's target box is ``box`` (for the mean-box baseline)."""
+
+    def __init__(self, box) -> None:
+        self.box = torch.tensor(box)
+
+    def __len__(self) -> int:
+        return 2
+
+    def target_box(self, index: int, generator=None):
+        return self.box
+
+
 class ListDataModule(pl.LightningDataModule):
-    """Pre-built batches as loaders, with the attributes ``GAGeoLitModule.setup`` reads."""
+    """Pre-built batches as loaders, with what ``GAGeoLitModule.setup`` asks of a data module."""
 
     def __init__(self, val: dict, test: dict, mean_box=MEAN_BOX):
         super().__init__()
         self.val, self.test, self.mean_box = val, test, mean_box
         self.val_loader_names, self.test_loader_names = list(val), list(test)
-        self.image_size = S
-        self.loader_prompt_types: dict = {}
+        self.seed = 0
+
+    def eval_loaders(self, stage: str) -> list[EvalLoader]:
+        names = self.val_loader_names if stage == "validate" else self.test_loader_names
+        return [EvalLoader.of(*name.split("/"), PROMPT_TYPES) for name in names]
+
+    def baseline_dataset(self):
+        return FixedBoxes(self.mean_box)
 
     @staticmethod
     def _loader(batches):
@@ -92,12 +112,8 @@ class ListDataModule(pl.LightningDataModule):
     def test_dataloader(self):
         return [self._loader(self.test[n]) for n in self.test_loader_names]
 
-    def mean_train_box(self):
-        return torch.tensor(self.mean_box)
-
-
 def tiny_criterion() -> GAGeoCriterion:
-    return GAGeoCriterion(supervision_layers=(1, 2, 3), supervision_weights=(0.1, 0.3, 0.6))
+    return GAGeoCriterion(supervision_weights={1: 0.1, 2: 0.3, 3: 0.6})
 
 
 def tiny_module(val_prompt: str = "point", **kwargs) -> GAGeoLitModule:
@@ -206,15 +222,17 @@ def test_net_inputs_puts_each_tensor_under_its_own_key():
     plain = module.net_inputs(batch, "mask")
     assert plain["prompt_type"] == "mask"
     assert not any(k.startswith("contrastive_") for k in plain) and "encoder_features" not in plain
-    for key in ("query_image", "reference_image", "prompt_point", "prompt_box", "prompt_mask"):
+    for key in ("query_image", "reference_image", "prompt_mask"):
         assert plain[key] is batch[key], key
+    assert "prompt_point" not in plain and "prompt_box" not in plain  # only the prompt of its type
     features = {"token": torch.zeros(1)}
     full = module.net_inputs(batch, "point", with_contrastive=True, encoder_features=features)
     assert full["prompt_type"] == "point" and full["encoder_features"] is features
+    assert full["prompt_point"] is batch["prompt_point"]
     assert full["contrastive_query_mask"] is batch["prompt_mask"]
     assert full["contrastive_reference_mask"] is batch["target_mask"]
-    without_box = module.net_inputs({k: v for k, v in batch.items() if k != "prompt_box"}, "point")
-    assert "prompt_box" not in without_box
+    with pytest.raises(KeyError, match="no 'prompt_box'"):
+        module.net_inputs({k: v for k, v in batch.items() if k != "prompt_box"}, "box")
 
 
 # ------------------------------------------------------------------------------------------ test phase
@@ -301,7 +319,7 @@ def test_test_step_runs_each_prompt_once_per_batch_with_shared_features(tested):
 
 
 def test_baseline_outputs_are_the_mean_box_filled_centre_and_identity():
-    from gageo.engine.lit_module import box_mask_logits, mean_box_outputs
+    from gageo.engine.baseline import box_mask_logits, mean_box_outputs
 
     batch = make_batch(3, b=2)
     out = mean_box_outputs(torch.tensor([0.25, 0.75, 0.5, 0.25]), batch, S)
@@ -322,7 +340,7 @@ def test_no_baseline_rows_without_a_mean_box():
     module = tiny_module(test_prompts=["mask"])
 
     class NoMean(ListDataModule):
-        def mean_train_box(self):
+        def baseline_dataset(self):
             raise FileNotFoundError("no training split")
 
     one = {"unseen/g2s": TEST_BATCHES["unseen/g2s"][:1]}

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src")}
@@ -56,7 +56,7 @@ def test_failing_job_is_reported_and_the_sweep_goes_on(data_root, tmp_path):
 
 SWEEPS = {
     "ablation_task_tokens": ("task_tokens", ["obj1", "obj2", "obj4"]),
-    "ablation_loss": ("loss", ["grounding", "deep_supervision", "contrastive", "full"]),
+    "ablation_loss": ("+loss_ablation", ["grounding", "deep_supervision", "contrastive", "full"]),
     "ablation_backbone": ("backbone", ["pi3", "vggt", "worldmirror"]),
 }
 

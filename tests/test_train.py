@@ -10,10 +10,11 @@ import json
 import pytest
 import torch
 
-from gageo.engine.lit_module import NonFiniteError
+from gageo.config import compose_config
+from gageo.engine.baseline import mean_target_box
+from gageo.engine.nonfinite import NonFiniteError
 from gageo.engine.run import build_datamodule, build_lit_module, build_trainer, train
-from gageo.utils.config import compose_config
-from gageo.utils.testing import tiny_dataset, tiny_overrides
+from helpers.tiny import tiny_dataset, tiny_overrides
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +59,7 @@ def _check_row_values(rows, metrics, cfg):
 
     dm = build_datamodule(cfg)
     dm.setup("test")
-    mean_box = torch.as_tensor(dm.mean_train_box(), dtype=torch.float32)
+    mean_box = torch.as_tensor(mean_target_box(dm.baseline_dataset(), seed=dm.seed), dtype=torch.float32)
     first = {name: next(iter(loader)) for name, loader in zip(dm.test_loader_names, dm.test_dataloader(), strict=True)}
     for row in rows:
         values, name = row["metrics"], f"{row['split']}/{row['setup']}"
@@ -107,7 +108,7 @@ def _fit_with_poison(data_root, tmp_path, poisoned, extra=()):
                          output_dir=tmp_path)
     torch.manual_seed(0)
     dm = build_datamodule(cfg)
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     original = dm.train_dataloader
 
     def poisoned_loader():
@@ -123,7 +124,7 @@ def _fit_with_poison(data_root, tmp_path, poisoned, extra=()):
 def test_nonfinite_input_skips_the_step_and_counts_it(data_root, tmp_path):
     model, trainer, dm = _fit_with_poison(data_root, tmp_path, {1, 2})
     trainer.fit(model, datamodule=dm)
-    assert model.nonfinite_total == 2 and model.nonfinite_consecutive == 0
+    assert model.nonfinite.total == 2 and model.nonfinite.consecutive == 0
     assert trainer.global_step == 6  # skipped steps still count as steps of the schedule
     for name, p in model.net.named_parameters():
         assert torch.isfinite(p).all(), f"{name} became non-finite"
@@ -145,7 +146,7 @@ def test_nonfinite_loss_skips_the_step(data_root, tmp_path):
 
     model.criterion = NaNOnSecondCall()
     trainer.fit(model, datamodule=dm)
-    assert model.nonfinite_total == 1 and trainer.global_step == 3
+    assert model.nonfinite.total == 1 and trainer.global_step == 3
     assert all(torch.isfinite(p).all() for p in model.net.parameters())
 
 
@@ -153,7 +154,7 @@ def test_too_many_nonfinite_steps_stop_with_sample_ids(data_root, tmp_path):
     model, trainer, dm = _fit_with_poison(data_root, tmp_path, {0, 1, 2, 3, 4, 5})
     with pytest.raises(NonFiniteError, match=r"3 consecutive training steps had a non-finite input.*Sample ids"):
         trainer.fit(model, datamodule=dm)
-    assert model.nonfinite_total == 3
+    assert model.nonfinite.total == 3
 
 
 def test_nonfinite_gradient_skips_the_update(data_root, tmp_path):
@@ -176,7 +177,7 @@ def test_nonfinite_gradient_skips_the_update(data_root, tmp_path):
 
     trainer.callbacks.append(Record())
     trainer.fit(model, datamodule=dm)
-    assert model.nonfinite_total == 1
+    assert model.nonfinite.total == 1
     assert torch.equal(snapshots[0], start), "the step with a NaN gradient must not change the weights"
     assert not torch.equal(snapshots[1], start) and torch.isfinite(snapshots[1]).all()
 
@@ -238,7 +239,7 @@ def test_ddp_training_and_evaluation_equal_single_process_evaluation(data_root, 
 
 
 def test_warmup_cosine_schedule_per_optimizer_step():
-    from gageo.engine.lit_module import WarmupCosine
+    from gageo.engine.schedule import WarmupCosine
 
     f = WarmupCosine(warmup_steps=10, total_steps=110)
     assert f(0) == 0.0 and f(5) == pytest.approx(0.5) and f(10) == pytest.approx(1.0)
@@ -255,7 +256,7 @@ def test_optimizer_groups_and_schedule_length(data_root, tmp_path):
                                    "model.optimizer.lr_backbone=1e-3", "model.optimizer.lr_new_tokens=2e-3",
                                    "model.optimizer.lr_heads=3e-3"], output_dir=tmp_path)
     dm = build_datamodule(cfg)
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     trainer = build_trainer(cfg)
     trainer.fit(model, datamodule=dm)
     optimizer = trainer.optimizers[0]
@@ -273,22 +274,28 @@ def test_optimizer_groups_and_schedule_length(data_root, tmp_path):
 def test_contrastive_masks_only_when_the_criterion_uses_them(data_root, tmp_path):
     seen = []
     for loss in ("full", "deep_supervision"):
-        cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), f"loss={loss}", "debug=fdr"],
-                             output_dir=tmp_path / loss)
-        model = build_lit_module(cfg.model, seed=cfg.seed)
-        forward = model.net.forward
+        cfg = compose_config("train", [*tiny_overrides(data_root, callbacks="none"), f"+loss_ablation={loss}",
+                                       "debug=fdr"], output_dir=tmp_path / loss)
+        model = build_lit_module(cfg.model)
+        forward, training_step, step_batch = model.net.forward, model.training_step, {}
 
-        def spy(inputs, *args, _forward=forward, _model=model, _loss=loss, **kwargs):
+        def step_spy(batch, batch_idx, _step=training_step, _store=step_batch):
+            _store["batch"] = batch
+            return _step(batch, batch_idx)
+
+        def spy(inputs, *args, _forward=forward, _model=model, _loss=loss, _store=step_batch, **kwargs):
             if _model.training:
                 has = "contrastive_query_mask" in inputs and "contrastive_reference_mask" in inputs
                 seen.append((_loss, has))
                 if has:  # the query's MoCo mask is the prompt mask (query pixels), not the target mask
-                    assert inputs["contrastive_query_mask"] is inputs["prompt_mask"]
-                    assert not torch.equal(inputs["contrastive_reference_mask"], inputs["prompt_mask"])
-                    assert inputs["contrastive_reference_mask"].shape == inputs["prompt_mask"].shape
+                    batch = _store["batch"]
+                    assert inputs["contrastive_query_mask"] is batch["prompt_mask"]
+                    assert inputs["contrastive_reference_mask"] is batch["target_mask"]
+                    assert not torch.equal(inputs["contrastive_reference_mask"], inputs["contrastive_query_mask"])
             return _forward(inputs, *args, **kwargs)
 
         model.net.forward = spy
+        model.training_step = step_spy
         trainer = build_trainer(cfg)
         trainer.fit(model, datamodule=build_datamodule(cfg))
     assert ("full", True) in seen and ("deep_supervision", False) in seen
@@ -297,7 +304,7 @@ def test_contrastive_masks_only_when_the_criterion_uses_them(data_root, tmp_path
 
 def test_in_place_compile_keeps_state_dict_keys(tmp_path):
     cfg = compose_config("train", ["model.compile=true"], output_dir=tmp_path)
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     keys = list(model.state_dict())
     model.net.compile()  # what setup("fit") does with model.compile=true (compilation itself is lazy)
     assert list(model.state_dict()) == keys and not any("_orig_mod" in k for k in keys)
@@ -315,7 +322,7 @@ def test_configured_weights_are_loaded(tmp_path):
     save_file({k: v.contiguous() for k, v in source.state_dict().items()}, str(path))
     torch.manual_seed(2)
     cfg = compose_config("train", [f"model.weights.encoder={path}"], output_dir=tmp_path)
-    model = build_lit_module(cfg.model, seed=cfg.seed)
+    model = build_lit_module(cfg.model)
     loaded = model.net.state_dict()
     encoder_keys = [k for k in loaded if k.startswith("backbone.encoder.")]
     assert encoder_keys

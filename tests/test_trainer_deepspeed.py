@@ -13,7 +13,7 @@ import hydra
 import pytest
 from omegaconf import OmegaConf
 
-from gageo.utils.config import compose_config
+from gageo.config import compose_config
 
 DEEPSPEED = "lightning.pytorch.strategies.DeepSpeedStrategy"
 

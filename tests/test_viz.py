@@ -12,8 +12,13 @@ import numpy as np
 import pytest
 import torch
 
+from gageo.box_ops import evaluator_box_iou
+from gageo.data.loaders import EvalLoader
+from gageo.engine.lit_module import GAGeoLitModule
+from gageo.losses import GAGeoCriterion
+from gageo.models import PROMPT_TYPES
 from gageo.viz.callback import QualitativeGridCallback
-from gageo.viz.grid import box_iou_xyxy, grid_from_batch, grid_rows_from_batch
+from gageo.viz.grid import grid_from_batch, grid_rows_from_batch
 from gageo.viz.overlay import (
     CAMERA_COLOUR,
     CAPTION_HEIGHT,
@@ -124,7 +129,13 @@ def test_grid_rows_follow_the_batch_conventions():
     assert r0["gt"]["camera_xy"] == pytest.approx([28.0, 50.4]) and "camera_xy" not in r1["gt"]  # has_pose
     assert r0["prompt"] == [5.0, 6.0, 20.0, 10.0]
     assert "a" in r0["label"] and "g2s" in r0["label"] and "IoU 0.00" in r0["label"]
-    assert box_iou_xyxy([0, 0, 2, 2], [1, 1, 3, 3]) == pytest.approx(1 / 7)
+    # the label's IoU is the evaluator's (sanitised prediction, clipped ground truth at S = 56)
+    row = grid_rows_from_batch(batch, {**outputs, "pred_boxes": torch.tensor([[[0.5, 0.5, 0.5, 0.5]] * 2] * 3)},
+                               n=1, prompt_type="box")[0]
+    iou, _ = evaluator_box_iou(np.array([[0.5, 0.5, 0.5, 0.5]]), np.array([r0["gt"]["box_xyxy"]]), 56)
+    assert row["pred"]["box_xyxy"] == pytest.approx([14.0, 14.0, 42.0, 42.0])
+    assert iou[0] == pytest.approx(5.6**2 / (11.2**2 + 28.0**2 - 5.6**2), rel=1e-5)
+    assert f"IoU {iou[0]:.2f}" in row["label"] == "a  g2s  box  IoU 0.04  score 0.90"
     with pytest.raises(ValueError, match="unknown prompt type"):
         grid_rows_from_batch(batch, outputs, prompt_type="lasso")
 
@@ -144,6 +155,15 @@ def test_grid_from_batch_draws_ground_truth_and_prediction_columns(tmp_path):
     assert cv2.imread(str(tmp_path / "grid.png")).shape == grid.shape
 
 
+def _module(net, test=(), val=(), test_prompts=PROMPT_TYPES, val_prompt="point") -> GAGeoLitModule:
+    """A LitModule around ``net`` whose evaluation loaders are named ``test`` / ``val`` (as the datamodule
+    would announce them)."""
+    module = GAGeoLitModule(net, GAGeoCriterion(), lambda: None, test_prompts=test_prompts, val_prompt=val_prompt)
+    module.eval_loaders = {stage: [EvalLoader.of(*name.split("/"), PROMPT_TYPES) for name in names]
+                           for stage, names in (("val", val), ("test", test))}
+    return module
+
+
 class _Net(torch.nn.Module):
     def __init__(self, outputs):
         super().__init__()
@@ -159,7 +179,8 @@ def test_callback_collects_n_samples_per_loader_and_logs_to_tensorboard(tmp_path
 
     batch, outputs = _batch_and_outputs()
     net = _Net(outputs)
-    module = SimpleNamespace(net=net, test_names=["seen/g2s", "unseen/d2s"], test_prompts=("point", "box"))
+    module = _module(net, test=["seen/g2s", "unseen/d2s"], val=["seen/d2s"], test_prompts=("point", "box"),
+                     val_prompt="box")
     logger = TensorBoardLogger(str(tmp_path), name="tb")
     trainer = SimpleNamespace(is_global_zero=True, default_root_dir=str(tmp_path), loggers=[logger], current_epoch=0,
                               global_step=7, sanity_checking=False)
@@ -185,7 +206,6 @@ def test_callback_collects_n_samples_per_loader_and_logs_to_tensorboard(tmp_path
 
     # validation grids (opt-in) use the module's val_prompt, carry the epoch and skip the sanity check
     val = QualitativeGridCallback(num_samples=2, stages=("val",), dirpath=str(tmp_path / "val"), log_images=False)
-    module.val_names, module.val_prompt = ["seen/d2s"], "box"
     trainer.sanity_checking = True
     val.on_validation_batch_end(trainer, module, None, batch, 0)
     val.on_validation_epoch_end(trainer, module)
@@ -215,8 +235,8 @@ def test_grid_rows_take_each_samples_best_query_among_three():
     rows = grid_rows_from_batch(batch, outputs, prompt_type="mask")
     for row, best, score in zip(rows, (2, 1, 2), (0.8, 0.9, 0.31), strict=True):
         cx, cy, w, h = boxes[best].tolist()
-        assert row["pred"]["box_xyxy"] == pytest.approx([(cx - w / 2) * s, (cy - h / 2) * s, (cx + w / 2) * s,
-                                                         (cy + h / 2) * s], abs=1e-4)
+        corners = [(cx - w / 2) * s, (cy - h / 2) * s, (cx + w / 2) * s, (cy + h / 2) * s]
+        assert row["pred"]["box_xyxy"] == pytest.approx(np.clip(corners, 0, s - 1), abs=1e-4)  # as evaluated
         assert row["pred"]["score"] == pytest.approx(score)
         ys = np.nonzero(row["pred"]["mask"].any(1))[0]
         assert (ys.min(), ys.max()) == (14 * best, 14 * best + 13)
@@ -232,7 +252,7 @@ def test_grids_go_to_an_offline_wandb_logger(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
     batch, outputs = _batch_and_outputs()
-    module = SimpleNamespace(net=_Net(outputs), test_names=["seen/g2s"], test_prompts=("point",))
+    module = _module(_Net(outputs), test=["seen/g2s"], test_prompts=("point",))
     logger = WandbLogger(save_dir=str(tmp_path), offline=True, project="gageo-test", name="viz")
     logged = []
     original = logger.log_image

@@ -1,11 +1,14 @@
-"""Compose the project's Hydra configs from Python (tests, notebooks) exactly as the entry points do.
+"""The project's one config module: its OmegaConf resolvers and composing its Hydra configs from Python.
 
+``register_resolvers()`` adds the resolvers the configs use (``${gageo_preset:NAME,SIZE,BACKBONE}``: a value
+of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name;
+``${gageo_device_count:DEVICES}``: processes per node). Nothing registers them as a side effect of an import
+elsewhere: the entry points (``gageo.cli.*``, whose module bodies a launcher's worker also runs when it
+unpickles the task function), ``compose_config`` and the engine's jobs call it, and it is idempotent.
 ``compose_config("train", ["backbone=vggt"], output_dir=tmp)`` returns the composed config with the
-``hydra`` node, registers it as the current HydraConfig (so ``${hydra:...}`` interpolations resolve) and
-points the run folder at ``output_dir``. ``config_groups()`` lists every group and its options.
-``register_resolvers()`` adds the project's OmegaConf resolvers (``${gageo_preset:NAME,SIZE,BACKBONE}``: a
-value of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name; ``${gageo_device_count:DEVICES}``: processes per node); the entry points,
-importing ``gageo.engine.run`` and ``compose_config`` call it.
+``hydra`` node exactly as the entry points compose it, registers it as the current HydraConfig (so
+``${hydra:...}`` interpolations resolve) and points the run folder at ``output_dir``. ``config_groups()``
+lists every group and its options.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"  # inside the package: found from any install
+CONF_DIR = Path(__file__).resolve().parent / "conf"  # inside the package: found from any install
 
 
 def _preset(name: str, size: str, backbone: str = "pi3"):
@@ -97,3 +100,58 @@ def config_groups(conf_dir: str | Path = CONF_DIR) -> dict[str, list[str]]:
             continue  # primary configs
         groups.setdefault(rel.parent.as_posix(), []).append(rel.stem)
     return groups
+
+
+# ---------------------------------------------------------------------- configs written by earlier versions
+_GROUNDING_TERMS = ("loss_bbox", "loss_giou", "loss_class", "loss_mask_bce", "loss_mask_dice")
+_OLD_CRITERION_SWITCHES = ("use_deep_supervision", "use_contrastive_loss", "use_rot_pos_supervision",
+                           "use_heatmap_loss", "supervision_layers")
+
+
+def upgrade_net_settings(settings: dict) -> dict:
+    """``GAGeo`` constructor arguments as an earlier gageo stored them (``gageo_config.json``, a
+    checkpoint's ``model.net``) in today's form: ``deep_supervision=False`` is ``supervision_layers=[]``."""
+    settings = dict(settings)
+    if "deep_supervision" in settings:
+        if not settings.pop("deep_supervision"):
+            settings["supervision_layers"] = []
+    return settings
+
+
+def upgrade_model_config(model: dict) -> dict:
+    """A ``model`` node embedded in a checkpoint by an earlier gageo in today's form: the criterion's
+    switches and ``weight_*`` become its list of terms and weight per term (the same objective) and the
+    supervision weights are tied to the layers they were given for. A node in today's form is returned
+    unchanged."""
+    model = dict(model)
+    if isinstance(model.get("net"), dict):
+        model["net"] = upgrade_net_settings(model["net"])
+    criterion = dict(model.get("criterion") or {})
+    if any(key in criterion for key in _OLD_CRITERION_SWITCHES) or any(k.startswith("weight_") for k in criterion):
+        pose = criterion.pop("use_rot_pos_supervision", True)
+        heatmap = criterion.pop("use_heatmap_loss", True)
+        contrastive = criterion.pop("use_contrastive_loss", True)
+        terms = list(_GROUNDING_TERMS) + (["loss_heatmap"] if pose and heatmap else []) + \
+            (["loss_rotation"] if pose else []) + (["loss_contrastive"] if contrastive else [])
+        weights = {f"loss_{k[len('weight_'):]}": criterion.pop(k) for k in list(criterion) if k.startswith("weight_")}
+        layers = criterion.pop("supervision_layers", None)
+        criterion.pop("use_deep_supervision", None)
+        supervision = criterion.get("supervision_weights")
+        if layers and isinstance(supervision, (list, tuple)) and len(layers) == len(supervision):
+            criterion["supervision_weights"] = {int(layer): float(w) for layer, w in zip(layers, supervision)}
+        criterion.update(terms=terms, weights=weights)
+        model["criterion"] = criterion
+    return model
+
+
+_OLD_STYLES = {"eval": "official_test", "crossview": "official_train"}
+
+
+def upgrade_data_config(data: dict) -> dict:
+    """A ``data`` node embedded by an earlier gageo in today's form: the loader styles ``eval`` /
+    ``crossview`` are ``official_test`` / ``official_train``."""
+    data = dict(data)
+    for key in ("style", "train_style", "val_style"):
+        if data.get(key) in _OLD_STYLES:
+            data[key] = _OLD_STYLES[data[key]]
+    return data

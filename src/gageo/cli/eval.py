@@ -5,12 +5,17 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from gageo.config import register_resolvers
 from gageo.engine.run import evaluate
-from gageo.utils.config import register_resolvers
 
-register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
+# explicit, before Hydra resolves the run folder (conf/hydra/default.yaml); a launcher's worker (submitit)
+# imports this module to unpickle the task function below, so they are registered there too
+register_resolvers()
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="eval")
-def main(cfg: DictConfig) -> dict[str, float]:
+def eval_task(cfg: DictConfig) -> dict[str, float]:
+    """The Hydra task (module level, so that launchers pickle it by reference to this module)."""
     return evaluate(cfg)
+
+
+main = hydra.main(version_base="1.3", config_path="../conf", config_name="eval")(eval_task)

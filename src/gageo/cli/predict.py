@@ -8,9 +8,9 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
+from gageo.config import register_resolvers
 from gageo.inference.cli import run_predict
 from gageo.inference.errors import PredictError
-from gageo.utils.config import register_resolvers
 
 register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 

@@ -6,13 +6,19 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from gageo.config import register_resolvers
 from gageo.engine.run import metric_value, train
-from gageo.utils.config import register_resolvers
 
-register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
+# explicit, before Hydra resolves the run folder (conf/hydra/default.yaml); a launcher's worker (submitit)
+# imports this module to unpickle the task function below, so they are registered there too
+register_resolvers()
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="train")
-def main(cfg: DictConfig) -> float | None:
+def train_task(cfg: DictConfig) -> float | None:
+    """The Hydra task: train, then the value the sweeper optimises. A module-level function (not the
+    decorated ``main``), so that launchers pickle it by reference to this module."""
     metrics = train(cfg)
     return metric_value(metrics, cfg.get("optimized_metric"))
+
+
+main = hydra.main(version_base="1.3", config_path="../conf", config_name="train")(train_task)

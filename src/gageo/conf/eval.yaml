@@ -4,22 +4,8 @@
 # `use_checkpoint_config: false` builds the model from these groups instead.
 defaults:
   - _self_
-  - data: synthcity
-  - model: gageo
-  - backbone: pi3
-  - size: tiny
-  - prompt: all
-  - task_tokens: obj1
-  - deep_supervision: "on"
-  - loss: full
-  - trainer: cpu
-  - callbacks: eval
-  - logger: csv
-  - paths: default
-  - hydra: default
-  - scale: laptop
-  - optional local: default
-  - debug: null
+  - common
+  - override callbacks: eval
 
 task_name: eval
 tags: []

@@ -1,24 +1,9 @@
 # Primary config of `python src/train.py`: trains GAGeo, validates every epoch, tests on every split.
-# One group per axis; later entries override earlier ones, and the command line overrides everything.
+# The group choices are in common.yaml (shared with eval.yaml); the command line overrides everything.
 # `experiment` is deliberately absent: `python src/train.py +experiment=ablation_loss -m` adds it.
 defaults:
   - _self_
-  - data: synthcity
-  - model: gageo
-  - backbone: pi3
-  - size: tiny
-  - prompt: all
-  - task_tokens: obj1
-  - deep_supervision: "on"
-  - loss: full
-  - trainer: cpu
-  - callbacks: default
-  - logger: csv
-  - paths: default
-  - hydra: default
-  - scale: laptop
-  - optional local: default
-  - debug: null
+  - common
 
 task_name: train
 tags: []
@@ -35,6 +20,9 @@ resume: false
 # every checkpoint is read with torch.load(weights_only=True), whatever TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD
 # says; set true only for a checkpoint you trust that holds other Python objects (unpickling runs its code)
 allow_pickle: false
+# exact mid-epoch resume (the data module's resumable training loader: epoch-pinned order, the batches an
+# interrupted epoch already trained on skipped, a seed per sample); false: a plain DataLoader
+exact_resume: true
 # value returned by src/train.py for sweepers (a key of the logged metrics)
 optimized_metric: val/loss
 # check the configuration before building anything (errors name the offending key)

@@ -14,8 +14,8 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from gageo.config import register_resolvers
 from gageo.demo.model import DemoError, no_checkpoint_message
-from gageo.utils.config import register_resolvers
 
 __all__ = ["main", "run_demo", "settings_from_config"]
 

@@ -55,7 +55,7 @@ class Example:
         if self.gt_angles is None:
             return None
         from gageo.data.transforms import rotation_from_degrees
-        from gageo.inference.predictor import heading_from_rotation
+        from gageo.inference.prediction import heading_from_rotation
 
         return heading_from_rotation(rotation_from_degrees(*self.gt_angles).numpy())
 
@@ -97,7 +97,7 @@ def load_examples(root: str | Path | None, splits: Sequence[str] = ("test", "uns
     examples: list[Example] = []
     for split in present:
         try:
-            ds = CMALocDataset(root, split, style="eval", image_check="none", image_check_cache=False,
+            ds = CMALocDataset(root, split, style="official_test", image_check="none", image_check_cache=False,
                                on_bad_record="skip", unknown_fields="warn")
         except (DataError, ValueError) as err:
             raise DemoError(f"Cannot read the {split} split of `{root}`: {err}") from err

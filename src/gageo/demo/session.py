@@ -18,6 +18,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from gageo.constants import PROMPT_TYPES
 from gageo.data.transforms import DataError, load_rgb, read_image_size
 from gageo.demo.examples import Example
 from gageo.demo.model import DemoError, DemoModel
@@ -37,7 +38,7 @@ from gageo.viz.overlay import (
 __all__ = ["Answer", "DemoSession", "PROMPTS", "check_image_upload", "to_predictor_file", "parse_box",
            "predict", "predict_all_prompts"]
 
-PROMPTS = ("point", "box", "mask")
+PROMPTS = PROMPT_TYPES
 
 
 # ---------------------------------------------------------------------------------------------- input files

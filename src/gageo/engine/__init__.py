@@ -2,7 +2,7 @@
 ``train`` / ``evaluate`` jobs behind ``src/train.py`` / ``src/eval.py``, ``load_model``), ``validation``
 (start-up config checks), ``resumable`` (exact mid-epoch resume of the data stream), ``checkpoint_io``
 (atomic checkpoint writes), ``strategies`` (a CPU DeepSpeed strategy for rehearsing the official
-recipe), ``tables`` (results files) and ``report`` (sweep tables and figure).
+recipe) and ``tables`` (results files); ``write_report`` is ``gageo.metrics.sweep_report``'s.
 Names are imported lazily so that ``import gageo.engine`` stays cheap."""
 
 from __future__ import annotations
@@ -12,14 +12,14 @@ from typing import Any
 
 _EXPORTS = {
     "GAGeoLitModule": "gageo.engine.lit_module",
-    "NonFiniteError": "gageo.engine.lit_module",
+    "NonFiniteError": "gageo.engine.nonfinite",
     "train": "gageo.engine.run",
     "evaluate": "gageo.engine.run",
     "load_model": "gageo.engine.run",
     "ConfigError": "gageo.engine.validation",
     "validate_config": "gageo.engine.validation",
     "AtomicCheckpointIO": "gageo.engine.checkpoint_io",
-    "write_report": "gageo.engine.report",
+    "write_report": "gageo.metrics.sweep_report",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -2,16 +2,14 @@
 
 It receives a built network (``gageo.models.GAGeo``), a built criterion (``gageo.losses.GAGeoCriterion``)
 and a metrics factory (a callable returning a fresh ``gageo.metrics.GeoLocMetrics``); nothing is built
-from config here. It owns the training loop details of the paper: AdamW over the network's three
-learning-rate groups, a per-step linear warm-up then cosine decay over the official schedule length
-(``official_schedule_length``; or clamped at 0 over the true number of optimizer steps), one training
-prompt type per micro-batch drawn from (seed, global step) so that every DDP rank
-uses the same type at each step (the official ``random`` draw after ``set_seed(42)`` in every process),
-the MoCo masks passed only when the criterion uses the contrastive term, a non-finite guard (a
-non-finite loss or gradient skips the step; too many in a row stop the run naming the batch's sample
-ids), deterministic per-step RNG seeding (so a resumed run draws the same dropout masks), validation per
-setup with one prompt type (``val/d2s/acc50``) and testing on each (split, setup) and each prompt type
-with the encoder features computed once per batch, beside a mean-box baseline row.
+from config here. It owns the training loop details of the paper: AdamW and the warm-up + cosine schedule
+(``gageo.engine.schedule``), one training prompt type per micro-batch drawn from (seed, global step) so that
+every DDP rank uses the same type at each step (the official ``random`` draw after ``set_seed(42)`` in every
+process), the MoCo masks passed only when the criterion uses the contrastive term, the non-finite guard
+(``gageo.engine.nonfinite``), deterministic per-step RNG seeding (so a resumed run draws the same dropout
+masks), validation per setup with one prompt type (``val/d2s/acc50``) and testing on each evaluation loader
+the data module announces (``eval_loaders``) and each prompt type, with the encoder features computed once
+per batch, beside the mean-box baseline (``gageo.engine.baseline``).
 
 Validation follows the official ``train.py``: the forward runs under the trainer's precision (autocast,
 as ``accelerator.autocast()``), returns the deep-supervision outputs and receives the contrastive masks,
@@ -24,7 +22,6 @@ weights and no autocast (``test_precision="32-true"``) whatever the training pre
 
 from __future__ import annotations
 
-import math
 import random
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -34,85 +31,25 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from gageo.data.loaders import EvalLoader
 from gageo.data.prompts import draw_prompt_type
+from gageo.engine.baseline import mean_box_outputs, mean_target_box
+from gageo.engine.distributed import updated_on_any_rank
+from gageo.engine.nonfinite import NonFiniteGuard, gradients_finite, non_finite_inputs
+from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
 from gageo.engine.validation import ConfigError
+from gageo.models.io import PROMPT_TYPES, NetInputs, batch_net_inputs
 from gageo.utils.logging import get_logger
 
 log = get_logger(__name__)
 
-PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
-LR_GROUPS: tuple[str, ...] = ("backbone", "new_tokens", "heads")
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
 MOCO_PER_RANK_KEY = "gageo_moco_per_rank"
 # criterion metric entries worth logging during training (no gradient; official names)
 TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
 MODEL_ROW = "GAGeo"
 BASELINE_ROW = "mean-box"
-
-
-class NonFiniteError(RuntimeError):
-    """Raised when too many consecutive training steps had a non-finite loss or gradient."""
-
-
-class WarmupCosine:
-    """LR multiplier: linear warm-up over ``warmup_steps`` then cosine to 0 at ``total_steps``.
-
-    Same formula as the official recipe (HF ``get_scheduler("cosine")``). A plain object (not a lambda)
-    so that ``LambdaLR.state_dict`` stores it and a resumed run continues on the same curve. Past
-    ``total_steps`` the multiplier stays 0 with ``clamp``; without it the cosine goes on (HF's formula,
-    which rises again: what the official run does in the steps its floor-based schedule length misses).
-    """
-
-    def __init__(self, warmup_steps: int, total_steps: int, clamp: bool = True) -> None:
-        self.warmup_steps = int(warmup_steps)
-        self.total_steps = int(total_steps)
-        self.clamp = bool(clamp)
-
-    def __call__(self, step: int) -> float:
-        if step < self.warmup_steps:
-            return float(step) / float(max(1, self.warmup_steps))
-        progress = (step - self.warmup_steps) / float(max(1, self.total_steps - self.warmup_steps))
-        if self.clamp:
-            progress = min(1.0, progress)
-        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
-
-
-def setup_of(loader_name: str) -> str:
-    """``"seen/d2s"`` -> ``"d2s"``; ``"d2s"`` -> ``"d2s"``."""
-    return loader_name.rsplit("/", 1)[-1]
-
-
-def split_of(loader_name: str) -> str:
-    """``"seen/d2s"`` -> ``"seen"``; a name without a split is ``"val"``."""
-    return loader_name.rsplit("/", 1)[0] if "/" in loader_name else "val"
-
-
-def box_mask_logits(boxes_cxcywh: Tensor, size: int, scale: float = 20.0) -> Tensor:
-    """Mask logits [B,1,S,S] of filled boxes (normalised cxcywh [B,4]): +scale inside, -scale outside."""
-    coords = (torch.arange(size, device=boxes_cxcywh.device, dtype=torch.float32) + 0.5) / size
-    cx, cy, w, h = boxes_cxcywh.float().unbind(-1)
-    inside_x = (coords[None] >= (cx - w / 2)[:, None]) & (coords[None] <= (cx + w / 2)[:, None])
-    inside_y = (coords[None] >= (cy - h / 2)[:, None]) & (coords[None] <= (cy + h / 2)[:, None])
-    inside = inside_y[:, :, None] & inside_x[:, None, :]
-    return (inside.float() * 2.0 - 1.0)[:, None] * scale
-
-
-def mean_box_outputs(mean_box: Tensor, batch: Mapping[str, Any], image_size: int) -> dict[str, Tensor]:
-    """Network-shaped outputs of the mean-box baseline: the mean training box (filled as its mask),
-    camera at the tile centre, identity rotation. Used for the baseline row of every table."""
-    ref = batch["reference_image"]
-    b = ref.shape[0]
-    box = mean_box.to(ref.device, torch.float32).reshape(1, 4).expand(b, 4)
-    ones = torch.ones(b, 1, device=ref.device)
-    return {
-        "pred_boxes": box[:, None, :].clone(),
-        "class_logits": ones[:, :, None] * 10.0,
-        "bbox_scores": ones.clone(),
-        "mask_logits": box_mask_logits(box, image_size),
-        "iou_pred": ones.clone(),
-        "position": torch.full((b, 2), 0.5, device=ref.device),
-        "rotation_matrix": torch.eye(3, device=ref.device).expand(b, 3, 3).clone(),
-    }
+STAGES: tuple[str, ...] = ("val", "test")
 
 
 class GAGeoLitModule(pl.LightningModule):
@@ -130,15 +67,11 @@ class GAGeoLitModule(pl.LightningModule):
         test_prompts: prompt types evaluated in test.
         max_consecutive_nonfinite: stop after this many consecutive skipped (non-finite) steps.
         compile: compile the network in place (keeps state_dict keys).
-        weights: weight-file paths (recorded only; loading happens in ``gageo.engine.run``).
         seed: base seed of the per-step RNG seeding (dropout etc.) and of the per-step prompt-type draw.
         test_precision: ``"32-true"`` (official ``evaluate_cmaloc.py``: float32 weights, no autocast) or
             ``"trainer"`` (evaluate under the trainer's precision, e.g. bf16-mixed autocast).
-        official_schedule_length: official quirk (default True): the LR schedule spans
-            floor(batches per epoch / accumulation) x epochs optimizer steps, as the official
-            ``steps_per_epoch = len(loader) // accumulation``, and the cosine goes on past that length
-            (the epoch-end flush of a partial accumulation is an extra step, as with Accelerate). False:
-            the true number of optimizer steps (Lightning's ``estimated_stepping_batches``), clamped at 0.
+        official_schedule_length: official quirk (default True) of the LR schedule's length
+            (``gageo.engine.schedule``).
     """
 
     def __init__(
@@ -152,7 +85,6 @@ class GAGeoLitModule(pl.LightningModule):
         test_prompts: Sequence[str] = PROMPT_TYPES,
         max_consecutive_nonfinite: int = 5,
         compile: bool = False,
-        weights: Mapping[str, Any] | None = None,
         seed: int = 42,
         test_precision: str = "32-true",
         official_schedule_length: bool = True,
@@ -171,7 +103,7 @@ class GAGeoLitModule(pl.LightningModule):
         self.scheduler_cfg = dict(scheduler or {})
         self.val_prompt = val_prompt
         self.test_prompts = tuple(test_prompts)
-        self.max_consecutive_nonfinite = int(max_consecutive_nonfinite)
+        self.nonfinite = NonFiniteGuard(max_consecutive_nonfinite)
         self.compile_net = bool(compile)
         self.seed = int(seed)
         self.test_precision = test_precision
@@ -179,25 +111,20 @@ class GAGeoLitModule(pl.LightningModule):
         self.save_hyperparameters(ignore=["net", "criterion", "metrics"], logger=False)
         if self.uses_contrastive and getattr(net, "contrastive_head", True) is None:
             # the criterion would otherwise skip the term on every batch, silently
-            raise ValueError("the criterion's contrastive term is on (use_contrastive_loss and its weight) but the "
-                             "network has no contrastive head (built with contrastive=false): turn one of them off")
+            raise ValueError("the criterion's terms include loss_contrastive but the network has no contrastive head "
+                             "(built with contrastive=false): choose a loss without it or build the head")
+        if hasattr(criterion, "bind_network"):
+            criterion.bind_network(net)
 
         # set by gageo.engine.run: the resolved run config, embedded in every checkpoint
         self.run_config: dict | None = None
         self.mean_box: Tensor | None = None
-        self.image_size: int | None = None
-        self.val_names: list[str] = []
-        self.test_names: list[str] = []
-        # loader name -> prompt types its batches support (datamodule.loader_prompt_types)
-        self.loader_prompts: dict[str, tuple[str, ...]] = {}
+        # the evaluation loaders of each stage, in dataloader order (from the datamodule's eval_loaders)
+        self.eval_loaders: dict[str, list[EvalLoader]] = {stage: [] for stage in STAGES}
         self.val_metrics = nn.ModuleDict()
         self.test_metrics = nn.ModuleDict()
-        # non-finite guard state (saved in checkpoints)
-        self.nonfinite_total = 0
-        self.nonfinite_consecutive = 0
         self._last_batch_ids: list = []
         self._step_loss_finite = True
-        self._nonfinite_ids: list = []
         # results of the last test epoch: list of row dicts (model, split, setup, prompt, metrics...)
         self.test_rows: list[dict[str, Any]] = []
         self._val_losses: list[Tensor] = []
@@ -206,44 +133,58 @@ class GAGeoLitModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ set-up
     def setup(self, stage: str) -> None:
-        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        if dm is not None:
+        dm = self.trainer.datamodule if self._trainer is not None else None
+        if dm is not None and hasattr(dm, "eval_loaders"):
             if stage in ("fit", "validate"):
-                self.val_names = list(getattr(dm, "val_loader_names", []) or [])
+                self.eval_loaders["val"] = list(dm.eval_loaders("validate"))
             if stage == "test":
-                self.test_names = list(getattr(dm, "test_loader_names", []) or [])
-                if hasattr(dm, "mean_train_box"):
-                    try:
-                        self.mean_box = torch.as_tensor(dm.mean_train_box(), dtype=torch.float32)
-                    except (FileNotFoundError, ValueError) as err:  # e.g. an eval-only dataset
-                        log.warning(f"no mean-box baseline row: {err}")
-            self.image_size = int(getattr(dm, "image_size", 0) or 0) or self.image_size
-            self.loader_prompts.update({k: tuple(v) for k, v in (getattr(dm, "loader_prompt_types", {}) or {}).items()})
-        for name in self.val_names:
-            supported = self.loader_prompts.get(name, PROMPT_TYPES)
-            if self.val_prompt not in supported:
-                raise ConfigError(f"model.val_prompt={self.val_prompt!r}: validation loader {name!r} only provides "
-                                  f"{list(supported)} prompts")
-            key = self._key(name)
+                self.eval_loaders["test"] = list(dm.eval_loaders("test"))
+                self.mean_box = self._mean_box(dm)
+        for loader in self.eval_loaders["val"]:
+            if self.val_prompt not in loader.prompt_types:
+                raise ConfigError(f"model.val_prompt={self.val_prompt!r}: validation loader {loader.name!r} only "
+                                  f"provides {list(loader.prompt_types)} prompts")
+            key = self._key(loader.name)
             if key not in self.val_metrics:
                 self.val_metrics[key] = self.metrics_factory()
         if stage == "test":
-            for name in self.test_names:
-                for prompt in self.prompts_for(name):
-                    key = self._key(name, prompt)
+            for loader in self.eval_loaders["test"]:
+                for prompt in self.prompts_for(loader):
+                    key = self._key(loader.name, prompt)
                     if key not in self.test_metrics:
                         self.test_metrics[key] = self.metrics_factory()
                 if self.mean_box is not None:
-                    key = self._key(name, "baseline")
+                    key = self._key(loader.name, "baseline")
                     if key not in self.test_metrics:
                         self.test_metrics[key] = self.metrics_factory()
         if self.compile_net and stage == "fit":
             self.net.compile()
 
-    def prompts_for(self, loader_name: str) -> tuple[str, ...]:
+    @staticmethod
+    def _mean_box(dm: Any) -> Tensor | None:
+        try:
+            box = mean_target_box(dm.baseline_dataset(), seed=dm.seed)
+        except (FileNotFoundError, ValueError) as err:  # e.g. an eval-only dataset
+            log.warning(f"no mean-box baseline row: {err}")
+            return None
+        return None if box is None else torch.as_tensor(box, dtype=torch.float32)
+
+    def eval_loader(self, stage: str, dataloader_idx: int) -> EvalLoader:
+        """The evaluation loader ``dataloader_idx`` of ``stage`` (``"val"`` | ``"test"``); a loader the
+        datamodule did not announce gets a placeholder name (``val3``) and every prompt type."""
+        loaders = self.eval_loaders[stage]
+        if dataloader_idx < len(loaders):
+            return loaders[dataloader_idx]
+        name = f"{stage}{dataloader_idx}"
+        return EvalLoader(name=name, split=stage, setup=name, prompt_types=PROMPT_TYPES)
+
+    def prompts_for(self, loader: EvalLoader) -> tuple[str, ...]:
         """Test prompt types that the loader's batches support (triplets: point only)."""
-        supported = self.loader_prompts.get(loader_name, PROMPT_TYPES)
-        return tuple(p for p in self.test_prompts if p in supported)
+        return tuple(p for p in self.test_prompts if p in loader.prompt_types)
+
+    def eval_prompts(self, stage: str, loader: EvalLoader) -> tuple[str, ...]:
+        """Prompt types evaluated on ``loader`` in ``stage``: the validation prompt, or the test prompts."""
+        return (self.val_prompt,) if stage == "val" else self.prompts_for(loader)
 
     @staticmethod
     def _key(*parts: str) -> str:
@@ -252,22 +193,10 @@ class GAGeoLitModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ forward helpers
     def net_inputs(self, batch: Mapping[str, Any], prompt_type: str, with_contrastive: bool = False,
-                   encoder_features: Any = None) -> dict[str, Any]:
-        """The network's input dict for one prompt type (contracts §2)."""
-        inputs: dict[str, Any] = {
-            "query_image": batch["query_image"],
-            "reference_image": batch["reference_image"],
-            "prompt_type": prompt_type,
-        }
-        for key in ("prompt_point", "prompt_box", "prompt_mask"):
-            if key in batch:
-                inputs[key] = batch[key]
-        if encoder_features is not None:
-            inputs["encoder_features"] = encoder_features
-        if with_contrastive:
-            inputs["contrastive_query_mask"] = batch["prompt_mask"]
-            inputs["contrastive_reference_mask"] = batch["target_mask"]
-        return inputs
+                   encoder_features: Any = None) -> NetInputs:
+        """The network's inputs for one prompt type (``gageo.models.io.batch_net_inputs``)."""
+        return batch_net_inputs(batch, prompt_type, encoder_features=encoder_features,
+                                with_contrastive=with_contrastive)
 
     def forward(self, batch: Mapping[str, Any], prompt_type: str = "point") -> dict[str, Any]:
         return self.net(self.net_inputs(batch, prompt_type))
@@ -305,8 +234,7 @@ class GAGeoLitModule(pl.LightningModule):
         prompt_type = batch.get("prompt_type") or self.step_prompt_type(batch_idx)
         self._last_batch_ids = list(batch.get("meta", {}).get("id", []))
         bs = batch["query_image"].shape[0]
-        bad_inputs = [k for k, v in batch.items()
-                      if isinstance(v, Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+        bad_inputs = non_finite_inputs(batch)
         if bad_inputs:  # e.g. a corrupt image: never run the network on it (SVDs would raise)
             loss = torch.full((), float("nan"), device=self.device)
             what = f"input ({', '.join(bad_inputs)})"
@@ -331,27 +259,12 @@ class GAGeoLitModule(pl.LightningModule):
         return loss
 
     def _record_nonfinite(self, what: str, value: float) -> None:
-        self.nonfinite_total += 1
-        self.nonfinite_consecutive += 1
-        self._nonfinite_ids.extend(self._last_batch_ids)
-        log.warning(f"non-finite {what} ({value}) at global step {self.global_step}; step skipped "
-                    f"(sample ids {self._last_batch_ids}); {self.nonfinite_consecutive} in a row, "
-                    f"{self.nonfinite_total} in total")
-        if self.nonfinite_consecutive >= self.max_consecutive_nonfinite:
-            raise NonFiniteError(
-                f"{self.nonfinite_consecutive} consecutive training steps had a non-finite {what} "
-                f"(limit model.max_consecutive_nonfinite={self.max_consecutive_nonfinite}); stopping. "
-                f"Sample ids of those batches: {self._nonfinite_ids}"
-            )
+        self.nonfinite.record(what, value, self.global_step, self._last_batch_ids)
 
     def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
-        # runs after backward (and accumulation) and before clipping / the optimizer step
-        # DeepSpeed: a loss-only guard. The gradients are not in p.grad (ZeRO moves them into its partitioned
-        # buffers during backward; the optimizer's params are its flat fp32 partitions, whose .grad is set
-        # only inside its step), so a p.grad check would see nothing and pass every step (checked on
-        # DeepSpeed 0.20.3); DeepSpeed itself skips a step whose gradient is non-finite (its
-        # bf16.check_grad_overflow, on by default there). This hook then runs on every micro-batch
-        # (DeepSpeed accumulates itself). A non-finite loss is still caught in training_step.
+        # after backward (and accumulation), before clipping / the step. DeepSpeed: a loss-only guard (ZeRO
+        # keeps the gradients in its own partitions, not in p.grad: checked on DeepSpeed 0.20.3), and
+        # DeepSpeed itself skips a step with a non-finite gradient (bf16.check_grad_overflow).
         deepspeed = self._trainer is not None and isinstance(self.trainer.strategy, pl.strategies.DeepSpeedStrategy)
         finite = True
         if not deepspeed:
@@ -363,62 +276,27 @@ class GAGeoLitModule(pl.LightningModule):
             if self._step_loss_finite:
                 self._record_nonfinite("gradient", float("nan"))
         elif self._step_loss_finite:
-            self.nonfinite_consecutive = 0
-            self._nonfinite_ids = []
-        self.log("train/nonfinite_steps", float(self.nonfinite_total), on_step=True, on_epoch=False)
+            self.nonfinite.finite_step()
+        self.log("train/nonfinite_steps", float(self.nonfinite.total), on_step=True, on_epoch=False)
 
     # ------------------------------------------------------------------ optimizers
     def configure_optimizers(self) -> dict[str, Any]:
-        cfg = self.optimizer_cfg
-        groups = self.net.param_groups()
-        unknown = set(groups) - set(LR_GROUPS)
-        if unknown:
-            raise ValueError(f"net.param_groups() returned unknown groups {sorted(unknown)}; expected {LR_GROUPS}")
-        param_groups = []
-        for name in LR_GROUPS:
-            params = [p for p in groups.get(name, []) if p.requires_grad]
-            if params:
-                param_groups.append({"params": params, "lr": float(cfg.get(f"lr_{name}", 1e-4)), "name": name})
-        if not param_groups:
-            raise ValueError("the network has no trainable parameters (net.param_groups() is empty)")
-        # opt-in ``fused: true``: torch's fused AdamW kernel (one pass over all parameters, ~7x faster on the
-        # tiny preset's 377 small tensors on a CPU; the same update to float rounding). Default: torch's
-        # per-tensor loop (on a CPU ``foreach`` is slower still: torch has no CPU foreach kernels).
-        fused = bool(cfg.get("fused", False))
-        optimizer = torch.optim.AdamW(
-            param_groups,
-            lr=param_groups[0]["lr"],
-            weight_decay=float(cfg.get("weight_decay", 1e-4)),
-            betas=tuple(cfg.get("betas", (0.9, 0.999))),
-            **({"fused": True} if fused else {}),
-        )
+        optimizer = build_adamw(self.net, self.optimizer_cfg)
         warmup_steps, total_steps, clamp = self.schedule_steps()
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, WarmupCosine(warmup_steps, total_steps, clamp))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
 
     def schedule_steps(self) -> tuple[int, int, bool]:
         """(warm-up steps, schedule length, clamp) of the LR schedule for this trainer."""
-        trainer = self.trainer
-        estimated = max(1, int(trainer.estimated_stepping_batches))  # also sets up the train dataloader
-        by_epochs = trainer.max_epochs is not None and trainer.max_epochs > 0 and trainer.max_steps in (None, -1)
-        max_epochs = trainer.max_epochs if by_epochs else 1
-        warmup_epochs = float(self.scheduler_cfg.get("warmup_epochs", 0))
-        batches = trainer.num_training_batches
-        if self.official_schedule_length and by_epochs and math.isfinite(batches):
-            steps_per_epoch = max(1, int(batches) // max(1, int(trainer.accumulate_grad_batches)))
-            total_steps = steps_per_epoch * max_epochs
-            warmup_steps = round(steps_per_epoch * warmup_epochs)
-            return max(0, min(total_steps - 1, warmup_steps)), total_steps, False
-        total_steps = estimated
-        warmup_steps = min(total_steps - 1, round(total_steps * warmup_epochs / max_epochs)) if warmup_epochs else 0
-        return max(0, warmup_steps), total_steps, True
+        return schedule_steps(self.trainer, float(self.scheduler_cfg.get("warmup_epochs", 0)),
+                              self.official_schedule_length)
 
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
         self._val_losses = []
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
-        name = self.val_names[dataloader_idx] if dataloader_idx < len(self.val_names) else f"val{dataloader_idx}"
+        loader = self.eval_loader("val", dataloader_idx)
         # official validate(): the intermediate outputs and the contrastive masks too, so val/loss is the
         # full training objective (and the MoCo head updates on these batches, as the official head does)
         # (ground->drone triplets carry no masks: no contrastive term there)
@@ -431,11 +309,11 @@ class GAGeoLitModule(pl.LightningModule):
         bs = batch["query_image"].shape[0]
         loss = losses["loss"].detach()
         self._val_losses.append(torch.stack([loss.float() * bs, torch.tensor(float(bs), device=loss.device)]))
-        key = self._key(name)
-        if key not in self.val_metrics:  # a loader the datamodule did not announce in val_loader_names
+        key = self._key(loader.name)
+        if key not in self.val_metrics:  # a loader the datamodule did not announce in eval_loaders
             self.val_metrics[key] = self.metrics_factory().to(self.device)
-            if name not in self.val_names:
-                self.val_names.append(name)
+            if loader not in self.eval_loaders["val"]:
+                self.eval_loaders["val"].append(loader)
         self.val_metrics[key].update(outputs, batch)
 
     def on_validation_epoch_end(self) -> None:
@@ -445,16 +323,16 @@ class GAGeoLitModule(pl.LightningModule):
         total, count = self.trainer.strategy.reduce(local, reduce_op="sum")
         if count > 0:
             self.log("val/loss", total / count, prog_bar=True, sync_dist=True)
-        names = [n for n in self.val_names if self._key(n) in self.val_metrics]
-        updated = self._updated_on_any_rank([self.val_metrics[self._key(n)] for n in names])
-        for name, has_updates in zip(names, updated):
-            metric = self.val_metrics[self._key(name)]
+        loaders = [x for x in self.eval_loaders["val"] if self._key(x.name) in self.val_metrics]
+        updated = self._updated_on_any_rank([self.val_metrics[self._key(x.name)] for x in loaders])
+        for loader, has_updates in zip(loaders, updated):
+            metric = self.val_metrics[self._key(loader.name)]
             if not has_updates:
                 continue
             values = metric.compute()
             # val/d2s/acc50 with one validation split (official); val/<split>/d2s/acc50 with several
-            several = len({split_of(n) for n in self.val_names}) > 1
-            tag = name if several else setup_of(name)
+            several = len({x.split for x in self.eval_loaders["val"]}) > 1
+            tag = loader.name if several else loader.setup
             for mname, value in values.items():
                 if "/" in mname:  # per-group entries stay in test tables
                     continue
@@ -483,9 +361,9 @@ class GAGeoLitModule(pl.LightningModule):
             self._test_step(batch, dataloader_idx)
 
     def _test_step(self, batch: Mapping[str, Any], dataloader_idx: int) -> None:
-        name = self.test_names[dataloader_idx] if dataloader_idx < len(self.test_names) else f"test{dataloader_idx}"
+        loader = self.eval_loader("test", dataloader_idx)
         features = self.net.encode(batch["query_image"], batch["reference_image"]) if hasattr(self.net, "encode") else None
-        for prompt in self.prompts_for(name):
+        for prompt in self.prompts_for(loader):
             outputs = self.net(self.net_inputs(batch, prompt, encoder_features=features))
             if not self._test_precision_logged:
                 self._test_precision_logged = True
@@ -493,18 +371,18 @@ class GAGeoLitModule(pl.LightningModule):
                 log.info(f"test forward: autocast={torch.is_autocast_enabled(self.device.type)}, "
                          f"weights {'/'.join(weights)}, boxes {str(outputs['pred_boxes'].dtype).removeprefix('torch.')} "
                          f"(test_precision={self.test_precision})")
-            self.test_metrics[self._key(name, prompt)].update(outputs, batch)
+            self.test_metrics[self._key(loader.name, prompt)].update(outputs, batch)
         if self.mean_box is not None:
             size = int(batch["reference_image"].shape[-1])
-            self.test_metrics[self._key(name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
+            self.test_metrics[self._key(loader.name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
 
     def on_test_epoch_end(self) -> None:
         rows: list[dict[str, Any]] = []
-        for name in self.test_names:
-            split, setup = split_of(name), setup_of(name)
-            entries = [(MODEL_ROW, p, self._key(name, p)) for p in self.prompts_for(name)]
+        for loader in self.eval_loaders["test"]:
+            split, setup = loader.split, loader.setup
+            entries = [(MODEL_ROW, p, self._key(loader.name, p)) for p in self.prompts_for(loader)]
             if self.mean_box is not None:
-                entries.append((BASELINE_ROW, "-", self._key(name, "baseline")))
+                entries.append((BASELINE_ROW, "-", self._key(loader.name, "baseline")))
             updated = self._updated_on_any_rank([self.test_metrics[key] for _, _, key in entries])
             for (model_name, prompt, key), has_updates in zip(entries, updated):
                 metric = self.test_metrics[key]
@@ -519,14 +397,9 @@ class GAGeoLitModule(pl.LightningModule):
         self.test_rows = rows
 
     def _updated_on_any_rank(self, metrics: Sequence[Any]) -> list[bool]:
-        """Whether each metric saw an update on any rank. ``compute()`` synchronises across ranks, so all
-        ranks must take the same decision even when uneven evaluation shards leave one rank without a
-        batch of some loader: one all-reduce of the per-process update counts."""
-        counts = torch.tensor([_update_count(m) for m in metrics], dtype=torch.int64, device=self.device)
         trainer = self._trainer
-        if trainer is not None and trainer.world_size > 1 and len(metrics) > 0:
-            counts = trainer.strategy.reduce(counts, reduce_op="sum")
-        return [bool(c > 0) for c in counts.tolist()]
+        world = trainer.world_size if trainer is not None else 1
+        return updated_on_any_rank(metrics, trainer.strategy if world > 1 else None, self.device)
 
     # ------------------------------------------------------------------ checkpoints
     @classmethod
@@ -551,7 +424,7 @@ class GAGeoLitModule(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         if self.run_config is not None:
             checkpoint["gageo_config"] = self.run_config
-        checkpoint["gageo_nonfinite"] = {"total": self.nonfinite_total, "consecutive": self.nonfinite_consecutive}
+        checkpoint["gageo_nonfinite"] = self.nonfinite.state_dict()
         # Under DDP each rank keeps its own MoCo queue (broadcast_buffers=False, official); the state dict
         # holds rank 0's only, so every rank's queue and pointer are saved beside it (this hook runs on all
         # ranks before rank 0 writes) and each rank gets its own back on resume.
@@ -561,9 +434,7 @@ class GAGeoLitModule(pl.LightningModule):
             checkpoint[MOCO_PER_RANK_KEY] = {k: v.detach().cpu() for k, v in gathered.items()}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        state = checkpoint.get("gageo_nonfinite", {})
-        self.nonfinite_total = int(state.get("total", 0))
-        self.nonfinite_consecutive = int(state.get("consecutive", 0))
+        self.nonfinite.load_state_dict(checkpoint.get("gageo_nonfinite", {}))
         # applied in on_train_start, after Lightning has loaded the state dict (rank 0's queue)
         self._moco_per_rank = checkpoint.get(MOCO_PER_RANK_KEY)
 
@@ -582,25 +453,4 @@ class GAGeoLitModule(pl.LightningModule):
             log.warning(f"the checkpoint holds the MoCo queues of {saved} ranks, this run has {world_size}: "
                         "every rank resumes with rank 0's queue")
             return
-        head.queue.copy_(per_rank["queue"][rank].to(head.queue.device, head.queue.dtype))
-        head.queue_ptr.copy_(per_rank["queue_ptr"][rank].to(head.queue_ptr.device))
-
-
-def gradients_finite(params: Sequence[Tensor]) -> bool:
-    """Whether every gradient of ``params`` (``None`` skipped) is finite, in a few large ops and one host
-    sync: a NaN or an infinity anywhere makes the sum of all gradient entries non-finite, so a finite sum
-    answers True at once; only a non-finite sum (a non-finite entry, or finite entries whose sum overflows)
-    is checked entry by entry, so the answer is exactly the per-tensor ``isfinite`` check's."""
-    grads = [p.grad for p in params if p.grad is not None]
-    if not grads:
-        return True
-    dense = [g.reshape(-1) for g in grads if not g.is_sparse]
-    if len(dense) == len(grads) and bool(torch.cat(dense).sum().isfinite()):
-        return True
-    return all(bool(torch.isfinite(g.coalesce().values() if g.is_sparse else g).all()) for g in grads)
-
-
-def _update_count(metric: Any) -> int:
-    """How many updates a torchmetrics Metric saw in this process (1 for objects that do not count)."""
-    count = getattr(metric, "_update_count", None)
-    return int(count) if count is not None else 1
+        head.load_rank_queue(per_rank, rank)

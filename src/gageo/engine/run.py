@@ -5,20 +5,15 @@ criterion, metrics factory), callbacks, loggers and the Trainer from the compose
 (resuming exactly from ``cfg.ckpt_path`` when given), tests the best checkpoint on every split x setup x
 prompt type beside the mean-box baseline, and writes the results table (Markdown, CSV, JSON) into the
 run folder. ``evaluate(cfg)`` rebuilds the model from the config embedded in a checkpoint and runs the
-same test. Both are wrapped by ``task_wrapper``, which writes ``status.json`` (``running`` ->
-``finished`` | ``failed`` with the error) so that ``src/report.py`` can mark failed or unfinished
-sweep jobs instead of dropping them. ``load_model(ckpt)`` rebuilds a trained network for notebooks.
+same test. Both are wrapped by ``gageo.engine.jobs.task_wrapper`` (``status.json``, resume).
+``build_lit_module(cfg.model)`` instantiates the ``model`` node as it stands; ``load_model(ckpt)``
+rebuilds a trained module for notebooks (the network alone: ``gageo.weights.load_network``).
 """
 
 from __future__ import annotations
 
-import functools
 import json
-import os
-import time
-import traceback
-import weakref
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -27,154 +22,30 @@ import lightning.pytorch as pl
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from gageo.config import register_resolvers, upgrade_data_config, upgrade_model_config
+from gageo.engine.jobs import (
+    CONFIG_FILE,
+    DATA_REPORT_FILE,
+    METRICS_FILE,
+    is_rank_zero,
+    job_overrides,
+    output_dir_of,
+    resume_point,
+    task_wrapper,
+)
 from gageo.engine.lit_module import GAGeoLitModule
-from gageo.engine.resumable import ExactResumeCallback, wrap_train_dataloader
+from gageo.engine.resumable import ExactResumeCallback
 from gageo.engine.validation import validate_config
-from gageo.utils.config import register_resolvers
 from gageo.utils.instantiate import instantiate_children
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
-from gageo.utils.torch_files import load_torch_file, resolve_checkpoint, verify_checkpoint
+from gageo.weights import load_pretrained, load_torch_file, resolve_checkpoint, verify_checkpoint
 
 log = get_logger(__name__)
-# the size presets' ${gageo_preset:...}; here too because a launcher's worker process (submitit) imports
-# this module to unpickle the task but never runs the entry point's module body
-register_resolvers()
 
-STATUS_FILE = "status.json"
-METRICS_FILE = "metrics.json"
-CONFIG_FILE = "config_resolved.yaml"
-DATA_REPORT_FILE = "data_report.json"
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def output_dir_of(cfg: DictConfig) -> Path:
-    """The run folder (``cfg.paths.output_dir``), created if needed."""
-    out = Path(str(cfg.paths.output_dir))
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
-def _is_rank_zero() -> bool:
-    """Global rank 0, the one process that writes run files: Lightning's rank (set by the strategy; before
-    that read from RANK / LOCAL_RANK / SLURM_PROCID), and, where only Lightning's own launcher variables
-    are set (LOCAL_RANK + NODE_RANK, no global RANK or SLURM_PROCID), node 0 only."""
-    from lightning.fabric.utilities.rank_zero import rank_zero_only
-
-    if int(getattr(rank_zero_only, "rank", 0) or 0) != 0:
-        return False
-    if "RANK" in os.environ or "SLURM_PROCID" in os.environ:
-        return True
-    return int(os.environ.get("NODE_RANK", os.environ.get("GROUP_RANK", "0"))) == 0
-
-
-def write_status(out_dir: Path, status: str, **extra: Any) -> None:
-    """Write ``status.json`` atomically (rank 0 only)."""
-    if not _is_rank_zero():
-        return
-    payload = {"status": status, "time": time.strftime("%Y-%m-%dT%H:%M:%S"), **extra}
-    tmp = out_dir / f".{STATUS_FILE}.tmp"
-    tmp.write_text(json.dumps(payload, indent=2, default=str))
-    os.replace(tmp, out_dir / STATUS_FILE)
-
-
-def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], dict]:
-    """Record the job's fate in ``status.json``; log the error of a failed job and re-raise it.
-
-    In a Hydra multirun the basic launcher runs the remaining jobs and raises the first failure at the
-    end, so one failed ablation never hides the others, and ``report.py`` marks it ``failed``.
-    """
-
-    @functools.wraps(task)
-    def wrapped(cfg: DictConfig) -> dict:
-        out_dir = output_dir_of(cfg)
-        overrides = _job_overrides()
-        if cfg.get("resume", False):
-            done = finished_attempt(out_dir, overrides)
-            if done is not None:
-                log.info(f"resume=true: {out_dir} already finished with these overrides; skipped")
-                return done
-        write_status(out_dir, "running", task=task.__name__, overrides=overrides)
-        started = time.time()
-        try:
-            result = task(cfg)
-        except BaseException as err:  # noqa: BLE001 - record every failure, then re-raise it
-            write_status(out_dir, "failed", task=task.__name__, overrides=overrides,
-                         error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc(),
-                         seconds=round(time.time() - started, 1))
-            log.error(f"{task.__name__} failed in {out_dir}: {type(err).__name__}: {err}")
-            raise
-        write_status(out_dir, "finished", task=task.__name__, overrides=overrides,
-                     seconds=round(time.time() - started, 1), **_status_extra(out_dir))
-        return result
-
-    return wrapped
-
-
-def _status_extra(out_dir: Path) -> dict[str, Any]:
-    """What the finished job recorded beside its metrics (the data report) for ``status.json``."""
-    path = out_dir / DATA_REPORT_FILE
-    if path.is_file():
-        return {"data": json.loads(path.read_text())}
-    return {}
-
-
-def _comparable(overrides: list[str]) -> list[str]:
-    """A job's overrides without ``resume=...`` (the rerun adds it; it does not change what the job computes)."""
-    return sorted(o for o in overrides if o.lstrip("+~").split("=", 1)[0] != "resume")
-
-
-def finished_attempt(out_dir: Path, overrides: list[str]) -> dict[str, float] | None:
-    """The metrics of an earlier attempt of this job in ``out_dir`` if it finished; None if there is none or
-    it did not finish. Raises ``ConfigError`` when the folder holds a different job (the rerun's sweep values
-    or their order differ from the first run's), so a resumed sweep never mixes two sweeps."""
-    path = out_dir / STATUS_FILE
-    if not path.is_file():
-        return None
-    try:
-        status = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn write of a killed run: not finished
-    previous = status.get("overrides")
-    if previous is not None and _comparable(list(previous)) != _comparable(overrides):
-        from gageo.engine.validation import ConfigError
-
-        raise ConfigError(f"resume=true: {out_dir} holds a job with overrides {_comparable(list(previous))}, but this "
-                          f"job has {_comparable(overrides)}; rerun the first command unchanged (same sweep values "
-                          "in the same order) with hydra.sweep.dir=<its sweep folder> resume=true")
-    metrics = out_dir / METRICS_FILE
-    if status.get("status") != "finished" or not metrics.is_file():
-        return None
-    return {k: float(v) for k, v in json.loads(metrics.read_text()).items() if isinstance(v, (int, float))}
-
-
-def _resume_point(cfg: DictConfig, out_dir: Path) -> str | None:
-    """With ``resume=true``: the run folder's ``last.ckpt`` when an earlier attempt left one; otherwise the
-    job starts afresh, and checkpoints an earlier attempt left without a ``last.ckpt`` are moved aside (a
-    stale best checkpoint must not pass for this attempt's)."""
-    folder = out_dir / "checkpoints"
-    last = folder / "last.ckpt"
-    if last.exists():
-        log.info(f"resume=true: continuing the interrupted job from {last}")
-        return str(last)
-    if folder.is_dir() and any(folder.iterdir()):
-        aside = out_dir / f"checkpoints.stale-{time.strftime('%Y%m%d-%H%M%S')}"
-        if _is_rank_zero():
-            os.replace(folder, aside)
-        log.warning(f"resume=true: no last.ckpt in {folder}; the job starts afresh, its earlier checkpoints were "
-                    f"moved to {aside}")
-    return None
-
-
-def _job_overrides() -> list[str]:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return list(HydraConfig.get().overrides.task)
-    except Exception:  # noqa: BLE001 - no Hydra context (plain function call)
-        return []
-
-
 def _to_float_dict(metrics: Mapping[str, Any]) -> dict[str, float]:
     out = {}
     for key, value in metrics.items():
@@ -207,31 +78,20 @@ def resolved_config(cfg: DictConfig) -> dict:
 # ---------------------------------------------------------------------------------------------- building
 def build_datamodule(cfg: DictConfig) -> pl.LightningDataModule:
     log.info(f"datamodule <{cfg.data._target_}>")
-    return hydra.utils.instantiate(cfg.data, _convert_="partial")
+    # exact_resume=false: a plain training loader instead of the resumable one (gageo.data.resumable_loader)
+    extra = {} if cfg.get("exact_resume", True) else {"resumable": False}  # (eval.yaml does not train)
+    return hydra.utils.instantiate(cfg.data, _convert_="partial", **extra)
 
 
-def build_lit_module(model_cfg: DictConfig, seed: int = 42) -> GAGeoLitModule:
-    """Build the GAGeoLitModule from the ``model`` node: network, criterion and metrics factory are
-    instantiated here (never inside the module), then official weights are loaded if configured."""
-    net = hydra.utils.instantiate(model_cfg.net, _convert_="partial")
-    criterion = hydra.utils.instantiate(model_cfg.criterion, _convert_="partial")
-    metrics = hydra.utils.instantiate(model_cfg.metrics, _convert_="partial")
-    load_configured_weights(net, model_cfg.get("weights"))
-    return GAGeoLitModule(
-        net=net,
-        criterion=criterion,
-        metrics=metrics,
-        optimizer=_plain(model_cfg.get("optimizer")),
-        scheduler=_plain(model_cfg.get("scheduler")),
-        val_prompt=model_cfg.get("val_prompt", "point"),
-        test_prompts=list(model_cfg.get("test_prompts", ["point", "box", "mask"])),
-        max_consecutive_nonfinite=int(model_cfg.get("max_consecutive_nonfinite", 5)),
-        compile=bool(model_cfg.get("compile", False)),
-        weights=_plain(model_cfg.get("weights")),
-        seed=seed,
-        test_precision=str(model_cfg.get("test_precision", "32-true")),
-        official_schedule_length=bool(model_cfg.get("official_schedule_length", True)),
-    )
+def build_lit_module(model_cfg: DictConfig) -> GAGeoLitModule:
+    """Instantiate the ``model`` node as it stands (GAGeoLitModule with its network, criterion and metrics
+    factory; every key but ``weights``), then load the official weights it names into the network."""
+    register_resolvers()
+    node = OmegaConf.to_container(model_cfg, resolve=True)
+    weights = node.pop("weights", None)
+    module = hydra.utils.instantiate(node, _convert_="partial")
+    load_configured_weights(module.net, weights)
+    return module
 
 
 def _plain(node: Any) -> dict:
@@ -246,7 +106,7 @@ WEIGHT_FILE_KEYS = {"encoder": "encoder_weights", "backbone": "backbone_weights"
 
 def load_configured_weights(net: torch.nn.Module, weights: Mapping[str, Any] | None) -> None:
     """Load the official weight files named in ``model.weights`` (local paths; nothing is downloaded)
-    with ``gageo.models.weights.load_pretrained``: encoder, backbone variant, SAM2 prompt encoder, then a
+    with ``gageo.weights.load_pretrained``: encoder, backbone variant, SAM2 prompt encoder, then a
     whole GAGeo checkpoint; each load is strict and reports missing / unexpected keys."""
     weights = dict(weights or {})
     unknown = sorted(set(weights) - set(WEIGHT_FILE_KEYS) - {"allow_pickle", "load_camera_head"})
@@ -256,8 +116,6 @@ def load_configured_weights(net: torch.nn.Module, weights: Mapping[str, Any] | N
     files = {WEIGHT_FILE_KEYS[k]: v for k, v in weights.items() if k in WEIGHT_FILE_KEYS and v}
     if not files:
         return
-    from gageo.models.weights import load_pretrained  # only needed when weights are configured
-
     options = {k: bool(weights[k]) for k in ("allow_pickle", "load_camera_head") if k in weights}
     for report in load_pretrained(net, **files, **options):
         log.info(str(report))
@@ -274,7 +132,7 @@ def write_results(rows: list[dict[str, Any]], out_dir: Path, title: str = "GAGeo
                   data_report: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Write the test rows as ``results.{md,csv,json}`` in ``out_dir`` and print the rich tables; the data
     report (skipped records, unknown fields) goes into the Markdown header and the JSON."""
-    if not _is_rank_zero() or not rows:
+    if not is_rank_zero() or not rows:
         return {}
     from gageo.engine.tables import write_tables
 
@@ -282,7 +140,7 @@ def write_results(rows: list[dict[str, Any]], out_dir: Path, title: str = "GAGeo
 
 
 def _save_run_metrics(out_dir: Path, metrics: Mapping[str, float]) -> None:
-    if _is_rank_zero():
+    if is_rank_zero():
         (out_dir / METRICS_FILE).write_text(json.dumps(dict(metrics), indent=2, sort_keys=True))
 
 
@@ -294,7 +152,7 @@ def _start_run(cfg: DictConfig, stage: str) -> Path:
     out_dir = output_dir_of(cfg)
     if cfg.get("print_config", False):
         print_config_tree(cfg)
-    if _is_rank_zero():
+    if is_rank_zero():
         (out_dir / CONFIG_FILE).write_text(OmegaConf.to_yaml(resolved_config(cfg)))
     pl.seed_everything(int(cfg.seed), workers=True)
     return out_dir
@@ -306,7 +164,7 @@ def train(cfg: DictConfig) -> dict[str, float]:
     out_dir = _start_run(cfg, stage="fit")
 
     datamodule = build_datamodule(cfg)
-    model = build_lit_module(cfg.model, seed=int(cfg.seed))
+    model = build_lit_module(cfg.model)
     model.run_config = resolved_config(cfg)
     callbacks = instantiate_children(cfg.get("callbacks"), "callbacks")
     loggers = instantiate_children(cfg.get("logger"), "logger")
@@ -315,9 +173,6 @@ def train(cfg: DictConfig) -> dict[str, float]:
     if cfg.get("exact_resume", True):
         callbacks.append(ExactResumeCallback())
     trainer = build_trainer(cfg, callbacks, loggers)
-    if cfg.get("exact_resume", True):
-        # epoch-pinned order, mid-epoch skip on restart, per-sample RNG seeds (gageo.engine.resumable)
-        wrap_train_dataloader(datamodule, int(cfg.seed), weakref.ref(trainer))
     for lg in loggers:
         lg.log_hyperparams(resolved_config(cfg))
 
@@ -328,15 +183,15 @@ def train(cfg: DictConfig) -> dict[str, float]:
     if cfg.get("train", True):
         resume = cfg.get("ckpt_path")
         if not resume and cfg.get("resume", False):
-            resume = _resume_point(cfg, out_dir)
+            resume = resume_point(cfg, out_dir)
         if resume:
             verify_checkpoint(resume, allow_pickle=allow_pickle)
         log.info("fitting" + (f" (resuming from {resume})" if resume else ""))
         trainer.fit(model=model, datamodule=datamodule, ckpt_path=resume, weights_only=not allow_pickle)
         metrics.update(_to_float_dict(trainer.callback_metrics))
-        if model.nonfinite_total:
-            log.warning(f"{model.nonfinite_total} training step(s) were skipped for non-finite loss / gradient")
-        metrics["train/nonfinite_steps"] = float(model.nonfinite_total)
+        if model.nonfinite.total:
+            log.warning(f"{model.nonfinite.total} training step(s) were skipped for non-finite loss / gradient")
+        metrics["train/nonfinite_steps"] = float(model.nonfinite.total)
 
     if cfg.get("test", True):
         if cfg.get("train", True):
@@ -364,7 +219,7 @@ def _record_data_report(datamodule: pl.LightningDataModule, out_dir: Path, metri
     unknown = sum(int(f["count"]) for fields in report.get("unknown_fields", {}).values() for f in fields.values())
     metrics["data/skipped_records"] = float(skipped)
     metrics["data/unknown_fields"] = float(unknown)
-    if _is_rank_zero():
+    if is_rank_zero():
         (out_dir / DATA_REPORT_FILE).write_text(json.dumps(report, indent=2, sort_keys=True))
     return report
 
@@ -405,7 +260,7 @@ def evaluate(cfg: DictConfig) -> dict[str, float]:
     datamodule = build_datamodule(cfg)
     with open_dict(cfg):
         cfg.model.weights = None  # the checkpoint carries the trained weights
-    model = build_lit_module(cfg.model, seed=int(cfg.seed))
+    model = build_lit_module(cfg.model)
     model.run_config = resolved_config(cfg)
     loggers = instantiate_children(cfg.get("logger"), "logger")
     callbacks = instantiate_children(cfg.get("callbacks"), "callbacks")
@@ -447,7 +302,8 @@ def merge_checkpoint_config(cfg: DictConfig, checkpoint: Mapping[str, Any], ckpt
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config' (not written by gageo's train job?); "
                        "pass use_checkpoint_config=false and the model groups instead")
-    embedded = OmegaConf.create(embedded)
+    embedded = OmegaConf.create({**embedded, "model": upgrade_model_config(dict(embedded["model"])),
+                                 **({"data": upgrade_data_config(dict(embedded["data"]))} if "data" in embedded else {})})
     cfg = cfg.copy()
     with open_dict(cfg):
         cfg.model = embedded.model
@@ -468,7 +324,7 @@ def _explicit_data_overrides(cfg: DictConfig) -> dict[str, Any]:
     extra = cfg.get("eval_data_overrides")
     if extra is not None:
         keys.update(OmegaConf.to_container(extra, resolve=True))
-    for override in _job_overrides():
+    for override in job_overrides():
         name = override.lstrip("+~").split("=", 1)[0]
         if name.startswith("data."):
             value = OmegaConf.select(cfg, name)
@@ -486,10 +342,10 @@ def load_model(ckpt_path: str | Path, map_location: str | torch.device = "cpu",
     embedded = checkpoint.get("gageo_config")
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config'")
-    cfg = OmegaConf.create(embedded)
+    cfg = OmegaConf.create({**embedded, "model": upgrade_model_config(dict(embedded["model"]))})
     with open_dict(cfg):
         cfg.model.weights = None
-    model = build_lit_module(cfg.model, seed=int(cfg.get("seed", 42)))
+    model = build_lit_module(cfg.model)
     model.load_state_dict(checkpoint["state_dict"], strict=True)
     model.run_config = embedded
     return model.eval()

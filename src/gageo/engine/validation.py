@@ -14,9 +14,9 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from gageo.constants import PROMPT_TYPES
 from gageo.utils.precision import cpu_supports_bf16
 
-PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
 PATCH_SIZE = 14  # DINOv2 encoder patch (every preset)
 
 

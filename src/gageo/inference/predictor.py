@@ -1,6 +1,6 @@
 """Run a trained GAGeo network on the user's own image pairs and express the answer in their pixels.
 
-``Predictor`` wraps a network (from ``gageo.inference.loading.load_network``) that works at its native square
+``Predictor`` wraps a network (from ``gageo.weights.load_network``) that works at its native square
 resolution S. For each ``PairRequest`` it resizes both images to S x S (OpenCV bilinear, as the official
 evaluator), scales the prompt from original query pixels to S (x by S/W, y by S/H; a mask prompt by
 nearest neighbour), runs one forward, and maps the outputs back to **original reference pixels**: the box of
@@ -37,11 +37,12 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from pycocotools import mask as coco_mask
 from torch import Tensor, nn
 
+from gageo.box_ops import box_iou_px
 from gageo.data.transforms import image_to_tensor, resize_rgb
 from gageo.inference.errors import PredictInputError
+from gageo.inference.prediction import Prediction, encode_rle, heading_from_rotation
 from gageo.inference.requests import (
     ImageSource,
     PairRequest,
@@ -51,59 +52,17 @@ from gageo.inference.requests import (
     read_mask,
     validate_request,
 )
+from gageo.models.io import NetOutputs, net_inputs
+from gageo.postprocess import box_to_image_xyxy, select_best
 from gageo.utils.precision import (
     cast_for_inference,
     check_inference_precision,
     inference_autocast,
     outputs_to_float32,
 )
-from gageo.viz.grid import box_iou_xyxy
 from gageo.viz.overlay import result_panel, save_png
 
-__all__ = ["Prediction", "Predictor", "encode_rle", "heading_from_rotation"]
-
-
-def encode_rle(mask: np.ndarray) -> dict[str, Any]:
-    """bool / {0,1} ``[H, W]`` -> COCO RLE ``{"size": [H, W], "counts": str}`` (pycocotools, compressed)."""
-    rle = coco_mask.encode(np.asfortranarray(np.asarray(mask, dtype=np.uint8)))
-    return {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
-
-
-def heading_from_rotation(rotation: np.ndarray) -> np.ndarray:
-    """The query camera's optical axis (its z) in the reference camera frame, projected on the reference
-    image plane: ``R[:2, 2]`` (x right, y down) for ``R = R_refᵀ·R_query``. Zero length = looking straight
-    along the reference's axis (e.g. a nadir drone view)."""
-    return np.asarray(rotation, dtype=np.float64)[:2, 2]
-
-
-@dataclass
-class Prediction:
-    """One answer of ``Predictor.predict_pair``, in original reference pixels (x right, y down).
-
-    ``record`` is the same JSON-ready dict that ``Predictor.predict`` returns (and ``src/predict.py``
-    writes); ``to_json()`` gives it. ``overlay`` is the drawn panel when asked for."""
-
-    box_xyxy: tuple[float, float, float, float]
-    score: float
-    mask: np.ndarray  # bool [H_ref, W_ref]
-    camera_position: tuple[float, float]
-    yaw_deg: float
-    pitch_deg: float
-    roll_deg: float
-    rotation_matrix: np.ndarray  # [3, 3], reference camera <- query camera
-    heading_xy: np.ndarray  # [2], the query camera's axis on the reference image, reference pixels
-    heatmap: np.ndarray  # [h, w] camera-position heatmap (model resolution)
-    object_query: int
-    record: dict[str, Any]
-    overlay: np.ndarray | None = None  # uint8 RGB panel
-
-    @property
-    def box_xywh(self) -> tuple[float, float, float, float]:
-        x1, y1, x2, y2 = self.box_xyxy
-        return (x1, y1, x2 - x1, y2 - y1)
-
-    def to_json(self) -> dict[str, Any]:
-        return dict(self.record)
+__all__ = ["Predictor"]
 
 
 @dataclass
@@ -152,8 +111,8 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, ckpt_path: str | Path, net_overrides: dict | None = None, device: str = "cpu",
                         allow_pickle: bool = False, **kwargs: Any) -> Predictor:
-        """Load any supported checkpoint (see ``gageo.inference.loading``) and wrap it."""
-        from gageo.inference.loading import load_network, resolve_device
+        """Load any supported checkpoint (see ``gageo.weights.network``) and wrap it."""
+        from gageo.weights import load_network, resolve_device
 
         loaded = load_network(ckpt_path, net_overrides, device=device, allow_pickle=allow_pickle)
         predictor = cls(loaded.net, loaded.image_size, resolve_device(device), **kwargs)
@@ -258,30 +217,24 @@ class Predictor:
     def _run(self, items: Sequence[_Prepared]) -> dict[str, Tensor]:
         kind = items[0].request.prompt_type
         features = self._features(items)
-        inputs: dict[str, Any] = {
-            "query_image": torch.stack([it.query for it in items]).to(self.device),
-            "reference_image": torch.stack([it.reference for it in items]).to(self.device),
-            "prompt_type": kind,
-            f"prompt_{kind}": torch.stack([it.prompt for it in items]).to(self.device),
-        }
+        inputs = net_inputs(torch.stack([it.query for it in items]).to(self.device),
+                            torch.stack([it.reference for it in items]).to(self.device), kind,
+                            torch.stack([it.prompt for it in items]).to(self.device), encoder_features=features)
         if features is None:
             self.encoded_images += 2 * len(items)
-        else:
-            inputs["encoder_features"] = features
         with inference_autocast(self.precision, self.device.type):
             return outputs_to_float32(self.net(inputs, return_aux=False))
 
-    def _decode(self, it: _Prepared, out: dict[str, Tensor], i: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    def _decode(self, it: _Prepared, out: NetOutputs, i: int) -> tuple[dict[str, Any], dict[str, Any]]:
         req = it.request
         hr, wr = it.reference_rgb.shape[:2]
         hq, wq = it.query_rgb.shape[:2]
         s = self.image_size
-        scores = out["bbox_scores"][i].float()
-        k = int(torch.argmax(scores))
-        cx, cy, bw, bh = (float(v) for v in out["pred_boxes"][i, k].float())
-        x1, x2 = np.clip([(cx - bw / 2) * wr, (cx + bw / 2) * wr], 0, wr)
-        y1, y2 = np.clip([(cy - bh / 2) * hr, (cy + bh / 2) * hr], 0, hr)
-        logits = F.interpolate(out["mask_logits"][i : i + 1, k : k + 1].float(), size=(hr, wr), mode="bilinear",
+        best = select_best({key: out[key][i : i + 1] for key in ("pred_boxes", "bbox_scores", "mask_logits")})
+        k = int(best.index[0])
+        cx, cy, bw, bh = (float(v) for v in best.box_cxcywh[0].float())
+        x1, y1, x2, y2 = box_to_image_xyxy((cx, cy, bw, bh), wr, hr)
+        logits = F.interpolate(best.mask_logits[None, :1].float(), size=(hr, wr), mode="bilinear",
                                align_corners=False)[0, 0]
         mask = (logits > self.mask_threshold).cpu().numpy()
         px, py = (float(v) for v in out["position"][i].float())
@@ -305,7 +258,7 @@ class Predictor:
             "box_xyxy": [float(x1), float(y1), float(x2), float(y2)],
             "box_xywh": [float(x1), float(y1), float(x2 - x1), float(y2 - y1)],
             "box_cxcywh_normalized": [cx, cy, bw, bh],
-            "score": float(scores[k]),
+            "score": float(best.score[0].float()),
             "iou_pred": None if iou is None else float(iou[i, k]),
             "object_query": k,
             "mask_rle": encode_rle(mask),
@@ -324,7 +277,7 @@ class Predictor:
             if req.gt_box is not None:
                 gx, gy, gw, gh = req.gt_box
                 truth["box_xyxy"] = [gx, gy, gx + gw, gy + gh]
-                result["box_iou"] = box_iou_xyxy(result["box_xyxy"], truth["box_xyxy"])
+                result["box_iou"] = float(box_iou_px(np.array(result["box_xyxy"]), np.array(truth["box_xyxy"]))[0])
             if req.gt_camera is not None:
                 truth["camera_position"] = list(req.gt_camera)
                 result["camera_error_px"] = math.dist(result["camera_position"], req.gt_camera)

@@ -17,33 +17,6 @@ from torch import Tensor
 ROTATION_COS_EPS = 1e-7
 
 
-def box_cxcywh_to_xyxy(boxes: Tensor) -> Tensor:
-    """(cx, cy, w, h) -> (x1, y1, x2, y2), same units; works on any leading shape."""
-    cx, cy, w, h = boxes.unbind(-1)
-    return torch.stack([cx - 0.5 * w, cy - 0.5 * h, cx + 0.5 * w, cy + 0.5 * h], dim=-1)
-
-
-def box_iou_and_giou(boxes1_xyxy: Tensor, boxes2_xyxy: Tensor) -> tuple[Tensor, Tensor]:
-    """Element-wise IoU and generalised IoU of two aligned sets of xyxy boxes [..., 4] -> ([...], [...]).
-
-    Same arithmetic as DETR's pairwise ``box_iou`` / ``generalized_box_iou`` (no epsilon), taken on the
-    diagonal only, so it matches the official values while costing O(N) instead of O(N^2).
-    """
-    area1 = (boxes1_xyxy[..., 2] - boxes1_xyxy[..., 0]) * (boxes1_xyxy[..., 3] - boxes1_xyxy[..., 1])
-    area2 = (boxes2_xyxy[..., 2] - boxes2_xyxy[..., 0]) * (boxes2_xyxy[..., 3] - boxes2_xyxy[..., 1])
-    lt = torch.max(boxes1_xyxy[..., :2], boxes2_xyxy[..., :2])
-    rb = torch.min(boxes1_xyxy[..., 2:], boxes2_xyxy[..., 2:])
-    wh = (rb - lt).clamp(min=0)
-    inter = wh[..., 0] * wh[..., 1]
-    union = area1 + area2 - inter
-    iou = inter / union
-    enclose_lt = torch.min(boxes1_xyxy[..., :2], boxes2_xyxy[..., :2])
-    enclose_rb = torch.max(boxes1_xyxy[..., 2:], boxes2_xyxy[..., 2:])
-    enclose_wh = (enclose_rb - enclose_lt).clamp(min=0)
-    enclose = enclose_wh[..., 0] * enclose_wh[..., 1]
-    return iou, iou - (enclose - union) / enclose
-
-
 def sanitize_pred_boxes(boxes: Tensor) -> Tensor:
     """Predicted cxcywh made finite and clamped to [0, 1] (official; NaN -> 0.5)."""
     return torch.nan_to_num(boxes, nan=0.5, posinf=1.0, neginf=0.0).clamp(0.0, 1.0)

@@ -16,9 +16,8 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor, nn
 
+from gageo.box_ops import box_cxcywh_to_xyxy, box_iou_and_giou
 from gageo.losses.functional import (
-    box_cxcywh_to_xyxy,
-    box_iou_and_giou,
     sanitize_class_logits,
     sanitize_pred_boxes,
     validate_target_boxes,

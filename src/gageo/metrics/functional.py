@@ -19,6 +19,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from gageo.box_ops import evaluator_box_iou
+
 # np.arange accumulation in float32: 0.5, 0.55000001, 0.60000002, ... (the official thresholds).
 DET_THRESHOLDS = np.arange(0.5, 1.0, 0.05, dtype=np.float32)
 ROTATION_COS_EPS = 1e-7
@@ -30,52 +32,6 @@ DEFAULT_GROUP_VALUES: dict[str, tuple[str, ...]] = {
     "shape_category": ("regular", "irregular"),
 }
 GROUP_PREFIX: dict[str, str] = {"task_type": "task", "size_category": "size", "shape_category": "shape"}
-
-
-def cxcywh_norm_to_xyxy_px(boxes: np.ndarray, image_size: int) -> np.ndarray:
-    """Normalised (cx, cy, w, h) [N,4] -> pixel (x1, y1, x2, y2) [N,4], every step in float32."""
-    boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 4)
-    cx, cy, w, h = boxes.T
-    half_w, half_h = w / 2, h / 2  # separate steps: no fused multiply-add, as in the official code
-    return np.stack(
-        [(cx - half_w) * image_size, (cy - half_h) * image_size, (cx + half_w) * image_size,
-         (cy + half_h) * image_size], axis=1
-    ).astype(np.float32)
-
-
-def clip_xyxy(boxes: np.ndarray, image_size: int) -> np.ndarray:
-    """Clip pixel xyxy boxes [N,4] to [0, S-1] (float32)."""
-    return np.clip(np.asarray(boxes, dtype=np.float32), 0, image_size - 1).astype(np.float32)
-
-
-def sanitize_xyxy(boxes: np.ndarray, image_size: int) -> np.ndarray:
-    """Official prediction sanitising: clip to [0, S-1], swap reversed corners, enforce a 1-px minimum."""
-    clipped = clip_xyxy(boxes, image_size).astype(np.float64)
-    x1 = np.minimum(clipped[:, 0], clipped[:, 2])
-    x2 = np.maximum(clipped[:, 0], clipped[:, 2])
-    y1 = np.minimum(clipped[:, 1], clipped[:, 3])
-    y2 = np.maximum(clipped[:, 1], clipped[:, 3])
-    limit = float(image_size - 1)
-    x2 = np.where(x2 <= x1, np.minimum(limit, x1 + 1.0), x2)
-    y2 = np.where(y2 <= y1, np.minimum(limit, y1 + 1.0), y2)
-    return np.stack([x1, y1, x2, y2], axis=1).astype(np.float32)
-
-
-def box_iou_px(pred_xyxy: np.ndarray, gt_xyxy: np.ndarray) -> np.ndarray:
-    """Official IoU [N] (float64): float64 intersection, float32 areas, + 1e-16 in the denominator."""
-    a = np.asarray(pred_xyxy, dtype=np.float32)
-    b = np.asarray(gt_xyxy, dtype=np.float32)
-    a64, b64 = a.astype(np.float64), b.astype(np.float64)
-    ix1, iy1 = np.maximum(a64[:, 0], b64[:, 0]), np.maximum(a64[:, 1], b64[:, 1])
-    ix2, iy2 = np.minimum(a64[:, 2], b64[:, 2]), np.minimum(a64[:, 3], b64[:, 3])
-    inter = np.maximum(0.0, ix2 - ix1) * np.maximum(0.0, iy2 - iy1)
-
-    def area(box: np.ndarray) -> np.ndarray:
-        width = (box[:, 2] - box[:, 0]).astype(np.float64)  # float32 difference, then promoted
-        height = (box[:, 3] - box[:, 1]).astype(np.float64)
-        return np.maximum(0.0, width) * np.maximum(0.0, height)
-
-    return inter / (area(a) + area(b) - inter + 1e-16)
 
 
 def mask_metrics(pred_mask: np.ndarray, gt_mask: np.ndarray) -> dict[str, np.ndarray]:
@@ -151,9 +107,7 @@ def per_sample_metrics(
     0-10), ``acc50``, ``acc75`` (0/1), ``mask_iou``, ``mask_dice``, ``mask_aae``, ``mask_me``,
     ``rot_err_deg`` and ``pos_err_px`` (NaN where not counted), plus ``pred_box_xyxy`` [N,4] float32.
     """
-    pred_xyxy = sanitize_xyxy(cxcywh_norm_to_xyxy_px(pred_box_cxcywh, image_size), image_size)
-    gt_xyxy = clip_xyxy(np.asarray(gt_box_xyxy, dtype=np.float32).reshape(-1, 4), image_size)
-    iou = box_iou_px(pred_xyxy, gt_xyxy)
+    iou, pred_xyxy = evaluator_box_iou(pred_box_cxcywh, gt_box_xyxy, image_size)
     num = iou.shape[0]
     # Under numpy >= 2 a float64 value against a float32 threshold compares in float32.
     hits = (iou.astype(np.float32)[:, None] >= DET_THRESHOLDS[None, :]).sum(1).astype(np.float64)

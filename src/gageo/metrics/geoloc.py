@@ -9,7 +9,8 @@ rank holds states of the same shape. Samples whose label is not among the known 
 only, as in the official evaluator.
 
 ``update(outputs, batch)`` reads the network output dict (``pred_boxes`` [B,Q,4] normalised cxcywh,
-``bbox_scores`` or ``class_logits`` to pick the query when Q > 1, ``mask_logits`` [B,Q,S,S], optional
+``bbox_scores`` or ``class_logits`` to pick the query when Q > 1 (``gageo.postprocess``), ``mask_logits``
+[B,Q,S,S], optional
 ``rotation_matrix`` [B,3,3] and ``position`` [B,2]) and the batch (``target_box`` normalised cxcywh ->
 pixel xyxy at S in float32, ``target_mask`` [B,1,S,S], ``rotation``, ``camera_position`` (clipped to
 [0,1] as the official eval dataset does), ``has_rotation``, ``has_pose``, ``meta``).
@@ -27,13 +28,14 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from gageo.box_ops import cxcywh_norm_to_xyxy_px
 from gageo.metrics.functional import (
     DEFAULT_GROUP_VALUES,
     DET_THRESHOLDS,
     GROUP_PREFIX,
-    cxcywh_norm_to_xyxy_px,
     per_sample_metrics,
 )
+from gageo.postprocess import best_query_index
 
 # Accumulated per-sample quantities (columns of the `sums` state).
 SUM_FIELDS: tuple[str, ...] = (
@@ -145,13 +147,7 @@ class GeoLocMetrics(Metric):
                              f"{tuple(pred_boxes.shape)} and {tuple(mask_logits.shape)}")
         num = pred_boxes.shape[0]
         rows = torch.arange(num, device=pred_boxes.device)
-        if pred_boxes.shape[1] > 1:
-            scores = outputs.get("bbox_scores")
-            if scores is None:
-                scores = outputs["class_logits"][..., 0]
-            best = scores.argmax(dim=1)  # official: the most confident query
-        else:
-            best = torch.zeros(num, dtype=torch.long, device=pred_boxes.device)
+        best = best_query_index(outputs)  # official: the most confident query
         prob = torch.sigmoid(mask_logits[rows, best].float())
         target_mask = batch["target_mask"]
         target_mask = target_mask[:, 0] if target_mask.dim() == 4 else target_mask

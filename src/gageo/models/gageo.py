@@ -22,13 +22,12 @@ from torch import Tensor, nn
 from gageo.models.backbones import get_backbone_class
 from gageo.models.backbones.base import GeoBackbone
 from gageo.models.heads import BoxHead, ContrastiveHead, HeatmapHead, MaskHead, Pi3CameraHead
+from gageo.models.io import PROMPT_TYPES, AuxOutputs, NetInputs, NetOutputs, canonical_prompt_type
 from gageo.models.presets import preset_kwargs
 from gageo.models.prompt_encoder import PromptEncoder
 
-__all__ = ["GAGeo", "QUIRKS", "PROMPT_TYPES", "build_gageo", "prompt_coords", "prompt_rope_positions"]
+__all__ = ["GAGeo", "QUIRKS", "build_gageo", "prompt_coords", "prompt_rope_positions"]
 
-PROMPT_TYPES: tuple[str, ...] = ("point", "box", "mask")
-_PROMPT_ALIASES = {"point": "point", "box": "box", "bbox": "box", "mask": "mask"}
 
 QUIRKS: dict[str, str] = {
     "official_prompt_rope": (
@@ -119,7 +118,7 @@ class GAGeo(nn.Module):
     encoder ``encoder_dim`` / ``encoder_depth`` / ``encoder_heads`` / ``pos_embed_grid``, decoder ``embed_dim``
     C / ``depth`` (blocks, 2 per pair-layer) / ``num_heads``, ``head_dim`` (hidden width of box / mask MLPs,
     default 2C), task tokens ``num_object_tokens`` Qb / ``num_position_tokens`` Qh, deep supervision
-    ``supervision_layers`` (pair-layer indices; ``deep_supervision=False`` builds none), camera head
+    ``supervision_layers`` (pair-layer indices; empty = no deep supervision, no intermediate heads), camera head
     ``camera_out_dim`` / ``camera_depth`` / ``camera_heads`` (default C // 64), prompt encoder
     ``sam_embed_dim`` / ``mask_in_chans``, ``mask_inject_mode`` (``global_kv`` | ``global_qkv`` |
     ``pre_backbone``), ``use_global_attn_mask``, MoCo ``contrastive`` / ``contrastive_proj_dim`` /
@@ -129,25 +128,10 @@ class GAGeo(nn.Module):
     blocks in the backward pass: paper-scale training memory for compute), and ``backbone_kwargs`` (extra
     variant arguments).
 
-    ``forward(inputs, return_aux=None) -> dict``. Inputs (S x S query pixels for prompts):
-
-    * ``query_image``, ``reference_image`` [B,3,S,S] float RGB in [0,1];
-    * ``prompt_type`` ``"point" | "box" | "mask"`` (one per batch; ``"bbox"`` accepted) and the matching
-      ``prompt_point`` [B,2] (x, y) px, ``prompt_box`` [B,4] (x, y, w, h) px or ``prompt_mask`` [B,1,H,W] {0,1};
-    * optional ``encoder_features`` (the dict from :meth:`encode`) to skip the encoder;
-    * optional ``priors`` (``worldmirror`` backbone only): dict of geometry priors passed to the backbone;
-    * optional ``contrastive_query_mask`` and ``contrastive_reference_mask`` [B,1,H,W] {0,1}: when both are
-      given and the model has a contrastive head, ``contrastive_loss`` is computed and the MoCo state updated.
-
-    Outputs: ``pred_boxes`` [B,Qb,4] normalised cxcywh; ``class_logits`` [B,Qb,1]; ``bbox_scores`` [B,Qb];
-    ``mask_logits`` [B,Qb,S,S]; ``iou_pred`` [B,Qb]; ``heatmap_logits`` [B,P,P]; ``heatmap`` [B,S,S];
-    ``position`` [B,2] normalised (x, y) in the reference; ``rotation_matrix`` [B,3,3] (R_refᵀ·R_query);
-    ``yaw``, ``pitch``, ``roll`` [B] radians (ZYX); ``reference_features``, ``query_features`` [B,P²,2C];
-    ``task_features`` [B,Qb+Qh,2C] (``final_proj`` of the task tokens); ``sparse_embeddings`` [B,K,C]
-    (K = 2 for point and box, 0 for mask); ``contrastive_loss`` (scalar, only with the contrastive masks);
-    ``aux_outputs`` (when ``return_aux``; default ``self.training``): list in increasing layer of dicts
-    ``{layer, pred_boxes, class_logits, bbox_scores, mask_logits, iou_pred}``, all but the last supervised
-    layer also with ``heatmap_logits``, ``heatmap``, ``position``, ``rotation_matrix``, ``yaw``, ``pitch``, ``roll``.
+    ``forward(inputs: NetInputs, return_aux=None) -> NetOutputs``: the fields, shapes and conventions are
+    documented once, in ``gageo.models.io``. With both contrastive masks and a contrastive head,
+    ``contrastive_loss`` is computed and the MoCo state updated; ``aux_outputs`` (one ``AuxOutputs`` per
+    supervised layer) comes when ``return_aux`` (default: ``self.training``).
 
     Weight dtype: the network also runs with its weights cast to bf16 (DeepSpeed's bf16 mode, the official
     multi-GPU recipe; no autocast). As the official forward does, every floating input (images, prompts,
@@ -174,7 +158,6 @@ class GAGeo(nn.Module):
         num_object_tokens: int = 1,
         num_position_tokens: int = 1,
         supervision_layers: Sequence[int] = (4, 11, 17),
-        deep_supervision: bool = True,
         camera_out_dim: int = 512,
         camera_depth: int = 5,
         camera_heads: int | None = None,
@@ -206,7 +189,7 @@ class GAGeo(nn.Module):
             raise ValueError(f"image_size {image_size} must be a multiple of patch_size {patch_size}")
         if num_object_tokens < 1 or num_position_tokens < 1:
             raise ValueError("num_object_tokens and num_position_tokens must be >= 1")
-        layers = sorted(set(int(x) for x in supervision_layers)) if deep_supervision else []
+        layers = sorted(set(int(x) for x in supervision_layers))
         self.image_size = image_size
         self.patch_size = patch_size
         self.grid = image_size // patch_size
@@ -267,10 +250,10 @@ class GAGeo(nn.Module):
             return value.to(dtype)
         return value
 
-    def cast_inputs(self, inputs: dict) -> dict:
+    def cast_inputs(self, inputs: NetInputs) -> NetInputs:
         """A copy of ``inputs`` with every floating input tensor (and the cached encoder features) in
         :attr:`weight_dtype`; the official forward does the same with its ``image_mean`` dtype."""
-        out = dict(inputs)
+        out: NetInputs = dict(inputs)  # type: ignore[assignment]
         for key in _FLOAT_INPUTS:
             if key in out:
                 out[key] = self._to_weight_dtype(out[key])
@@ -283,7 +266,7 @@ class GAGeo(nn.Module):
         ``inputs["encoder_features"]`` across prompt types on the same pairs."""
         self._check_image(query_image, "query_image")
         self._check_image(reference_image, "reference_image")
-        return self.backbone.encode(self._to_weight_dtype(reference_image), self._to_weight_dtype(query_image))
+        return self.backbone.encode(self._to_weight_dtype(query_image), self._to_weight_dtype(reference_image))
 
     def _check_image(self, image: Tensor, name: str) -> None:
         if not isinstance(image, Tensor) or image.ndim != 4 or image.shape[1] != 3:
@@ -308,9 +291,9 @@ class GAGeo(nn.Module):
         """RoPE positions [B,2,2] int64 of the two sparse prompt tokens; see :func:`prompt_rope_positions`."""
         return prompt_rope_positions(kind, prompt, self.image_size, self.grid, official=self.official_prompt_rope)
 
-    def encode_prompt(self, inputs: dict) -> tuple[Tensor, Tensor, Tensor | None]:
+    def encode_prompt(self, inputs: NetInputs) -> tuple[Tensor, Tensor, Tensor | None]:
         raw = inputs.get("prompt_type")
-        kind = _PROMPT_ALIASES.get(raw) if isinstance(raw, str) else None
+        kind = canonical_prompt_type(raw)
         if kind is None:
             raise ValueError(f"GAGeo inputs 'prompt_type' must be one of {PROMPT_TYPES}, got {raw!r}")
         if kind == "point":
@@ -353,7 +336,7 @@ class GAGeo(nn.Module):
         return out
 
     # ------------------------------------------------------------------ forward
-    def forward(self, inputs: dict, return_aux: bool | None = None) -> dict:
+    def forward(self, inputs: NetInputs, return_aux: bool | None = None) -> NetOutputs:
         return_aux = self.training if return_aux is None else return_aux
         inputs = self.cast_inputs(inputs)
         features = inputs.get("encoder_features")
@@ -371,12 +354,12 @@ class GAGeo(nn.Module):
         out.update(reference_features=reference, query_features=query, task_features=task, sparse_embeddings=sparse)
 
         if return_aux:
-            aux = []
+            aux: list[AuxOutputs] = []
             last = max(layers) if layers else None
             for layer in layers:
                 inter = bb["intermediates"][layer]
                 key = str(layer)
-                entry = {"layer": layer}
+                entry: AuxOutputs = {"layer": layer}
                 entry.update(self._box_and_mask(self.inter_bbox_heads[key], self.inter_mask_heads[key],
                                                 inter["task_tokens"], inter["reference_patches"]))
                 if layer != last:

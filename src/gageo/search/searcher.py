@@ -6,7 +6,7 @@ GAGeo ``nn.Module`` or any checkpoint ``Predictor.from_checkpoint`` reads, so lo
 original query pixels, scaled to the model side S as the predictor does), lays the window grid over the
 raster (``gageo.search.grid``), keeps the windows that meet the optional prior disc, reads each window
 resampled to S x S (never the whole raster), and runs the network on (query, window) batches. Per window
-the best object query is the one with the highest ``bbox_scores`` (the rule of the predictor and the
+the best object query is ``gageo.postprocess.select_best``'s (the rule of the predictor and the
 metrics); its score ranks the window, and its box, mask, camera position and rotation are mapped to the
 map (``gageo.search.geometry``). Overlapping windows' duplicates are merged by footprint IoU and the top-k
 candidates returned in a ``SearchResult``.
@@ -43,6 +43,8 @@ from torch import Tensor, nn
 from gageo.data.transforms import image_to_tensor, resize_rgb
 from gageo.inference.errors import PredictInputError
 from gageo.inference.requests import describe, make_request, read_image, read_mask, validate_request
+from gageo.models.io import net_inputs
+from gageo.postprocess import select_best
 from gageo.search.geometry import (
     Candidate,
     box_to_map,
@@ -293,11 +295,9 @@ class AreaSearcher:
         suffixes = list(qf)
         features = {**{"reference" + s: torch.stack([f[s] for f in wf]) for s in suffixes},
                     **{"query" + s: qf[s][None].expand(n, *qf[s].shape) for s in suffixes}}
-        kind = query.prompt_type
-        inputs = {"query_image": query.image[None].expand(n, -1, -1, -1).to(self.device),
-                  "reference_image": images.to(self.device), "prompt_type": kind,
-                  f"prompt_{kind}": query.prompt[None].expand(n, *query.prompt.shape).to(self.device),
-                  "encoder_features": features}
+        inputs = net_inputs(query.image[None].expand(n, -1, -1, -1).to(self.device), images.to(self.device),
+                            query.prompt_type, query.prompt[None].expand(n, *query.prompt.shape).to(self.device),
+                            encoder_features=features)
         with torch.inference_mode(), self._autocast():
             out = self.net(inputs, return_aux=False)
         return [self.decode(out, i, w) for i, w in enumerate(windows)]
@@ -307,10 +307,10 @@ class AreaSearcher:
 
         s = self.image_size
         t = window.model_transform
-        scores = out["bbox_scores"][i].float()
-        k = int(torch.argmax(scores))
-        box = box_to_map(out["pred_boxes"][i, k].float().tolist(), s, t)
-        logits = out["mask_logits"][i, k].float()
+        best = select_best({key: out[key][i : i + 1] for key in ("pred_boxes", "bbox_scores", "mask_logits")})
+        k = int(best.index[0])
+        box = box_to_map(best.box_cxcywh[0].float().tolist(), s, t)
+        logits = best.mask_logits[0].float()
         if logits.shape[-1] != s:
             logits = F.interpolate(logits[None, None], size=(s, s), mode="bilinear", align_corners=False)[0, 0]
         footprint, parts, area_m2 = mask_footprint((logits > self.settings.mask_threshold).cpu().numpy(), t)
@@ -319,7 +319,7 @@ class AreaSearcher:
         px, py = (float(v) * s for v in out["position"][i].float())
         rotation = out["rotation_matrix"][i].float().cpu().numpy()
         return Candidate(
-            score=float(scores[k]), footprint=footprint, box=box, camera_xy=apply(t, px, py),
+            score=float(best.score[0].float()), footprint=footprint, box=box, camera_xy=apply(t, px, py),
             heading_deg=heading_from_rotation_deg(rotation), window=window.index, window_box=window.map_box(),
             mask_parts=parts, mask_area_m2=area_m2, yaw_deg=math.degrees(float(out["yaw"][i])),
             pitch_deg=math.degrees(float(out["pitch"][i])), roll_deg=math.degrees(float(out["roll"][i])),

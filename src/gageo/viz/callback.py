@@ -1,14 +1,14 @@
 """A Lightning callback that saves qualitative grids of an evaluation (and optionally validation) run.
 
-For every evaluation loader (one per split x setup, named by the module's ``test_names`` / ``val_names``) and
-every prompt type, ``QualitativeGridCallback`` keeps the first ``num_samples`` samples, renders them with
+For every evaluation loader (one per split x setup: the module's ``eval_loader(stage, index)``) and every
+prompt type it evaluates there (``eval_prompts``), ``QualitativeGridCallback`` keeps the first ``num_samples`` samples, renders them with
 ``gageo.viz.grid`` (query with prompt | reference with ground truth | reference with prediction) and writes
 ``<dirpath>/<stage>_<split>_<setup>_<prompt>.png`` (validation grids carry the epoch). When a
 ``TensorBoardLogger`` or a ``WandbLogger`` is attached, each grid is also logged as an image (tag / key
 ``qualitative/<stage>/<split>/<setup>/<prompt>``).
 
 Outputs: when the step returns a dict (``{prompt: outputs}`` or one output dict), those are used; otherwise
-(``GAGeoLitModule.test_step`` returns nothing) the callback runs ``pl_module.net`` itself without gradients,
+(``GAGeoLitModule.test_step`` returns nothing) the callback runs the module's network itself without gradients,
 only on the batches that still contribute samples, so the extra cost is bounded by ``num_samples`` per
 loader and prompt. Add it to a run with the config snippet in the report / ``conf/callbacks``:
 ``_target_: gageo.viz.callback.QualitativeGridCallback``.
@@ -18,17 +18,19 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import lightning.pytorch as pl
 import torch
 
+from gageo.models.io import PROMPT_TYPES
 from gageo.viz.grid import grid_rows_from_batch
 from gageo.viz.overlay import qualitative_grid, save_png
 
-__all__ = ["QualitativeGridCallback"]
+if TYPE_CHECKING:
+    from gageo.engine.lit_module import GAGeoLitModule
 
-PROMPTS = ("point", "box", "mask")
+__all__ = ["QualitativeGridCallback"]
 
 
 class QualitativeGridCallback(pl.Callback):
@@ -50,8 +52,8 @@ class QualitativeGridCallback(pl.Callback):
         if num_samples < 1:
             raise ValueError(f"QualitativeGridCallback: num_samples must be >= 1, got {num_samples}")
         for p in prompt_types or ():
-            if p not in PROMPTS:
-                raise ValueError(f"QualitativeGridCallback: unknown prompt type {p!r}; expected one of {PROMPTS}")
+            if p not in PROMPT_TYPES:
+                raise ValueError(f"QualitativeGridCallback: unknown prompt type {p!r}; expected one of {PROMPT_TYPES}")
         for s in stages:
             if s not in ("test", "val"):
                 raise ValueError(f"QualitativeGridCallback: unknown stage {s!r}; expected 'test' or 'val'")
@@ -65,44 +67,25 @@ class QualitativeGridCallback(pl.Callback):
         self.written: list[Path] = []
 
     # ------------------------------------------------------------------ helpers
-    def _prompts(self, pl_module: pl.LightningModule, stage: str) -> tuple[str, ...]:
-        if self.prompt_types:
-            return self.prompt_types
-        if stage == "val":
-            return (getattr(pl_module, "val_prompt", "point"),)
-        return tuple(getattr(pl_module, "test_prompts", PROMPTS))
-
     @staticmethod
-    def _loader_name(pl_module: pl.LightningModule, stage: str, dataloader_idx: int) -> str:
-        names = getattr(pl_module, "test_names" if stage == "test" else "val_names", None) or []
-        return names[dataloader_idx] if dataloader_idx < len(names) else f"{stage}{dataloader_idx}"
-
-    @staticmethod
-    def _outputs_for(pl_module: pl.LightningModule, batch: Mapping[str, Any], prompt: str, step_outputs: Any):
+    def _outputs_for(pl_module: GAGeoLitModule, batch: Mapping[str, Any], prompt: str, step_outputs: Any):
         if isinstance(step_outputs, Mapping):
             if isinstance(step_outputs.get(prompt), Mapping):
                 return step_outputs[prompt]
             if "pred_boxes" in step_outputs and step_outputs.get("prompt_type", prompt) == prompt:
                 return step_outputs
-        net = getattr(pl_module, "net", pl_module)
-        if hasattr(pl_module, "net_inputs"):
-            inputs = pl_module.net_inputs(batch, prompt)
-        else:
-            inputs = {k: batch[k] for k in ("query_image", "reference_image", "prompt_point", "prompt_box",
-                                            "prompt_mask") if k in batch}
-            inputs["prompt_type"] = prompt
         with torch.no_grad():
-            return net(inputs, return_aux=False)
+            return pl_module.net(pl_module.net_inputs(batch, prompt), return_aux=False)
 
-    def _collect(self, stage: str, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+    def _collect(self, stage: str, pl_module: GAGeoLitModule, outputs: Any, batch: Any,
                  dataloader_idx: int) -> None:
-        name = self._loader_name(pl_module, stage, dataloader_idx)
-        # only the prompt types this loader's batches carry (triplet / CVOGL loaders: point only)
-        supported = (getattr(pl_module, "loader_prompts", None) or {}).get(name)
-        for prompt in self._prompts(pl_module, stage):
-            if supported is not None and prompt not in supported:
-                continue
-            rows = self._rows.setdefault((name, prompt), [])
+        loader = pl_module.eval_loader(stage, dataloader_idx)
+        # the prompt types evaluated on this loader (only those its batches carry: triplet / CVOGL: point)
+        prompts = pl_module.eval_prompts(stage, loader)
+        if self.prompt_types:
+            prompts = tuple(p for p in self.prompt_types if p in loader.prompt_types)
+        for prompt in prompts:
+            rows = self._rows.setdefault((loader.name, prompt), [])
             missing = self.num_samples - len(rows)
             if missing <= 0:
                 continue

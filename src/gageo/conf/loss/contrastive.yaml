@@ -1,9 +1,8 @@
-# @package model
-# Loss-ablation row (c): row (d) without the camera-pose terms (heatmap + rotation), i.e. grounding
-# terms + deep supervision + contrastive.
+# @package model.criterion
+# The grounding terms + the MoCo contrastive loss (loss-ablation row c): the full objective without the
+# camera-pose terms (heatmap + rotation).
 defaults:
   - full
   - _self_
 
-criterion:
-  use_rot_pos_supervision: false
+terms: [loss_bbox, loss_giou, loss_class, loss_mask_bce, loss_mask_dice, loss_contrastive]

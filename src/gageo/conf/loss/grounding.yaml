@@ -1,12 +1,8 @@
-# @package model
-# Loss-ablation row (a), the base: box L1 + GIoU + focal objectness + mask BCE + Dice on the final
-# predictions only; no deep supervision (no intermediate heads are built), no contrastive, no pose.
+# @package model.criterion
+# The grounding terms only (loss-ablation rows a and b): box L1 + GIoU + focal objectness + mask BCE + Dice;
+# no camera pose, no contrastive term (build the network with contrastive_head=off).
 defaults:
-  - deep_supervision
+  - full
   - _self_
 
-criterion:
-  use_deep_supervision: false
-
-net:
-  supervision_layers: []
+terms: [loss_bbox, loss_giou, loss_class, loss_mask_bce, loss_mask_dice]

@@ -1,7 +1,8 @@
-# GAGeoLitModule and what it receives: the network (`net`), the criterion (`criterion`, from the
-# `loss` group) and a metrics factory. Axis groups (backbone, size, task_tokens, deep_supervision,
-# loss) write into this node. Learning rates are the official three groups (paper values here; the
-# `scale` group sets the laptop values).
+# GAGeoLitModule and what it receives, instantiated as it stands (everything but `weights`): the network
+# (`net`), the criterion (`criterion`, the `loss` group) and a metrics factory. The network groups
+# (backbone, size, task_tokens, deep_supervision, contrastive_head) write into `net`, the loss group into
+# `criterion`. Learning rates are the official three groups (paper values here; the `scale` group sets
+# the laptop values).
 _target_: gageo.engine.lit_module.GAGeoLitModule
 
 net:
@@ -10,7 +11,6 @@ net:
   backbone: pi3
   image_size: ${data.image_size}
   num_object_tokens: 1
-  supervision_layers: []
   # recompute decoder blocks in the backward pass (paper-scale training memory for compute)
   activation_checkpointing: false
   # under DDP: enqueue the MoCo keys of all processes (official GAGEO_CONTRASTIVE_ALL_GATHER) instead of
@@ -50,8 +50,10 @@ official_schedule_length: true
 max_consecutive_nonfinite: 5
 # compile the network in place (keeps state_dict keys)
 compile: false
+# per-step RNG seeding and training prompt-type draws
+seed: ${oc.select:seed,42}
 
-# official weights (local paths; nothing is downloaded; gageo.models.weights.load_pretrained). null = none.
+# official weights (local paths; nothing is downloaded; gageo.weights.load_pretrained). null = none.
 #   encoder: DINOv2 checkpoint (or any file holding it); backbone: the variant's official file (pi3
 #   model.safetensors / VGGT model.pt / WorldMirror model.safetensors); sam2: sam2.1_hiera_*.pt;
 #   gageo: a whole GAGeo checkpoint (official mp_rank_00_model_states.pt or converted), loaded last.

@@ -7,11 +7,9 @@ defaults:
   - override /data: synthcity
   - override /trainer: cpu
 
-# budget: 12 epochs x 1600 samples (800 per setup) / batch 8 = 2400 optimizer steps (~13 min on 2 cores,
-# SynthCity generation and testing included)
+# budget: 12 epochs x 1600 samples (800 per setup) / batch 8 (data/synthcity.yaml) = 2400 optimizer steps
+# (~13 min on 2 cores, SynthCity generation and testing included)
 data:
-  batch_size: 8
-  eval_batch_size: 16
   train_samples_per_epoch: {d2s: 800, g2s: 800}
 trainer:
   max_epochs: 12

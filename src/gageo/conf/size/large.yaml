@@ -1,5 +1,4 @@
 # @package model.net
 # Official checkpoint layout (pi3: 18 pair-layers, official deep-supervision layers [4, 11, 17]; VGGT /
-# WorldMirror: 24 pair-layers, [5, 15, 23] at the same relative depths), read from the preset.
+# WorldMirror: 24 pair-layers, [5, 15, 23] at the same relative depths: see the deep_supervision group).
 size: large
-supervision_layers: ${gageo_preset:supervision_layers,${.size},${.backbone}}

@@ -1,4 +1,3 @@
 # @package model.net
-# Size preset; supervision_layers (pair-layer indices in [0, depth/2 - 1]) come from the preset.
+# Size preset (see gageo.models.build_gageo).
 size: small
-supervision_layers: ${gageo_preset:supervision_layers,${.size},${.backbone}}

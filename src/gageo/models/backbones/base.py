@@ -162,8 +162,9 @@ class GeoBackbone(nn.Module):
         if freeze_encoder:
             self.encoder.requires_grad_(False)
 
-    def encode(self, reference_image: Tensor, query_image: Tensor) -> dict[str, Tensor]:
-        """Encoder patch tokens of both views: ``reference_tokens``, ``query_tokens`` [B,P²,C_enc]."""
+    def encode(self, query_image: Tensor, reference_image: Tensor) -> dict[str, Tensor]:
+        """Encoder patch tokens of both views: ``reference_tokens``, ``query_tokens`` [B,P²,C_enc]; one
+        encoder pass over the reference images followed by the query images (the official frame order)."""
         if reference_image.shape != query_image.shape:
             raise ValueError(
                 f"reference_image {tuple(reference_image.shape)} and query_image {tuple(query_image.shape)} differ"
@@ -300,9 +301,3 @@ class GeoBackbone(nn.Module):
             "task_tokens": self.final_proj(tasks),
             "intermediates": intermediates,
         }
-
-    def grid_size(self, image_size: int) -> int:
-        """Patches per side P for a square image of side ``image_size``."""
-        if image_size % self.patch_size != 0:
-            raise ValueError(f"image size {image_size} is not a multiple of the patch size {self.patch_size}")
-        return image_size // self.patch_size

@@ -10,7 +10,7 @@ is not permutation-equivariant. GAGeo's extensions are the same as for π³: tas
 stream, sparse prompt tokens on the query stream, the directional keep-mask in global blocks and the
 dense mask embedding injected per ``mask_inject_mode``; outputs concat(last frame block, last global block).
 
-Weights: ``gageo.models.weights.load_vggt_weights`` maps the official ``aggregator.*`` names onto these
+Weights: ``gageo.weights.load_vggt_weights`` maps the official ``aggregator.*`` names onto these
 (``aggregator.patch_embed`` -> ``encoder``, blocks and tokens 1:1; ``patch_embed.mask_token`` and VGGT's
 heads are dropped, see ``VGGT_KEY_MAP`` / ``VGGT_DROPPED`` there). GAGeo-only parameters:
 ``learnable_queries``, ``intermediate_projs.{l}``, ``final_proj``, ``encoder_proj`` (only when the encoder

@@ -18,7 +18,7 @@ A prior that is not given (or not valid for a view) is **zero**: zero pose / int
 added to the patches, as in WorldMirror. Priors reach the backbone through ``forward(..., priors=...)``, a
 dict with any of ``pose`` [B,2,7], ``intrinsics`` [B,2,4], ``depth`` [B,2,H,W] (views: reference, query) and
 optional ``{name}_valid`` [B,2] bool. With ``priors=False`` the layout is VGGT's (5 special tokens).
-Weights: ``gageo.models.weights.load_worldmirror_weights`` (``visual_geometry_transformer.*``).
+Weights: ``gageo.weights.load_worldmirror_weights`` (``visual_geometry_transformer.*``).
 """
 
 from __future__ import annotations

@@ -67,6 +67,12 @@ class ContrastiveHead(nn.Module):
         self.queue[:, idx] = keys.T.to(self.queue.dtype)
         self.queue_ptr[0] = (ptr + keys.shape[0]) % size
 
+    def load_rank_queue(self, per_rank: dict[str, Tensor], rank: int) -> None:
+        """Put rank ``rank``'s queue and pointer from per-rank stacks (``queue`` [R,D,K], ``queue_ptr``
+        [R,1], as gathered over the ranks of a DDP run) back into this head."""
+        self.queue.copy_(per_rank["queue"][rank].to(self.queue.device, self.queue.dtype))
+        self.queue_ptr.copy_(per_rank["queue_ptr"][rank].to(self.queue_ptr.device))
+
     def forward(self, reference_features: Tensor, query_features: Tensor, reference_mask: Tensor,
                 query_mask: Tensor, update: bool = True) -> Tensor:
         """InfoNCE loss; ``update=False`` computes it without touching encoder_k / queue."""

@@ -1,0 +1,21 @@
+# The config-group choices that the train and eval jobs share (each primary config includes this file
+# after its own keys, so a group can override them): one group per experimental axis, then the trainer,
+# callbacks, logger, folders and the scale preset. Change a default here, or on the command line.
+defaults:
+  - data: synthcity
+  - model: gageo
+  - backbone: pi3
+  - size: tiny
+  - prompt: all
+  - task_tokens: obj1
+  - deep_supervision: "on"
+  - contrastive_head: "on"
+  - loss: full
+  - trainer: cpu
+  - callbacks: default
+  - logger: csv
+  - paths: default
+  - hydra: default
+  - scale: laptop
+  - optional local: default
+  - debug: null

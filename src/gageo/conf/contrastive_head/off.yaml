@@ -1,0 +1,3 @@
+# @package model.net
+# No MoCo contrastive head (official `use_contrastive_loss: false`); the loss must not list loss_contrastive.
+contrastive: false
