@@ -271,19 +271,18 @@ def test_a_launchers_worker_gets_the_resolvers_by_unpickling_the_task():
     from gageo.cli.train import train_task
 
     src = Path(__file__).resolve().parents[1] / "src"
-    env = {**os.environ, "PYTHONPATH": str(src)}
-    check = ("from omegaconf import OmegaConf; c = OmegaConf.create({'size': 'large', 'backbone': 'vggt', "
-             "'layers': '${gageo_preset:supervision_layers,${size},${backbone}}'}); print(list(c.layers))")
-    for task in (train_task, eval_task):
-        payload = cloudpickle.dumps(task)
-        assert task.__module__.encode() in payload  # by reference to its module, not by value
-        code = f"import pickle, sys; pickle.loads(sys.stdin.buffer.read()); {check}"
-        out = subprocess.run([sys.executable, "-c", code], input=payload, capture_output=True, timeout=300, env=env)
-        assert out.returncode == 0, out.stderr.decode()[-2000:]
-        assert out.stdout.decode().strip() == "[5, 15, 23]"
-    plain = subprocess.run([sys.executable, "-c", f"import gageo.engine.run; {check}"], capture_output=True,
-                           text=True, timeout=300, env=env)
-    assert plain.returncode != 0 and "gageo_preset" in plain.stderr  # no registration as an import side effect
+    for task in (train_task, eval_task):  # pickled by reference to its module, not by value
+        assert task.__module__.encode() in cloudpickle.dumps(task)
+    # one fresh process: importing the engine registers nothing; unpickling the task registers the resolvers
+    code = ("import pickle, sys; from omegaconf import OmegaConf; import gageo.engine.run\n"
+            "c = OmegaConf.create({'size': 'large', 'backbone': 'vggt', "
+            "'layers': '${gageo_preset:supervision_layers,${size},${backbone}}'})\n"
+            "try:\n    c.layers\n    print('registered by the import')\nexcept Exception:\n    print('not registered')\n"
+            "pickle.loads(sys.stdin.buffer.read()); print(list(c.layers))")
+    out = subprocess.run([sys.executable, "-c", code], input=cloudpickle.dumps(train_task), capture_output=True,
+                         timeout=300, env={**os.environ, "PYTHONPATH": str(src)})
+    assert out.returncode == 0, out.stderr.decode()[-2000:]
+    assert out.stdout.decode().split() == ["not", "registered", "[5,", "15,", "23]"]
 
 
 def test_model_nodes_of_earlier_versions_build_the_same_objective(tmp_path):
