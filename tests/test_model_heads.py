@@ -80,6 +80,40 @@ def test_contrastive_without_update_keeps_state(contrastive):
     assert all(torch.equal(v, head.state_dict()[k]) for k, v in state.items())
 
 
+class _FeaturesAndContrastive(torch.nn.Module):
+    """A feature layer in front of the MoCo head: what ``model.compile=true`` compiles around the head."""
+
+    def __init__(self, head: ContrastiveHead, dim: int):
+        super().__init__()
+        self.features = torch.nn.Linear(dim, dim)
+        self.head = head
+
+    def forward(self, sat, mono, sat_mask, mono_mask):
+        return self.head(self.features(sat), self.features(mono), sat_mask, mono_mask)
+
+
+def test_contrastive_trains_under_torch_compile(contrastive):
+    # the head updates its queue in place in every call; compiled into the graph, the saved queue changes
+    # under autograd's feet ("modified by an inplace operation"), so it runs eagerly (torch.compiler.disable)
+    t, cfg = contrastive
+    args = (t["in.sat_features"], t["in.mono_features"], t["in.sat_mask"].float(), t["in.mono_mask"].float())
+    torch.manual_seed(0)
+    eager = _FeaturesAndContrastive(_head(t, cfg), cfg["in_dim"])
+    compiled = _FeaturesAndContrastive(_head(t, cfg), cfg["in_dim"])
+    compiled.load_state_dict(eager.state_dict())
+    compiled.compile()  # inductor: the default backend, and the one whose graph saved the queue
+    for _ in range(2):  # the second call sees the queue the first one changed
+        losses = []
+        for model in (eager, compiled):
+            model.zero_grad()
+            loss = model(*args)
+            loss.backward()
+            losses.append(loss.detach())
+        torch.testing.assert_close(losses[1], losses[0])
+        torch.testing.assert_close(compiled.features.weight.grad, eager.features.weight.grad)
+        torch.testing.assert_close(compiled.head.queue, eager.head.queue)
+
+
 def _rot(yaw: float, pitch: float, roll: float) -> torch.Tensor:
     cy, sy, cp, sp, cr, sr = (math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll),
                               math.sin(roll))

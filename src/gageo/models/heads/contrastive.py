@@ -73,6 +73,9 @@ class ContrastiveHead(nn.Module):
         self.queue.copy_(per_rank["queue"][rank].to(self.queue.device, self.queue.dtype))
         self.queue_ptr.copy_(per_rank["queue_ptr"][rank].to(self.queue_ptr.device))
 
+    # eager under torch.compile: the call updates encoder_k and the queue in place, and a compiled graph
+    # that saved the queue for backward would see it changed by its own epilogue (autograd version error)
+    @torch.compiler.disable
     def forward(self, reference_features: Tensor, query_features: Tensor, reference_mask: Tensor,
                 query_mask: Tensor, update: bool = True) -> Tensor:
         """InfoNCE loss; ``update=False`` computes it without touching encoder_k / queue."""
