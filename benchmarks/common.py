@@ -20,7 +20,8 @@ from pathlib import Path
 from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-OUT_DIR = REPO_ROOT / "outputs" / "benchmarks"
+# where the tables go; GAGEO_BENCHMARK_DIR moves them (the smoke tests write into a temporary folder)
+OUT_DIR = Path(os.environ.get("GAGEO_BENCHMARK_DIR") or REPO_ROOT / "outputs" / "benchmarks")
 
 
 def _child(fn: Callable[..., dict], kwargs: dict, threads: int, queue: mp.Queue) -> None:

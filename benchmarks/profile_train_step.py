@@ -45,8 +45,8 @@ def phases(impl: str, net, steps: int, batch: int) -> dict[str, float]:
     from gageo.losses import GAGeoCriterion
 
     net = copy.deepcopy(net).train()
-    criterion = (bench.LegacyGAGeoCriterion if impl == "before" else GAGeoCriterion)(
-        supervision_layers=net.supervision_layers)
+    criterion = (bench.LegacyGAGeoCriterion if impl == "before" else GAGeoCriterion)()
+    criterion.bind_network(net)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=1e-4,
                             **({"fused": True} if impl == "after" else {}))
     data = bench.make_batch(batch)
@@ -80,7 +80,8 @@ def forward_by_module(net, steps: int, batch: int) -> tuple[dict[str, float], fl
     from gageo.losses import GAGeoCriterion
 
     net = copy.deepcopy(net).train()
-    criterion = GAGeoCriterion(supervision_layers=net.supervision_layers)
+    criterion = GAGeoCriterion()
+    criterion.bind_network(net)
     opt = torch.optim.AdamW([p for p in net.parameters() if p.requires_grad], lr=1e-4, fused=True)
     totals: dict[str, float] = collections.defaultdict(float)
     starts: dict[int, list[float]] = collections.defaultdict(list)
