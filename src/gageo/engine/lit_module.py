@@ -186,6 +186,12 @@ class GAGeoLitModule(pl.LightningModule):
         """Prompt types evaluated on ``loader`` in ``stage``: the validation prompt, or the test prompts."""
         return (self.val_prompt,) if stage == "val" else self.prompts_for(loader)
 
+    def val_tag(self, loader: EvalLoader) -> str:
+        """The prefix of a validation loader's logged metrics: ``val/<tag>/acc50`` with ``tag`` its setup
+        (``d2s``) when there is one validation split (official), its name (``seen/d2s``) with several."""
+        several = len({x.split for x in self.eval_loaders["val"]}) > 1
+        return loader.name if several else loader.setup
+
     @staticmethod
     def _key(*parts: str) -> str:
         # ModuleDict keys cannot contain "."; "/" is fine but keep keys simple
@@ -330,9 +336,7 @@ class GAGeoLitModule(pl.LightningModule):
             if not has_updates:
                 continue
             values = metric.compute()
-            # val/d2s/acc50 with one validation split (official); val/<split>/d2s/acc50 with several
-            several = len({x.split for x in self.eval_loaders["val"]}) > 1
-            tag = loader.name if several else loader.setup
+            tag = self.val_tag(loader)
             for mname, value in values.items():
                 if "/" in mname:  # per-group entries stay in test tables
                     continue
