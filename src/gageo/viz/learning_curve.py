@@ -3,8 +3,8 @@
 After every validation (not the sanity check) ``LearningCurveCallback`` reads the validation metrics the
 module logged for each validation loader (``val/<tag>/<metric>``, ``GAGeoLitModule.val_tag``) and
 appends one row per loader to ``<dirpath>/learning_curve.csv``; it then redraws
-``<dirpath>/learning_curve.png``: box Acc@50, mask mIoU, camera-position error (px) and rotation error
-(degrees), one line per loader, with the training and validation losses in a fifth panel. The pose panels
+``<dirpath>/learning_curve.png``: box Acc@50 and mIoU, mask mIoU, camera-position error (px) and rotation
+error (degrees), one line per loader, with the training and validation losses in a sixth panel. The pose panels
 also show, dashed, what the trivial predictors score on the same validation samples (camera at the tile
 centre, identity rotation; the official per-sample rules, ``gageo.metrics.functional``), so a curve that
 does not leave its dashed line is an output the run did not learn. The rows are part of the callback's
@@ -30,6 +30,7 @@ __all__ = ["LearningCurveCallback", "CURVE_COLUMNS", "plot_learning_curve"]
 # validation metrics drawn, in panel order: (logged name, panel title, as percent)
 PANELS: tuple[tuple[str, str, bool], ...] = (
     ("acc50", "box Acc@50 (%)", True),
+    ("box_miou", "box mIoU (%)", True),
     ("mask_miou", "mask mIoU (%)", True),
     ("pos_err", "camera position error (px)", False),
     ("rot_err", "rotation error (deg)", False),
@@ -152,7 +153,7 @@ def read_curve_csv(path: str | Path) -> list[dict[str, Any]]:
 
 
 def plot_learning_curve(rows: Sequence[Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
-    """Draw the five panels of ``rows`` (``learning_curve.csv``'s) into a PNG at ``path``."""
+    """Draw the six panels of ``rows`` (``learning_curve.csv``'s) into a PNG at ``path``."""
     from matplotlib.figure import Figure  # no pyplot: no global figure state, no GUI backend
 
     fig = Figure(figsize=(15, 8.5), dpi=100)
@@ -184,7 +185,6 @@ def plot_learning_curve(rows: Sequence[Mapping[str, Any]], path: str | Path, tit
     ax.set_xlabel("optimizer step")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    axes[-1].axis("off")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
