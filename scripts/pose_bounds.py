@@ -19,8 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 COLUMNS = (
     ("rot_identity", "RotErr° identity"), ("rot_best_constant", "best one rotation"),
-    ("rot_given_heading", "true heading"), ("pos_tile_centre", "PosErr px tile centre"),
-    ("pos_given_target", "true target"), ("pos_given_target_heading", "true target + heading"),
+    ("rot_given_heading", "given the heading"), ("pos_tile_centre", "PosErr px tile centre"),
+    ("pos_given_target", "given the target"), ("pos_given_target_heading", "given target + heading"),
     ("offset_px", "target→camera px"),
 )
 

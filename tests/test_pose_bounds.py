@@ -82,4 +82,4 @@ def test_script_rows_agree_with_the_metrics_of_the_trivial_camera(data_root):
         assert bounds[name]["pos_tile_centre"] == pytest.approx(expected["pos_err"], rel=1e-9)
         assert bounds[name]["rot_identity"] == pytest.approx(expected["rot_err"], rel=1e-9)
     table = script.markdown(bounds)
-    assert table.count("\n") == 1 + len(bounds) and "true target + heading" in table
+    assert table.count("\n") == 1 + len(bounds) and "given target + heading" in table

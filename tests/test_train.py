@@ -202,9 +202,17 @@ def test_ddp_training_and_evaluation_equal_single_process_evaluation(data_root, 
     proc = subprocess.run([sys.executable, str(repo / "src" / "train.py"), *common,
                            "trainer=ddp", "trainer.devices=2", "trainer.accelerator=cpu", "trainer.max_epochs=1",
                            "++trainer.limit_train_batches=3", "++trainer.limit_val_batches=2",
+                           "+callbacks.learning_curve._target_=gageo.viz.learning_curve.LearningCurveCallback",
+                           "+callbacks.learning_curve.dirpath=${paths.output_dir}",
                            f"hydra.run.dir={ddp_dir}"], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "distributed_backend=gloo" in proc.stderr + proc.stdout
+    # the learning curve's trivial levels are reduced over both ranks (a collective every rank joins) and
+    # written once, by rank 0
+    with open(ddp_dir / "learning_curve.csv") as fh:
+        curve = list(csv.DictReader(fh))
+    assert curve and all(float(r["identity_rot_err"]) > 1.0 and float(r["tile_centre_pos_err"]) > 1.0 for r in curve)
+    assert len({r["loader"] for r in curve}) == len(curve)  # one validation, one row per loader
     assert json.loads((ddp_dir / "status.json").read_text())["status"] == "finished"
     checkpoints = sorted(p for p in (ddp_dir / "checkpoints").glob("*.ckpt") if p.name != "last.ckpt")
     assert len(checkpoints) == 1, checkpoints  # one epoch: the tested (best) checkpoint
