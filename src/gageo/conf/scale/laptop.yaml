@@ -8,7 +8,9 @@ defaults:
   - override /trainer: cpu
 
 # budget: 12 epochs x 1600 samples (800 per setup) / batch 8 (data/synthcity.yaml) = 2400 optimizer steps
-# (~13 min on 2 cores, SynthCity generation and testing included)
+# (17 min on the 2-core machine of 2026-12-16, an estimated 22 min on the slower AMD EPYC of 2026-12-22;
+# SynthCity generation and testing included). Pose-loss weights x10 and a wider heatmap target were
+# tried on 2026-12-22 and changed nothing in 800 steps (README, Laptop-scale results): not adopted.
 data:
   train_samples_per_epoch: {d2s: 800, g2s: 800}
 trainer:
