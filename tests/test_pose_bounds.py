@@ -83,3 +83,11 @@ def test_script_rows_agree_with_the_metrics_of_the_trivial_camera(data_root):
         assert bounds[name]["rot_identity"] == pytest.approx(expected["rot_err"], rel=1e-9)
     table = script.markdown(bounds)
     assert table.count("\n") == 1 + len(bounds) and "given target + heading" in table
+
+
+def test_script_command_line_on_the_test_loaders(data_root, capsys):
+    _script().main(["--stage", "test", *tiny_overrides(data_root)])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("| loader | n |") and lines[1].startswith("|---|")
+    assert {line.split(" | ")[0].lstrip("| ") for line in lines[2:]} == {
+        "seen/d2s", "seen/g2s", "unseen/d2s", "unseen/g2s"}
