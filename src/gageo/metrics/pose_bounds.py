@@ -18,7 +18,20 @@ import numpy as np
 
 from gageo.metrics.functional import position_error_px, rotation_error_deg
 
-__all__ = ["heading_of", "pose_bounds", "rotation_from_heading_pitch"]
+__all__ = ["centre_position_errors", "heading_of", "identity_rotation_errors", "pose_bounds",
+           "rotation_from_heading_pitch"]
+
+
+def centre_position_errors(camera_position: np.ndarray, image_size: int) -> np.ndarray:
+    """Per-sample error (px) of the camera predicted at the tile centre; GT clipped to [0, 1] [N]."""
+    cam = np.clip(np.asarray(camera_position, dtype=np.float32).reshape(-1, 2), 0.0, 1.0)
+    return position_error_px(np.full_like(cam, 0.5), cam, int(image_size))
+
+
+def identity_rotation_errors(rotation: np.ndarray) -> np.ndarray:
+    """Per-sample error (degrees) of the identity rotation [N]."""
+    rot = np.asarray(rotation, dtype=np.float32).reshape(-1, 3, 3)
+    return rotation_error_deg(np.broadcast_to(np.eye(3, dtype=np.float32), rot.shape), rot)
 
 
 def heading_of(rotation: np.ndarray) -> np.ndarray:
@@ -70,14 +83,13 @@ def pose_bounds(camera_position: np.ndarray, target_box: np.ndarray, rotation: n
     size = int(image_size)
     heading, pitch = heading_of(rot), float(np.median(_pitch_of(rot)))
     out: dict[str, float] = {"count": float(n)}
-    out["rot_identity"] = float(rotation_error_deg(np.broadcast_to(np.eye(3, dtype=np.float32), rot.shape), rot).mean())
+    out["rot_identity"] = float(identity_rotation_errors(rot).mean())
     grid = np.linspace(-math.pi, math.pi, yaw_steps, endpoint=False)
     out["rot_best_constant"] = float(min(
         rotation_error_deg(np.repeat(rotation_from_heading_pitch(np.array([h]), pitch), n, 0), rot).mean()
         for h in grid))
     out["rot_given_heading"] = float(rotation_error_deg(rotation_from_heading_pitch(heading, pitch), rot).mean())
-    centre = np.full_like(cam, 0.5)
-    out["pos_tile_centre"] = float(position_error_px(centre, cam, size).mean())
+    out["pos_tile_centre"] = float(centre_position_errors(cam, size).mean())
     target = box[:, :2]
     offset = cam - target
     out["pos_given_target"] = float(position_error_px(np.clip(target + offset.mean(0), 0, 1), cam, size).mean())

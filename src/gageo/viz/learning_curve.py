@@ -23,7 +23,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 
-from gageo.metrics.functional import position_error_px, rotation_error_deg
+from gageo.metrics.pose_bounds import centre_position_errors, identity_rotation_errors
 
 __all__ = ["LearningCurveCallback", "CURVE_COLUMNS", "plot_learning_curve"]
 
@@ -86,16 +86,16 @@ class LearningCurveCallback(pl.Callback):
         if "camera_position" in batch:
             keep = _flags(batch, "has_pose", n)
             if keep.any():
-                gt = np.clip(batch["camera_position"].detach().float().cpu().numpy(), 0.0, 1.0)[keep]
+                gt = batch["camera_position"].detach().float().cpu().numpy()[keep]
                 # the metrics' S is the reference image's side (masks and boxes are scored at it)
-                err = position_error_px(np.full_like(gt, 0.5), gt, int(batch["reference_image"].shape[-1]))
+                err = centre_position_errors(gt, int(batch["reference_image"].shape[-1]))
                 acc[0] += float(err.sum())
                 acc[1] += float(keep.sum())
         if "rotation" in batch:
             keep = _flags(batch, "has_rotation", n)
             if keep.any():
                 gt = batch["rotation"].detach().float().cpu().numpy()[keep]
-                err = rotation_error_deg(np.broadcast_to(np.eye(3, dtype=np.float32), gt.shape), gt)
+                err = identity_rotation_errors(gt)
                 acc[2] += float(err.sum())
                 acc[3] += float(keep.sum())
 
