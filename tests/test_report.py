@@ -4,9 +4,11 @@ marks failed / unfinished jobs, and fails clearly on a folder without finished r
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
+from scipy.stats import t as scipy_t
 
 from gageo.engine.tables import write_tables
 from gageo.metrics.sweep_report import NoFinishedRuns, find_runs, write_report
@@ -146,8 +148,32 @@ def test_seeds_of_one_sweep_point_are_aggregated_and_latex_is_written(tmp_path):
     assert r"\caption{ablation\_seeds (multirun)}" in tex  # LaTeX specials escaped
 
 
+def test_each_sweep_point_is_compared_with_the_one_before_over_seeds(tmp_path):
+    sweep = tmp_path / "multirun"
+    jobs = [("grounding", 0, 0.20), ("grounding", 1, 0.30), ("grounding", 2, 0.40), ("full", 0, 0.50),
+            ("full", 1, 0.70), ("contrastive", 0, 0.10)]
+    for num, (row, seed, acc50) in enumerate(jobs):
+        _job(sweep, num, ["+experiment=ablation_loss", f"+loss_ablation={row}", f"seed={seed}"], "finished",
+             acc50=acc50)
+    write_report(sweep)
+    steps = {line.split(" | ")[0].lstrip("| "): line
+             for line in (sweep / "report" / "ablation_steps.md").read_text().splitlines() if " vs " in line}
+    full = steps["+loss_ablation=full vs +loss_ablation=grounding"]
+    # Welch: means 60 vs 30, variances 200 / 2 and 100 / 3, Welch-Satterthwaite degrees of freedom
+    se2 = 200 / 2 + 100 / 3
+    dof = se2**2 / ((200 / 2) ** 2 / 1 + (100 / 3) ** 2 / 2)
+    pvalue = 2 * scipy_t.sf(30 / math.sqrt(se2), dof)
+    assert f"+30.00 (p {pvalue:.3f})" in full and "| 2 vs 3 |" in full
+    # equal seeds on both sides (every metric but Acc@50 is the same constant): a difference, no p-value
+    assert "| +0.00 |" in full
+    # one seed is not enough to compare
+    contrastive = steps["+loss_ablation=contrastive vs +loss_ablation=full"]
+    assert "(p " not in contrastive and "| 1 vs 2 |" in contrastive
+
+
 def test_no_seed_table_without_repeated_seeds(tmp_path):
     sweep = tmp_path / "multirun"
     _job(sweep, 0, ["loss=grounding"], "finished", acc50=0.2)
     _job(sweep, 1, ["loss=full"], "finished", acc50=0.3)
-    assert "ablation_seeds.md" not in write_report(sweep)
+    written = write_report(sweep)
+    assert "ablation_seeds.md" not in written and "ablation_steps.md" not in written

@@ -1,9 +1,11 @@
 """``gageo-report FOLDER`` / ``python src/report.py FOLDER [--out DIR]``: a run or a multirun folder into
 the paper's tables and the ablation figure.
 
-Writes detection / segmentation / ablation (/ per-seed mean ± std / zero-shot) tables as Markdown, CSV and
-LaTeX, and ``ablation.png``, into ``<folder>/report/`` (see ``gageo.metrics.sweep_report``). Failed or unfinished
-jobs are marked, not dropped; exits with status 2 and a message when the folder holds no finished run.
+Writes detection / segmentation / ablation tables (with several seeds per sweep point also the per-seed
+mean ± std and each point against the one before it, with Welch p-values; zero-shot when present) as
+Markdown, CSV and LaTeX, and ``ablation.png``, into ``<folder>/report/`` (see
+``gageo.metrics.sweep_report``). Failed or unfinished jobs are marked, not dropped; exits with status 2 and
+a message when the folder holds no finished run.
 """
 
 

@@ -9,7 +9,8 @@ the error; a folder without any finished run raises ``NoFinishedRuns``.
 Outputs (``<folder>/report/``): ``detection``, ``segmentation`` (every run x split x prompt, the setups
 side by side), ``ablation`` (one row per run: the headline metrics of the seen test with point prompts,
 plus the mean-box baseline), ``ablation_seeds`` (when a sweep point ran with several ``seed=`` values: one
-row per point, mean ± sample std over its finished seeds), ``zeroshot`` (G->D rows, when present), each as
+row per point, mean ± sample std over its finished seeds), ``ablation_steps`` (with those: each point
+against the one before it, the difference of the seed means and Welch's p-value), ``zeroshot`` (G->D rows, when present), each as
 Markdown, CSV and LaTeX (booktabs), and ``ablation.png`` (mAcc and Acc@50 per run and setup). It reads
 run folders only (no engine import); cells are rendered with the helpers of ``gageo.metrics.results``.
 """
@@ -17,6 +18,7 @@ run folders only (no engine import); cells are rendered with the helpers of ``ga
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,6 +158,22 @@ def _without_seed(label: str) -> str:
     return " ".join(t for t in label.split() if not t.lstrip("+~").startswith("seed=")) or "(defaults)"
 
 
+def _seed_groups(runs: Sequence[RunRecord]) -> dict[str, list[RunRecord]]:
+    """Runs grouped by their label without ``seed=``, in the order the sweep's folders come."""
+    groups: dict[str, list[RunRecord]] = {}
+    for run in runs:
+        groups.setdefault(_without_seed(run.label), []).append(run)
+    return groups
+
+
+def _seed_values(members: Sequence[RunRecord], setup: str, key: str, percent: bool, split: str,
+                 prompt: str) -> list[float]:
+    """One metric of one sweep point, a value per finished seed (GAGeo rows of ``split`` / ``prompt``)."""
+    return [float(row["metrics"][key]) * (100 if percent else 1) for r in members if r.finished
+            for row in r.rows if row["model"] == "GAGeo" and row["split"] == split and row["setup"] == setup
+            and row["prompt"] == prompt and row["metrics"].get(key) is not None]
+
+
 def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point"
                ) -> tuple[list[str], list[list[str]]] | None:
     """The ablation rows aggregated over seeds: runs whose labels differ only in ``seed=`` form one row,
@@ -163,22 +181,17 @@ def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "po
     sweep point has more than one seed."""
     import statistics
 
-    groups: dict[str, list[RunRecord]] = {}
-    for run in runs:
-        groups.setdefault(_without_seed(run.label), []).append(run)
+    groups = _seed_groups(runs)
     if all(len(g) < 2 for g in groups.values()):
         return None
     setups = _setups(runs, ("g2d",))
     header = ["run", "seeds"] + setup_header(setups, ABLATION_COLUMNS)
     lines: list[list[str]] = []
     for label, members in groups.items():
-        done = [r for r in members if r.finished]
-        line = [label, f"{len(done)} of {len(members)}"]
+        line = [label, f"{sum(r.finished for r in members)} of {len(members)}"]
         for setup in setups:
             for key, _, percent, _ in ABLATION_COLUMNS:
-                values = [float(row["metrics"][key]) * (100 if percent else 1) for r in done for row in r.rows
-                          if row["model"] == "GAGeo" and row["split"] == split and row["setup"] == setup
-                          and row["prompt"] == prompt and row["metrics"].get(key) is not None]
+                values = _seed_values(members, setup, key, percent, split, prompt)
                 if not values:
                     line.append("–")
                 elif len(values) == 1:
@@ -187,6 +200,43 @@ def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "po
                     line.append(f"{statistics.fmean(values):.2f} ± {statistics.stdev(values):.2f}")
         lines.append(line)
     return header, lines
+
+
+def seed_step_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point"
+                    ) -> tuple[list[str], list[list[str]]] | None:
+    """What each sweep point changes against the point before it (the sweep's order: for the loss
+    ablation, the component that row adds), measured over seeds: per metric the difference of the seed
+    means and the two-sided p-value of Welch's t-test (unequal variances) on the seed values. A
+    difference is told apart from the seed-to-seed spread only when p is small; with 3 seeds a row only
+    a large, steady difference reaches p < 0.05. Pairs where either point has fewer than 2 finished
+    seeds get "–"; None when no pair has 2 on both sides."""
+    import statistics
+
+    from scipy.stats import ttest_ind
+
+    groups = list(_seed_groups(runs).items())
+    setups = _setups(runs, ("g2d",))
+    header = ["step", "seeds"] + setup_header(setups, ABLATION_COLUMNS)
+    lines: list[list[str]] = []
+    compared = False
+    for (before, old), (after, new) in zip(groups, groups[1:]):
+        line = [f"{after} vs {before}", f"{sum(r.finished for r in new)} vs {sum(r.finished for r in old)}"]
+        for setup in setups:
+            for key, _, percent, _ in ABLATION_COLUMNS:
+                a = _seed_values(new, setup, key, percent, split, prompt)
+                b = _seed_values(old, setup, key, percent, split, prompt)
+                if len(a) < 2 or len(b) < 2:
+                    line.append("–")
+                    continue
+                compared = True
+                delta = statistics.fmean(a) - statistics.fmean(b)
+                if statistics.pvariance(a) == 0 and statistics.pvariance(b) == 0:
+                    line.append(f"{delta:+.2f}")  # every seed the same on both sides: no spread to test
+                    continue
+                pvalue = float(ttest_ind(a, b, equal_var=False).pvalue)
+                line.append(f"{delta:+.2f}" if math.isnan(pvalue) else f"{delta:+.2f} (p {pvalue:.3f})")
+        lines.append(line)
+    return (header, lines) if compared else None
 
 
 def _setups(runs: Sequence[RunRecord], exclude: Sequence[str] = ()) -> list[str]:
@@ -310,6 +360,9 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     seeds = seed_table(runs)
     if seeds is not None:
         tables["ablation_seeds"] = seeds
+    steps = seed_step_table(runs)
+    if steps is not None:
+        tables["ablation_steps"] = steps
     for name, (header, lines) in tables.items():
         (out / f"{name}.md").write_text(f"## {name}\n\nsource: {Path(folder).resolve()}\n\n"
                                         + markdown_table(header, lines))
