@@ -530,6 +530,8 @@ def test_official_run_config_beside_the_checkpoint_fixes_the_split(tmp_path, n_o
     with pytest.raises(CheckpointMismatchError, match=r"mp_rank_00_model_states\.pt: .*4 task tokens.*"
                                                       r"\+net\.num_object_tokens=Qb.*config\.yaml"):
         load_network(out / "best")
+    with pytest.raises(WeightsError, match="4 task tokens"):  # one family with the converters' errors
+        load_network(out / "best")
     with pytest.raises(WeightsError, match="4 task tokens"):
         weights.convert_gageo_checkpoint(out / "best", tmp_path / "no_config")
     # a split given by the caller is enough

@@ -4,8 +4,9 @@
 fit the network (the message then holds the load report). The file-reading errors of ``gageo.weights.reader``
 derive from it through ``CheckpointFileError``: ``UnsafeCheckpointError`` (safe loading refuses the file;
 ``allow_pickle`` is the opt-in) and ``CheckpointReadError`` (missing, empty, truncated or not a torch file).
-Catching ``WeightsError`` therefore catches every one of them; inference additionally wraps them in its own
-``CheckpointMismatchError`` for the user-input error path of ``predict``.
+Catching ``WeightsError`` therefore catches every one of them, and also inference's
+``CheckpointMismatchError`` (a ``WeightsError`` and a ``ValueError``), which ``load_network`` raises for the
+user-input error path of ``predict``.
 """
 
 from __future__ import annotations
