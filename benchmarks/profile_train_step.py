@@ -313,14 +313,18 @@ def lightning_phases(impl: str, net, steps: int, batch: int) -> dict[str, float]
     return {k: statistics.median(v) for k, v in rows.items()}
 
 
-def data_rate(folder: str, batches: int) -> float:
-    """Seconds per batch of the ``make train`` training loader (its resolved config, num_workers=0)."""
+def data_rate(folder: str, batches: int, batch: int) -> float:
+    """Seconds per batch of ``make train``'s training loader (the composed train config, num_workers=0)."""
+    import tempfile
+
     from omegaconf import OmegaConf
 
+    from gageo.config import compose_config
     from gageo.data.datamodule import GeoLocDataModule
 
-    cfg = OmegaConf.load(Path("/work/ckpts/laptop_run/config_resolved.yaml"))
-    kwargs = OmegaConf.to_container(cfg.data, resolve=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = compose_config("train", [f"data.batch_size={batch}", "data.num_workers=0"], output_dir=tmp)
+        kwargs = OmegaConf.to_container(cfg.data, resolve=True)
     kwargs.pop("_target_")
     kwargs["root"] = folder
     kwargs["synthcity"] = None  # read the folder as it is: never generate
@@ -388,7 +392,7 @@ def main() -> None:
             print(f"{name:48s} " + " ".join(f"{lit[i][name] * 1e3:9.1f} {_pct(lit[i][name], lit[i]['step'])}"
                                             for i in impls))
     if args.data:
-        s = data_rate(args.data, 20)
+        s = data_rate(args.data, 20, args.batch)
         print(f"\n## make train's training loader (num_workers=0): {s * 1e3:.1f} ms per batch of {args.batch}, "
               f"paid inside every step")
 

@@ -38,3 +38,14 @@ def test_profile_train_step_accounts_for_the_step(tmp_path):
     out = _run("profile_train_step.py", "--steps", "1", "--batch", "2", "--threads", "1", "--no-ops", out=tmp_path)
     for line in ("## phases of the plain step", "## forward by module, after", "(sum of the parts)"):
         assert line in out, out[-3000:]
+
+
+def test_profile_train_step_times_make_trains_loader(tmp_path):
+    from gageo.synthcity import SynthCitySettings, generate
+
+    data = tmp_path / "synthcity"
+    generate(data, SynthCitySettings(cities=1, unseen_cities=1, ground_pairs_per_city=24, drone_pairs_per_city=24,
+                                     unseen_pairs_per_city=12, workers=1, seed=7), progress=False)
+    out = _run("profile_train_step.py", "--steps", "1", "--batch", "2", "--threads", "1", "--no-ops",
+               "--impl", "after", "--data", str(data), out=tmp_path)
+    assert "## make train's training loader (num_workers=0):" in out and "per batch of 2" in out, out[-3000:]
