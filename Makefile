@@ -22,7 +22,7 @@ else
 	PIP_CONFIG_FILE=/dev/null $(BIN)/pip install -q --no-deps --retries 0 --timeout 15 \
 		--index-url https://download.pytorch.org/whl/cpu "$(TORCH_SPEC)" || $(BIN)/pip install -q "$(TORCH_SPEC)"
 endif
-	$(BIN)/pip install -q -e ".[dev,tensorboard,wandb,deepspeed,export,submitit,geo]"
+	$(BIN)/pip install -q -e ".[dev,tensorboard,wandb,deepspeed,export,submitit,parallel,geo]"
 	touch $@
 
 setup: $(BIN)/.installed ## create .venv and install gageo with its dev tools

@@ -49,3 +49,14 @@ def test_profile_train_step_times_make_trains_loader(tmp_path):
     out = _run("profile_train_step.py", "--steps", "1", "--batch", "2", "--threads", "1", "--no-ops",
                "--impl", "after", "--data", str(data), out=tmp_path)
     assert "## make train's training loader (num_workers=0):" in out and "per batch of 2" in out, out[-3000:]
+
+
+def test_bench_parallel_jobs_times_one_job_and_two_side_by_side(tmp_path):
+    _run("bench_parallel_jobs.py", "--steps", "1", "--batch", "2", "--rounds", "1", "--jobs", "2", "--threads", "2",
+         out=tmp_path)
+    with open(tmp_path / "parallel_jobs.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["jobs"], r["threads_per_job"]) for r in rows] == [("1", "2"), ("2", "1")], rows
+    for row in rows:
+        assert not row["error"] and float(row["pairs_per_s"]) > 0 and 0 <= float(row["overlap"]) <= 1, row
+    assert float(rows[0]["vs_single_job"]) == 1.0

@@ -54,6 +54,28 @@ def test_failing_job_is_reported_and_the_sweep_goes_on(data_root, tmp_path):
     assert "1 of 2 runs did not finish" in report.stderr
 
 
+def test_parallel_launcher_runs_the_jobs_side_by_side(data_root, tmp_path):
+    """``hydra/launcher=parallel`` (the README's way to use both cores of a laptop for a sweep): both jobs
+    finish with their run files, their run times overlap, and report.py reads the folder as a sweep."""
+    from datetime import datetime
+
+    sweep = tmp_path / "multirun"
+    proc = _sweep([*tiny_overrides(data_root), "debug=fdr", "hydra/launcher=parallel", "seed=0,1",
+                   f"hydra.sweep.dir={sweep}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    spans = []
+    for job in ("0", "1"):
+        status = json.loads((sweep / job / "status.json").read_text())
+        assert status["status"] == "finished" and (sweep / job / "results.json").is_file(), status
+        end = datetime.fromisoformat(status["time"]).timestamp()
+        spans.append((end - status["seconds"], end))
+    (s0, e0), (s1, e1) = spans
+    assert s0 < e1 - 1 and s1 < e0 - 1, f"the jobs ran one after the other: {spans}"
+    report = _report(sweep)
+    assert report.returncode == 0, report.stderr
+    assert "seed=0" in (sweep / "report" / "ablation.md").read_text()
+
+
 SWEEPS = {
     "ablation_task_tokens": ("task_tokens", ["obj1", "obj2", "obj4"]),
     "ablation_loss": ("+loss_ablation", ["grounding", "deep_supervision", "contrastive", "full"]),
