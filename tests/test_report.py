@@ -171,6 +171,18 @@ def test_each_sweep_point_is_compared_with_the_one_before_over_seeds(tmp_path):
     assert "(p " not in contrastive and "| 1 vs 2 |" in contrastive
 
 
+def test_a_step_between_constant_seeds_gets_no_p_value(tmp_path):
+    """A count metric on few samples can be the same in every seed of a row (to float rounding: 0.1 + 0.2
+    is not 0.3); Welch's t is then infinite and its p of 0 would claim what the seeds cannot show."""
+    sweep = tmp_path / "multirun"
+    for num, (row, acc50) in enumerate([("grounding", 0.3), ("grounding", 0.1 + 0.2), ("full", 0.5), ("full", 0.5)]):
+        _job(sweep, num, ["+experiment=ablation_loss", f"+loss_ablation={row}", f"seed={num % 2}"], "finished",
+             acc50=acc50)
+    write_report(sweep)
+    step = next(line for line in (sweep / "report" / "ablation_steps.md").read_text().splitlines() if " vs " in line)
+    assert "| +20.00 |" in step and "(p " not in step, step
+
+
 def test_no_seed_table_without_repeated_seeds(tmp_path):
     sweep = tmp_path / "multirun"
     _job(sweep, 0, ["loss=grounding"], "finished", acc50=0.2)

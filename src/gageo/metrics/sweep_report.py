@@ -202,6 +202,10 @@ def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "po
     return header, lines
 
 
+def _constant(values: Sequence[float]) -> bool:
+    return all(math.isclose(v, values[0], rel_tol=1e-9, abs_tol=1e-12) for v in values)
+
+
 def seed_step_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point"
                     ) -> tuple[list[str], list[list[str]]] | None:
     """What each sweep point changes against the point before it (the sweep's order: for the loss
@@ -230,8 +234,10 @@ def seed_step_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str 
                     continue
                 compared = True
                 delta = statistics.fmean(a) - statistics.fmean(b)
-                if statistics.pvariance(a) == 0 and statistics.pvariance(b) == 0:
-                    line.append(f"{delta:+.2f}")  # every seed the same on both sides: no spread to test
+                if _constant(a) and _constant(b):
+                    # every seed the same on both sides (a count metric on few samples can be): Welch's t
+                    # would be infinite and p 0, which says nothing about the seed-to-seed spread
+                    line.append(f"{delta:+.2f}")
                     continue
                 pvalue = float(ttest_ind(a, b, equal_var=False).pvalue)
                 line.append(f"{delta:+.2f}" if math.isnan(pvalue) else f"{delta:+.2f} (p {pvalue:.3f})")
