@@ -25,27 +25,22 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import machine_note, write_table  # noqa: E402
+from common import _child, machine_note, write_table  # noqa: E402
 
 
-def timed_steps(steps: int, batch: int, threads: int, queue: mp.Queue, warmup: int = 3) -> None:
-    """In a child process: ``steps`` training steps after ``warmup``; puts (pairs/s, start, end) or an error."""
-    try:
-        import torch
+def timed_steps(steps: int, batch: int, warmup: int = 3) -> dict:
+    """``steps`` training steps after ``warmup``: pairs/s and the timed window (wall-clock, comparable
+    across processes). Runs in a child process through ``common._child`` (threads set there)."""
+    from bench_train_step import build_step
 
-        torch.set_num_threads(threads)
-        from bench_train_step import build_step
-
-        step, _, _ = build_step("after", batch=batch)
-        for i in range(warmup):
-            step(i)
-        start = time.time()
-        for i in range(steps):
-            step(warmup + i)
-        end = time.time()
-        queue.put(("ok", {"pairs_per_s": steps * batch / (end - start), "start": start, "end": end}))
-    except BaseException as exc:  # report, never hang the parent
-        queue.put(("error", f"{type(exc).__name__}: {exc}"))
+    step, _, _ = build_step("after", batch=batch)
+    for i in range(warmup):
+        step(i)
+    start = time.time()
+    for i in range(steps):
+        step(warmup + i)
+    end = time.time()
+    return {"pairs_per_s": steps * batch / (end - start), "start": start, "end": end}
 
 
 def run_side_by_side(jobs: int, threads: int, steps: int, batch: int, timeout_s: float = 1800) -> dict:
@@ -53,7 +48,8 @@ def run_side_by_side(jobs: int, threads: int, steps: int, batch: int, timeout_s:
     timed windows overlapped (1.0: every job was timed while all the others ran)."""
     ctx = mp.get_context("spawn")
     queue: mp.Queue = ctx.Queue()
-    procs = [ctx.Process(target=timed_steps, args=(steps, batch, threads, queue)) for _ in range(jobs)]
+    kwargs = {"steps": steps, "batch": batch}
+    procs = [ctx.Process(target=_child, args=(timed_steps, kwargs, threads, queue)) for _ in range(jobs)]
     for p in procs:
         p.start()
     results = []
@@ -62,7 +58,7 @@ def run_side_by_side(jobs: int, threads: int, steps: int, batch: int, timeout_s:
         if status == "error":
             for p in procs:
                 p.kill()
-            return {"error": payload}
+            return {"error": payload.strip().splitlines()[0]}
         results.append(payload)
     for p in procs:
         p.join()
