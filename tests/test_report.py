@@ -189,3 +189,85 @@ def test_no_seed_table_without_repeated_seeds(tmp_path):
     _job(sweep, 1, ["loss=full"], "finished", acc50=0.3)
     written = write_report(sweep)
     assert "ablation_seeds.md" not in written and "ablation_steps.md" not in written
+
+
+def _zeroshot_job(folder: Path, num: int, overrides: list[str], acc50: float) -> Path:
+    job = folder / str(num)
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+    (job / "status.json").write_text(json.dumps({"status": "finished"}))
+    rows = []
+    for split in ("seen", "unseen"):
+        rows.append({"model": "GAGeo", "split": split, "setup": "g2d", "prompt": "point",
+                     "metrics": {**METRICS, "acc50": acc50}})
+        rows.append({"model": "mean-box", "split": split, "setup": "g2d", "prompt": "-",
+                     "metrics": {**METRICS, "acc50": 0.02 + 0.01 * (num % 2)}})
+    write_tables(rows, job, show=False)
+    return job
+
+
+def test_evaluations_of_a_seeded_sweeps_checkpoints_aggregate_by_the_training_seed(tmp_path, monkeypatch):
+    """``eval.py -m +experiment=zeroshot_g2d ckpt_path=<each job's checkpoint>``: each evaluation is
+    named by the overrides of the training run its checkpoint came from, so report.py groups them by the
+    training sweep's points and seeds (mean ± std, Welch against the point before, the baseline row)."""
+    train = tmp_path / "train_sweep"
+    jobs = [("grounding", 0), ("grounding", 1), ("grounding", 2), ("full", 0), ("full", 1), ("full", 2)]
+    for num, (row, seed) in enumerate(jobs):
+        job = train / str(num)
+        (job / ".hydra").mkdir(parents=True)
+        (job / ".hydra" / "overrides.yaml").write_text(f"- +experiment=ablation_loss\n- +loss_ablation={row}\n"
+                                                       f"- seed={seed}\n")
+        (job / "checkpoints").mkdir()
+        (job / "checkpoints" / "best_epoch003.ckpt").write_bytes(b"")
+    monkeypatch.chdir(tmp_path)  # a relative ckpt_path is read from where the CLI ran, as the CLI did
+    evals = tmp_path / "eval_sweep"
+    for num, acc50 in enumerate([0.01, 0.02, 0.03, 0.10, 0.12, 0.14]):
+        ckpt = Path("train_sweep") / str(num) / "checkpoints" / "best_epoch003.ckpt"
+        _zeroshot_job(evals, num, ["+experiment=zeroshot_g2d", f"ckpt_path={ckpt if num % 2 else tmp_path / ckpt}"],
+                      acc50)
+    _zeroshot_job(evals, 6, ["+experiment=zeroshot_g2d", "ckpt_path=/nowhere/official.ckpt"], 0.5)
+    written = write_report(evals)
+
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in written["zeroshot_seeds.md"].read_text().splitlines()}
+    # (the official checkpoint's run shares no training override, so ``+experiment=`` stays in the label)
+    grounding = lines["trained:+experiment=ablation_loss trained:+loss_ablation=grounding"]
+    full = lines["trained:+experiment=ablation_loss trained:+loss_ablation=full"]
+    # columns: run, seeds, seen mAcc / Acc@50 / mIoU, unseen mAcc / Acc@50 / mIoU
+    assert grounding.split(" | ")[1:4] == ["3 of 3", "40.00 ± 0.00", "2.00 ± 1.00"], grounding
+    assert full.split(" | ")[3] == "12.00 ± 2.00", full
+    # the mean-box rows of all 7 runs: 2, 3, 2, 3, 2, 3, 2 -> mean 2.43, sample std 0.53
+    assert lines["mean-box baseline"].split(" | ")[1:4] == ["7 runs", "40.00 ± 0.00", "2.43 ± 0.53"]
+    # a checkpoint outside a gageo run keeps its path as the label, a group of its own
+    assert "ckpt_path=/nowhere/official.ckpt" in lines
+    step = next(line for line in written["zeroshot_steps.md"].read_text().splitlines()
+                if line.startswith("| trained:+experiment=ablation_loss trained:+loss_ablation=full vs "))
+    assert "+10.00 (p " in step, step
+    runs = json.loads(written["runs.json"].read_text())["runs"]
+    assert runs[3]["trained_overrides"] == ["+experiment=ablation_loss", "+loss_ablation=full", "seed=0"]
+    assert "trained_overrides" not in runs[6]
+    # no training metrics in the folder: no ablation seed table of empty columns
+    assert "ablation_seeds.md" not in written
+
+
+def test_evaluations_follow_the_training_sweeps_order_not_the_shells(tmp_path):
+    """``ls <sweep>/*/checkpoints/...`` lists job 10 before job 2; the evaluations, numbered in that
+    order, still form the seed groups and steps in the training sweep's order."""
+    train = tmp_path / "train_sweep"
+    rows = ["grounding", "deep_supervision", "contrastive", "full"]
+    for num in range(12):
+        job = train / str(num)
+        (job / ".hydra").mkdir(parents=True)
+        (job / ".hydra" / "overrides.yaml").write_text(f"- +loss_ablation={rows[num // 3]}\n- seed={num % 3}\n")
+        (job / "checkpoints").mkdir()
+        (job / "checkpoints" / "best.ckpt").write_bytes(b"")
+    evals = tmp_path / "eval_sweep"
+    for num, name in enumerate(sorted(str(n) for n in range(12))):  # 0, 1, 10, 11, 2, ...
+        _zeroshot_job(evals, num, [f"ckpt_path={train / name / 'checkpoints' / 'best.ckpt'}"],
+                      0.1 * (int(name) // 3) + 0.01 * (int(name) % 3))
+    written = write_report(evals)
+    steps = [line.split(" | ")[0].lstrip("| ") for line in written["zeroshot_steps.md"].read_text().splitlines()
+             if " vs " in line]
+    assert steps == [f"trained:+loss_ablation={b} vs trained:+loss_ablation={a}" for a, b in zip(rows, rows[1:])]
+    seeds = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[3]
+             for line in written["zeroshot_seeds.md"].read_text().splitlines() if "trained:" in line}
+    assert seeds["trained:+loss_ablation=contrastive"] == "21.00 ± 1.00"  # jobs 6, 7, 8

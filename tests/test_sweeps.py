@@ -112,3 +112,28 @@ def test_experiment_sweep_then_report(experiment, data_root, tmp_path):
         assert all(v == v and abs(v) != float("inf") for v in values), row
     assert (sweep / "report" / "ablation.png").stat().st_size > 1000
     assert (sweep / "report" / "segmentation.md").is_file()
+
+
+def test_zero_shot_of_a_seeded_sweeps_checkpoints_then_report(data_root, tmp_path):
+    """The README's zero-shot over seeds: a training sweep over ``seed=``, then ``eval.py -m
+    +experiment=zeroshot_g2d ckpt_path=<each job's best checkpoint>``, then report.py on the evaluations:
+    they group by the training seed into one row with the baseline beside it."""
+    train_sweep, eval_sweep = tmp_path / "train", tmp_path / "eval"
+    proc = _sweep([*tiny_overrides(data_root), "debug=limit", "trainer.max_epochs=1", "trainer.limit_train_batches=1",
+                   "trainer.limit_val_batches=1", "test=false", "seed=0,1",
+                   f"hydra.sweep.dir={train_sweep}"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    checkpoints = [next((train_sweep / job / "checkpoints").glob("best_*.ckpt")) for job in ("0", "1")]
+    proc = subprocess.run([sys.executable, str(REPO / "src" / "eval.py"), "-m", "+experiment=zeroshot_g2d",
+                           "print_config=false", f"ckpt_path={','.join(map(str, checkpoints))}",
+                           f"hydra.sweep.dir={eval_sweep}"], env=ENV, cwd=REPO, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = _report(eval_sweep)
+    assert report.returncode == 0, report.stderr
+    seeds = (eval_sweep / "report" / "zeroshot_seeds.md").read_text().splitlines()
+    rows = [line for line in seeds if line.startswith("| ") and not line.startswith("| run")]
+    assert [row.split(" | ")[:2] for row in rows] == [["| (defaults)", "2 of 2"], ["| mean-box baseline", "2 runs"]]
+    assert "seen G→D Acc@50" in seeds[4] and " ± " in rows[0]
+    runs = json.loads((eval_sweep / "report" / "runs.json").read_text())["runs"]
+    assert [r["label"] for r in runs] == ["trained:seed=0", "trained:seed=1"]

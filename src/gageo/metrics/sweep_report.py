@@ -3,14 +3,18 @@
 Each run folder written by ``gageo.engine.run`` holds ``status.json`` (running / finished / failed),
 ``results.json`` (a ``ResultsTable``), ``metrics.json`` and Hydra's ``.hydra/overrides.yaml``. A run is
 labelled by the overrides that distinguish it from the other runs of the folder (e.g. ``loss=grounding``),
-so every row says which override produced it. Failed and unfinished runs keep their row, marked, with
+so every row says which override produced it; an evaluation of a checkpoint that a gageo training run
+wrote is labelled by that run's overrides (``trained:seed=1``), so the evaluations of a seeded sweep's
+checkpoints aggregate by seed as the sweep does. Failed and unfinished runs keep their row, marked, with
 the error; a folder without any finished run raises ``NoFinishedRuns``.
 
 Outputs (``<folder>/report/``): ``detection``, ``segmentation`` (every run x split x prompt, the setups
 side by side), ``ablation`` (one row per run: the headline metrics of the seen test with point prompts,
 plus the mean-box baseline), ``ablation_seeds`` (when a sweep point ran with several ``seed=`` values: one
 row per point, mean ± sample std over its finished seeds), ``ablation_steps`` (with those: each point
-against the one before it, the difference of the seed means and Welch's p-value), ``zeroshot`` (G->D rows, when present), each as
+against the one before it, the difference of the seed means and Welch's p-value), ``zeroshot`` (G->D and
+CVOGL rows, when present; ``zeroshot_seeds`` and ``zeroshot_steps`` the same two aggregations of them,
+with the baselines, when they ran with several seeds), each as
 Markdown, CSV and LaTeX (booktabs), and ``ablation.png`` (mAcc and Acc@50 per run and setup). It reads
 run folders only (no engine import); cells are rendered with the helpers of ``gageo.metrics.results``.
 """
@@ -43,6 +47,10 @@ from gageo.metrics.results import (
 ABLATION_COLUMNS: tuple[Column, ...] = (("macc", "mAcc", True, 2), ("acc50", "Acc@50", True, 2),
                                         ("mask_miou", "mIoU", True, 2), ("rot_err", "RotErr°", False, 2),
                                         ("pos_err", "PosErr px", False, 2))
+# zero-shot rows have no camera pose (the ground->drone triplets and CVOGL carry none)
+ZEROSHOT_COLUMNS: tuple[Column, ...] = ABLATION_COLUMNS[:3]
+# how a label names the overrides of the training run an evaluation's checkpoint came from
+TRAINED_PREFIX = "trained:"
 
 
 class NoFinishedRuns(RuntimeError):
@@ -59,6 +67,9 @@ class RunRecord:
     error: str | None = None
     rows: list[dict[str, Any]] = field(default_factory=list)
     label: str = ""
+    # an evaluation of a checkpoint that a gageo training run wrote: that run's folder and overrides
+    trained_run: Path | None = None
+    trained_overrides: list[str] | None = None
 
     @property
     def finished(self) -> bool:
@@ -74,6 +85,28 @@ def _read_overrides(run: Path, status: dict) -> list[str]:
     return [str(x) for x in status.get("overrides", [])]
 
 
+def _trained_run(overrides: Sequence[str]) -> Path | None:
+    """The folder of the gageo training run whose checkpoint ``ckpt_path=`` names (it holds
+    ``checkpoints/<file>``; a relative path is taken from the current folder, as the CLI took it); None
+    when there is no such override or the checkpoint's folder is not a run folder."""
+    value = next((o.split("=", 1)[1] for o in overrides if o.lstrip("+~").startswith("ckpt_path=")), None)
+    if not value:
+        return None
+    ckpt = Path(value.strip("'\""))
+    run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
+    return run if (run / ".hydra" / "overrides.yaml").is_file() or (run / STATUS_FILE).is_file() else None
+
+
+def _run_overrides(run: Path) -> list[str]:
+    status: dict[str, Any] = {}
+    if (run / STATUS_FILE).is_file():
+        try:
+            status = json.loads((run / STATUS_FILE).read_text())
+        except json.JSONDecodeError:
+            pass  # the overrides then come from .hydra/ or are none
+    return _read_overrides(run, status)
+
+
 def read_run(run: Path) -> RunRecord:
     """Read one run folder (status, overrides, results); never raises on a broken run."""
     status: dict[str, Any] = {}
@@ -85,7 +118,10 @@ def read_run(run: Path) -> RunRecord:
     state = status.get("status", "unfinished")
     if state == "running":
         state = "unfinished"  # killed, or still running
-    record = RunRecord(path=run, status=state, overrides=_read_overrides(run, status), error=status.get("error"))
+    overrides = _read_overrides(run, status)
+    trained = _trained_run(overrides)
+    record = RunRecord(path=run, status=state, overrides=overrides, error=status.get("error"), trained_run=trained,
+                       trained_overrides=_run_overrides(trained) if trained is not None else None)
     results = run / RESULTS_FILE
     if results.is_file():
         try:
@@ -106,18 +142,36 @@ def find_runs(folder: str | Path) -> list[RunRecord]:
         candidates = [folder]
     else:
         candidates = sorted((p for p in folder.iterdir() if p.is_dir() and ((p / ".hydra").is_dir()
-                            or (p / STATUS_FILE).is_file())), key=lambda p: (len(p.name), p.name))
+                            or (p / STATUS_FILE).is_file())), key=lambda p: _job_order(p)[1:])
     runs = [read_run(p) for p in candidates]
+    if len(runs) > 1 and all(r.trained_run is not None for r in runs):
+        # evaluations of a sweep's checkpoints come in the training sweep's order (``ls`` lists job 10
+        # before job 2), so the seed groups and the steps between them follow the training sweep
+        runs.sort(key=lambda r: _job_order(r.trained_run))
     _label(runs)
     return runs
 
 
+def _job_order(path: Path) -> tuple[str, int, str]:
+    return (str(path.resolve().parent), len(path.name), path.name)
+
+
+def _label_tokens(run: RunRecord) -> list[str]:
+    """An evaluation of a gageo run's checkpoint is named by that run's overrides (``trained:seed=1``)
+    instead of the checkpoint's path, so evaluations of a seeded sweep group by seed as the sweep did."""
+    if run.trained_overrides is None:
+        return list(run.overrides)
+    own = [o for o in run.overrides if not o.lstrip("+~").startswith("ckpt_path=")]
+    return own + [TRAINED_PREFIX + o for o in run.trained_overrides]
+
+
 def _label(runs: Sequence[RunRecord]) -> None:
     """Label each run by its distinguishing overrides (all of them for a single run)."""
-    sets = [set(r.overrides) for r in runs]
+    tokens = [_label_tokens(r) for r in runs]
+    sets = [set(t) for t in tokens]
     common = set.intersection(*sets) if len(sets) > 1 else set()
-    for run in runs:
-        own = [o for o in run.overrides if o not in common]
+    for run, own_tokens in zip(runs, tokens):
+        own = [o for o in own_tokens if o not in common]
         run.label = " ".join(own) if own else (run.path.name if len(runs) > 1 else "(defaults)")
 
 
@@ -155,50 +209,94 @@ def _latex(header: Sequence[str], lines: Sequence[Sequence[str]], caption: str) 
 
 
 def _without_seed(label: str) -> str:
-    return " ".join(t for t in label.split() if not t.lstrip("+~").startswith("seed=")) or "(defaults)"
+    return " ".join(t for t in label.split()
+                    if not t.removeprefix(TRAINED_PREFIX).lstrip("+~").startswith("seed=")) or "(defaults)"
 
 
 def _seed_groups(runs: Sequence[RunRecord]) -> dict[str, list[RunRecord]]:
-    """Runs grouped by their label without ``seed=``, in the order the sweep's folders come."""
+    """Runs grouped by their label without ``seed=`` (the run's own, or that of the training run an
+    evaluation's checkpoint came from), in the order the sweep's folders come."""
     groups: dict[str, list[RunRecord]] = {}
     for run in runs:
         groups.setdefault(_without_seed(run.label), []).append(run)
     return groups
 
 
-def _seed_values(members: Sequence[RunRecord], setup: str, key: str, percent: bool, split: str,
-                 prompt: str) -> list[float]:
-    """One metric of one sweep point, a value per finished seed (GAGeo rows of ``split`` / ``prompt``)."""
-    return [float(row["metrics"][key]) * (100 if percent else 1) for r in members if r.finished
-            for row in r.rows if row["model"] == "GAGeo" and row["split"] == split and row["setup"] == setup
-            and row["prompt"] == prompt and row["metrics"].get(key) is not None]
+@dataclass(frozen=True)
+class _Metric:
+    """One column of a seed table: one metric of the rows of one (split, setup, prompt)."""
+
+    title: str
+    split: str
+    setup: str
+    prompt: str
+    key: str
+    percent: bool
 
 
-def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point"
-               ) -> tuple[list[str], list[list[str]]] | None:
-    """The ablation rows aggregated over seeds: runs whose labels differ only in ``seed=`` form one row,
-    each metric as mean ± sample standard deviation over the finished seeds (n given); None when no
-    sweep point has more than one seed."""
+def _ablation_metrics(runs: Sequence[RunRecord], split: str, prompt: str) -> list[_Metric]:
+    return [_Metric(f"{SETUP_TITLES.get(setup, setup)} {title}", split, setup, prompt, key, percent)
+            for setup in _setups(runs, ("g2d",)) for key, title, percent, _ in ABLATION_COLUMNS]
+
+
+def _is_zeroshot(row: dict[str, Any]) -> bool:
+    """Ground->drone triplets (setup g2d) and CVOGL (splits other than seen / unseen)."""
+    return row["setup"] == "g2d" or row["split"] not in ("seen", "unseen")
+
+
+def _zeroshot_metrics(runs: Sequence[RunRecord]) -> list[_Metric]:
+    """mAcc, Acc@50 and mask mIoU of every zero-shot (split, setup, prompt) the GAGeo rows have, in the
+    order they come; the prompt is named only when there are several."""
+    cases = list(dict.fromkeys((row["split"], row["setup"], row["prompt"]) for r in runs if r.finished
+                               for row in r.rows if row["model"] == "GAGeo" and _is_zeroshot(row)))
+    several = len({prompt for _, _, prompt in cases}) > 1
+    return [_Metric(" ".join([split, SETUP_TITLES.get(setup, setup)] + ([prompt] if several else []) + [title]),
+                    split, setup, prompt, key, percent)
+            for split, setup, prompt in cases for key, title, percent, _ in ZEROSHOT_COLUMNS]
+
+
+def _values(members: Sequence[RunRecord], metric: _Metric, model: str = "GAGeo") -> list[float]:
+    """One metric of one sweep point, a value per finished run: its ``model`` row of the metric's split
+    and setup (and prompt: baselines take none, so any)."""
+    return [float(row["metrics"][metric.key]) * (100 if metric.percent else 1) for r in members if r.finished
+            for row in r.rows if row["model"] == model and row["split"] == metric.split
+            and row["setup"] == metric.setup and (model != "GAGeo" or row["prompt"] == metric.prompt)
+            and row["metrics"].get(metric.key) is not None]
+
+
+def _mean_std(values: Sequence[float]) -> str:
     import statistics
 
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{statistics.fmean(values):.2f} ± {statistics.stdev(values):.2f}"
+
+
+def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point",
+               metrics: Sequence[_Metric] | None = None, baselines: bool = False
+               ) -> tuple[list[str], list[list[str]]] | None:
+    """The sweep points aggregated over seeds: runs whose labels differ only in ``seed=`` form one row,
+    each metric as mean ± sample standard deviation over the finished seeds (n given); the columns are
+    the ablation's headline metrics of ``split`` / ``prompt`` unless ``metrics`` says otherwise. With
+    ``baselines``, one more row per baseline model, over every finished run of the folder (a seeded
+    sample can move it a little). None when no sweep point has more than one seed."""
     groups = _seed_groups(runs)
     if all(len(g) < 2 for g in groups.values()):
         return None
-    setups = _setups(runs, ("g2d",))
-    header = ["run", "seeds"] + setup_header(setups, ABLATION_COLUMNS)
-    lines: list[list[str]] = []
-    for label, members in groups.items():
-        line = [label, f"{sum(r.finished for r in members)} of {len(members)}"]
-        for setup in setups:
-            for key, _, percent, _ in ABLATION_COLUMNS:
-                values = _seed_values(members, setup, key, percent, split, prompt)
-                if not values:
-                    line.append("–")
-                elif len(values) == 1:
-                    line.append(f"{values[0]:.2f}")
-                else:
-                    line.append(f"{statistics.fmean(values):.2f} ± {statistics.stdev(values):.2f}")
-        lines.append(line)
+    metrics = _ablation_metrics(runs, split, prompt) if metrics is None else metrics
+    if not metrics:
+        return None
+    header = ["run", "seeds"] + [m.title for m in metrics]
+    lines = [[label, f"{sum(r.finished for r in members)} of {len(members)}"]
+             + [_mean_std(_values(members, m)) for m in metrics] for label, members in groups.items()]
+    if baselines:
+        models = dict.fromkeys(row["model"] for r in runs if r.finished for row in r.rows if row["model"] != "GAGeo")
+        for model in models:
+            counted = [r for r in runs if r.finished and any(row["model"] == model for row in r.rows)]
+            lines.append([f"{model} baseline", f"{len(counted)} runs"]
+                         + [_mean_std(_values(counted, m, model)) for m in metrics])
     return header, lines
 
 
@@ -206,41 +304,39 @@ def _constant(values: Sequence[float]) -> bool:
     return all(math.isclose(v, values[0], rel_tol=1e-9, abs_tol=1e-12) for v in values)
 
 
-def seed_step_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point"
-                    ) -> tuple[list[str], list[list[str]]] | None:
+def seed_step_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "point",
+                    metrics: Sequence[_Metric] | None = None) -> tuple[list[str], list[list[str]]] | None:
     """What each sweep point changes against the point before it (the sweep's order: for the loss
     ablation, the component that row adds), measured over seeds: per metric the difference of the seed
     means and the two-sided p-value of Welch's t-test (unequal variances) on the seed values. A
     difference is told apart from the seed-to-seed spread only when p is small; with 3 seeds a row only
     a large, steady difference reaches p < 0.05. Pairs where either point has fewer than 2 finished
-    seeds get "–"; None when no pair has 2 on both sides."""
+    seeds get "–"; None when no pair has 2 on both sides. Columns as in ``seed_table``."""
     import statistics
 
     from scipy.stats import ttest_ind
 
     groups = list(_seed_groups(runs).items())
-    setups = _setups(runs, ("g2d",))
-    header = ["step", "seeds"] + setup_header(setups, ABLATION_COLUMNS)
+    metrics = _ablation_metrics(runs, split, prompt) if metrics is None else metrics
+    header = ["step", "seeds"] + [m.title for m in metrics]
     lines: list[list[str]] = []
     compared = False
     for (before, old), (after, new) in zip(groups, groups[1:]):
         line = [f"{after} vs {before}", f"{sum(r.finished for r in new)} vs {sum(r.finished for r in old)}"]
-        for setup in setups:
-            for key, _, percent, _ in ABLATION_COLUMNS:
-                a = _seed_values(new, setup, key, percent, split, prompt)
-                b = _seed_values(old, setup, key, percent, split, prompt)
-                if len(a) < 2 or len(b) < 2:
-                    line.append("–")
-                    continue
-                compared = True
-                delta = statistics.fmean(a) - statistics.fmean(b)
-                if _constant(a) and _constant(b):
-                    # every seed the same on both sides (a count metric on few samples can be): Welch's t
-                    # would be infinite and p 0, which says nothing about the seed-to-seed spread
-                    line.append(f"{delta:+.2f}")
-                    continue
-                pvalue = float(ttest_ind(a, b, equal_var=False).pvalue)
-                line.append(f"{delta:+.2f}" if math.isnan(pvalue) else f"{delta:+.2f} (p {pvalue:.3f})")
+        for metric in metrics:
+            a, b = _values(new, metric), _values(old, metric)
+            if len(a) < 2 or len(b) < 2:
+                line.append("–")
+                continue
+            compared = True
+            delta = statistics.fmean(a) - statistics.fmean(b)
+            if _constant(a) and _constant(b):
+                # every seed the same on both sides (a count metric on few samples can be): Welch's t
+                # would be infinite and p 0, which says nothing about the seed-to-seed spread
+                line.append(f"{delta:+.2f}")
+                continue
+            pvalue = float(ttest_ind(a, b, equal_var=False).pvalue)
+            line.append(f"{delta:+.2f}" if math.isnan(pvalue) else f"{delta:+.2f} (p {pvalue:.3f})")
         lines.append(line)
     return (header, lines) if compared else None
 
@@ -301,8 +397,7 @@ def _first_finished(runs: Sequence[RunRecord]) -> RunRecord | None:
 
 def zeroshot_table(runs: Sequence[RunRecord]) -> tuple[list[str], list[list[str]]] | None:
     """Zero-shot rows: ground->drone triplets (setup g2d) and CVOGL (splits other than seen / unseen)."""
-    rows = [(run, row) for run in runs for row in run.rows
-            if row["setup"] == "g2d" or row["split"] not in ("seen", "unseen")]
+    rows = [(run, row) for run in runs for row in run.rows if _is_zeroshot(row)]
     if not rows:
         return None
     header = ["run", "model", "split", "setup", "prompt", "mAcc", "Acc@50", "mIoU"]
@@ -369,6 +464,14 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     steps = seed_step_table(runs)
     if steps is not None:
         tables["ablation_steps"] = steps
+    zeroshot_metrics = _zeroshot_metrics(runs)
+    if zeroshot_metrics:
+        zeroshot_seeds = seed_table(runs, metrics=zeroshot_metrics, baselines=True)
+        if zeroshot_seeds is not None:
+            tables["zeroshot_seeds"] = zeroshot_seeds
+        zeroshot_steps = seed_step_table(runs, metrics=zeroshot_metrics)
+        if zeroshot_steps is not None:
+            tables["zeroshot_steps"] = zeroshot_steps
     for name, (header, lines) in tables.items():
         (out / f"{name}.md").write_text(f"## {name}\n\nsource: {Path(folder).resolve()}\n\n"
                                         + markdown_table(header, lines))
@@ -379,7 +482,9 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     figure = ablation_figure(runs, out / "ablation.png")
     if figure is not None:
         written["ablation.png"] = figure
-    summary = {"runs": [{"path": str(r.path), "label": r.label, "status": r.status, "error": r.error} for r in runs]}
+    summary = {"runs": [{"path": str(r.path), "label": r.label, "status": r.status, "error": r.error,
+                         **({"trained_overrides": r.trained_overrides} if r.trained_overrides is not None else {})}
+                        for r in runs]}
     (out / "runs.json").write_text(json.dumps(summary, indent=2))
     written["runs.json"] = out / "runs.json"
     return written
