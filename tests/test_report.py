@@ -244,6 +244,7 @@ def test_evaluations_of_a_seeded_sweeps_checkpoints_aggregate_by_the_training_se
     assert "+10.00 (p " in step, step
     runs = json.loads(written["runs.json"].read_text())["runs"]
     assert runs[3]["trained_overrides"] == ["+experiment=ablation_loss", "+loss_ablation=full", "seed=0"]
+    assert Path(runs[3]["trained_run"]).resolve() == (train / "3").resolve()
     assert "trained_overrides" not in runs[6]
     # no training metrics in the folder: no ablation seed table of empty columns
     assert "ablation_seeds.md" not in written

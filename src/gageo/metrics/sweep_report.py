@@ -483,7 +483,8 @@ def write_report(folder: str | Path, out_dir: str | Path | None = None) -> dict[
     if figure is not None:
         written["ablation.png"] = figure
     summary = {"runs": [{"path": str(r.path), "label": r.label, "status": r.status, "error": r.error,
-                         **({"trained_overrides": r.trained_overrides} if r.trained_overrides is not None else {})}
+                         **({"trained_run": str(r.trained_run), "trained_overrides": r.trained_overrides}
+                            if r.trained_run is not None else {})}
                         for r in runs]}
     (out / "runs.json").write_text(json.dumps(summary, indent=2))
     written["runs.json"] = out / "runs.json"
