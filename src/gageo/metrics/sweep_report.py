@@ -97,24 +97,23 @@ def _trained_run(overrides: Sequence[str]) -> Path | None:
     return run if (run / ".hydra" / "overrides.yaml").is_file() or (run / STATUS_FILE).is_file() else None
 
 
+def _read_status(run: Path) -> dict[str, Any]:
+    """The run's ``status.json`` ({} when absent; status "unreadable" with the error when broken)."""
+    if not (run / STATUS_FILE).is_file():
+        return {}
+    try:
+        return json.loads((run / STATUS_FILE).read_text())
+    except json.JSONDecodeError as err:
+        return {"status": "unreadable", "error": f"status.json: {err}"}
+
+
 def _run_overrides(run: Path) -> list[str]:
-    status: dict[str, Any] = {}
-    if (run / STATUS_FILE).is_file():
-        try:
-            status = json.loads((run / STATUS_FILE).read_text())
-        except json.JSONDecodeError:
-            pass  # the overrides then come from .hydra/ or are none
-    return _read_overrides(run, status)
+    return _read_overrides(run, _read_status(run))
 
 
 def read_run(run: Path) -> RunRecord:
     """Read one run folder (status, overrides, results); never raises on a broken run."""
-    status: dict[str, Any] = {}
-    if (run / STATUS_FILE).is_file():
-        try:
-            status = json.loads((run / STATUS_FILE).read_text())
-        except json.JSONDecodeError as err:
-            status = {"status": "unreadable", "error": f"status.json: {err}"}
+    status = _read_status(run)
     state = status.get("status", "unfinished")
     if state == "running":
         state = "unfinished"  # killed, or still running
