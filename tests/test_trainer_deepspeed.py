@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 
 from gageo.config import compose_config
 
-DEEPSPEED = "lightning.pytorch.strategies.DeepSpeedStrategy"
+DEEPSPEED = "gageo.engine.strategies.DeepSpeedStrategy"
 
 
 def _trainer(overrides: list[str], tmp_path) -> dict:
@@ -64,9 +64,11 @@ def test_deepspeed_strategy_instantiates(tmp_path):
                            "needs the optional deepspeed package (pip install deepspeed)")
     from lightning.pytorch.strategies import DeepSpeedStrategy
 
+    from gageo.engine.strategies import DeepSpeedStrategy as OnceScaled
+
     cfg = compose_config("train", ["scale=paper", "trainer=deepspeed"], output_dir=tmp_path)
     strategy = hydra.utils.instantiate(cfg.trainer.strategy, _convert_="partial")
-    assert isinstance(strategy, DeepSpeedStrategy)
+    assert isinstance(strategy, OnceScaled) and isinstance(strategy, DeepSpeedStrategy)
     assert isinstance(strategy.config, dict) and not strategy.zero_stage_3
     assert strategy.config["zero_optimization"]["stage"] == 2
     assert strategy.config["bf16"]["enabled"] is True

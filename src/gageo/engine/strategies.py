@@ -1,10 +1,20 @@
-"""Lightning strategies of our own: one, for rehearsing the DeepSpeed recipe on CPU processes.
+"""Lightning strategies of our own: DeepSpeed with the loss divided once per accumulation, and its CPU
+rehearsal twin.
+
+``DeepSpeedStrategy`` (this module's) is Lightning's strategy of the same name less one double count. Under
+automatic optimization Lightning divides each micro-batch loss by ``accumulate_grad_batches`` before
+``backward``, and Lightning's DeepSpeed backward is ``engine.backward(loss)``, which divides again by
+``gradient_accumulation_steps`` (Lightning writes the same number there): with accumulation 4 every
+micro-batch reached backward divided by 16, and the accumulated gradient was a quarter of the DDP one and of
+the official loop's (official ``train.py``: Accelerate leaves the one division to DeepSpeed). Here the engine
+is told not to divide (``scale_wrt_gas=False``), so the loss is divided once, by Lightning, as under DDP;
+``tests/test_deepspeed_gradient_scale.py`` and ``tests/test_official_training_step.py`` hold both recipes to it.
 
 ``CPUDeepSpeedStrategy`` is Lightning's ``DeepSpeedStrategy`` (the ``trainer=deepspeed`` recipe: ZeRO-2, bf16
 weights) made to run on CPU processes talking gloo, so that the whole DeepSpeed path (engine set-up, bf16
 forward / backward, ZeRO-2 gradient partitioning and step, checkpoint folders, the fp32 test phase) can be
 rehearsed on a machine without GPUs. It is **not a production path**: DeepSpeed's CPU accelerator is slow and
-Lightning supports DeepSpeed on CUDA only; real runs use ``lightning.pytorch.strategies.DeepSpeedStrategy``
+Lightning supports DeepSpeed on CUDA only; real runs use ``gageo.engine.strategies.DeepSpeedStrategy``
 as ``conf/trainer/deepspeed.yaml`` does. Use it only by overriding the target of that config, e.g.::
 
     DS_ACCELERATOR=cpu python src/train.py scale=paper trainer=deepspeed trainer.accelerator=cpu \\
@@ -20,9 +30,20 @@ from __future__ import annotations
 
 import torch
 from lightning.fabric.utilities.seed import reset_seed
-from lightning.pytorch.strategies import DDPStrategy, DeepSpeedStrategy
+from lightning.pytorch.strategies import DDPStrategy
+from lightning.pytorch.strategies import DeepSpeedStrategy as LightningDeepSpeedStrategy
 
-__all__ = ["CPUDeepSpeedStrategy"]
+__all__ = ["CPUDeepSpeedStrategy", "DeepSpeedStrategy"]
+
+
+class DeepSpeedStrategy(LightningDeepSpeedStrategy):
+    """Lightning's ``DeepSpeedStrategy`` whose backward does not divide the (already divided) loss again."""
+
+    def backward(self, closure_loss: torch.Tensor, optimizer, *args, **kwargs) -> torch.Tensor:
+        # Lightning's closure has divided the loss by accumulate_grad_batches; the engine must not divide it
+        # by gradient_accumulation_steps a second time (its default, scale_wrt_gas=True)
+        kwargs.setdefault("scale_wrt_gas", False)
+        return super().backward(closure_loss, optimizer, *args, **kwargs)
 
 
 class CPUDeepSpeedStrategy(DeepSpeedStrategy):

@@ -28,7 +28,8 @@ devices: 8
 # DeepSpeedPrecision only casts inputs and leaves the module cast to DeepSpeed
 precision: bf16-mixed
 strategy:
-  _target_: lightning.pytorch.strategies.DeepSpeedStrategy
+  # gageo's subclass: the loss divided once per accumulation, as in the official loop (gageo.engine.strategies)
+  _target_: gageo.engine.strategies.DeepSpeedStrategy
   # the whole DeepSpeed config (Lightning then adds nothing but gradient_accumulation_steps and the
   # logging micro-batch size); like the official Accelerate config, only the ZeRO stage is set and the
   # rest of zero_optimization keeps DeepSpeed's defaults
