@@ -123,7 +123,8 @@ class GAGeo(nn.Module):
     ``sam_embed_dim`` / ``mask_in_chans``, ``mask_inject_mode`` (``global_kv`` | ``global_qkv`` |
     ``pre_backbone``), ``use_global_attn_mask``, MoCo ``contrastive`` / ``contrastive_proj_dim`` /
     ``contrastive_queue_size`` / ``contrastive_momentum`` / ``contrastive_temperature`` /
-    ``contrastive_all_gather``, freezing ``freeze_encoder`` / ``freeze_prompt_encoder`` (SAM parts; default
+    ``contrastive_all_gather`` / ``contrastive_key_encoder_ema`` (``official`` | ``fp32_master``, see
+    ``docs/moco_ema.md``), freezing ``freeze_encoder`` / ``freeze_prompt_encoder`` (SAM parts; default
     = ``freeze_encoder``), the quirk flags of ``QUIRKS``, ``activation_checkpointing`` (recompute decoder
     blocks in the backward pass: paper-scale training memory for compute), and ``backbone_kwargs`` (extra
     variant arguments).
@@ -171,6 +172,7 @@ class GAGeo(nn.Module):
         contrastive_momentum: float = 0.999,
         contrastive_temperature: float = 0.07,
         contrastive_all_gather: bool = False,
+        contrastive_key_encoder_ema: str = "official",
         freeze_encoder: bool = True,
         freeze_prompt_encoder: bool | None = None,
         official_prompt_rope: bool = True,
@@ -232,7 +234,7 @@ class GAGeo(nn.Module):
         )
         self.contrastive_head = (
             ContrastiveHead(feature_dim, contrastive_proj_dim, contrastive_queue_size, contrastive_momentum,
-                            contrastive_temperature, contrastive_all_gather)
+                            contrastive_temperature, contrastive_all_gather, contrastive_key_encoder_ema)
             if contrastive else None
         )
         self.inter_bbox_heads = nn.ModuleDict({str(layer): BoxHead(feature_dim, head_dim) for layer in layers})

@@ -11,6 +11,12 @@ over ``[q·k, q·queue] / T`` with target 0, mean over the batch; (5) FIFO enque
 0.5; an empty mask pools to the zero vector. With ``all_gather=True`` (and an initialised process group)
 keys of all ranks are enqueued in training (the official env var ``GAGEO_CONTRASTIVE_ALL_GATHER``); the
 unpadded evaluation shards of gageo may differ in size between ranks, so evaluation enqueues local keys.
+
+``key_encoder_ema`` chooses the arithmetic of step (2) (``docs/moco_ema.md``): ``official`` is the official
+``param_k.data = param_k.data * m + param_q.data * (1 - m)`` in the weights' dtype, which under the DeepSpeed
+recipe's bf16 weights rounds back to ``θ_k`` for most weights at m = 0.999 (the key encoder barely moves);
+``fp32_master`` keeps a float32 copy of ``encoder_k``, does the same expression on it in float32 and writes
+the rounded result into ``encoder_k`` (with float32 weights both are bit-identical).
 """
 
 from __future__ import annotations
@@ -22,7 +28,11 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ContrastiveHead", "masked_average_pool"]
+__all__ = ["KEY_ENCODER_EMA", "ContrastiveHead", "masked_average_pool"]
+
+KEY_ENCODER_EMA: tuple[str, ...] = ("official", "fp32_master")
+# the float32 copy of encoder_k (fp32_master), stored as int32 bits: see ContrastiveHead.__init__
+MASTER_BUFFER = "encoder_k_fp32_bits"
 
 
 def masked_average_pool(features: Tensor, mask: Tensor) -> Tensor:
@@ -36,8 +46,11 @@ def masked_average_pool(features: Tensor, mask: Tensor) -> Tensor:
 
 class ContrastiveHead(nn.Module):
     def __init__(self, in_dim: int, proj_dim: int = 256, queue_size: int = 16384, momentum: float = 0.999,
-                 temperature: float = 0.07, all_gather: bool = False) -> None:
+                 temperature: float = 0.07, all_gather: bool = False, key_encoder_ema: str = "official") -> None:
         super().__init__()
+        if key_encoder_ema not in KEY_ENCODER_EMA:
+            raise ValueError(f"contrastive key_encoder_ema={key_encoder_ema!r}: expected one of {KEY_ENCODER_EMA}")
+        self.key_encoder_ema = key_encoder_ema
         self.momentum = momentum
         self.temperature = temperature
         self.all_gather = all_gather
@@ -46,11 +59,55 @@ class ContrastiveHead(nn.Module):
         self.encoder_k.requires_grad_(False)
         self.register_buffer("queue", F.normalize(torch.randn(proj_dim, queue_size), dim=0))
         self.register_buffer("queue_ptr", torch.zeros(1, dtype=torch.long))
+        if key_encoder_ema == "fp32_master":
+            # The float32 master of encoder_k, flat, held as the *bits* of its float32 values in an int32
+            # buffer: a buffer, so it moves with the module, is in state_dict (checkpoints, resume) and in
+            # DDP's buffer set; an integer one, so no floating-point cast reaches it -- module.bfloat16() /
+            # .to(torch.bfloat16) (DeepSpeed 0.18, Lightning's true precisions) and DeepSpeed 0.20's
+            # data_types.buffer_dtype cast floating buffers only. A float32 buffer would be rounded to bf16
+            # with everything else, which is the very loss of precision this option exists to avoid.
+            flat = torch.cat([p.detach().float().reshape(-1) for p in self.encoder_k.parameters()])
+            self.register_buffer(MASTER_BUFFER, flat.view(torch.int32))
+            self.register_load_state_dict_pre_hook(self._master_from_encoder_k)
+
+    def _master_from_encoder_k(self, module: nn.Module, state_dict: dict, prefix: str, *args: object) -> None:
+        """A state dict without the master (an official checkpoint, a run without this option) gets one
+        from its own encoder_k weights, so loading stays strict and the master equals encoder_k."""
+        key = prefix + MASTER_BUFFER
+        names = [prefix + "encoder_k." + name for name, _ in self.encoder_k.named_parameters()]
+        if key not in state_dict and all(name in state_dict for name in names):
+            flat = torch.cat([state_dict[name].detach().float().reshape(-1) for name in names])
+            state_dict[key] = flat.view(torch.int32)
+
+    @torch.no_grad()
+    def key_encoder_master(self) -> list[Tensor]:
+        """fp32_master: the float32 master of each encoder_k parameter (views into the int32 buffer)."""
+        flat = getattr(self, MASTER_BUFFER).view(torch.float32)
+        views, offset = [], 0
+        for p_k in self.encoder_k.parameters():
+            views.append(flat[offset:offset + p_k.numel()].view(p_k.shape))
+            offset += p_k.numel()
+        return views
 
     @torch.no_grad()
     def _momentum_update(self) -> None:
-        for p_q, p_k in zip(self.encoder_q.parameters(), self.encoder_k.parameters(), strict=True):
-            p_k.data = p_k.data * self.momentum + p_q.data * (1.0 - self.momentum)
+        m = self.momentum
+        pairs = list(zip(self.encoder_q.parameters(), self.encoder_k.parameters(), strict=True))
+        if self.key_encoder_ema == "official":
+            # official arithmetic in the weights' dtype: each product and the sum rounded to it (bf16 under
+            # DeepSpeed: a change below half a bf16 step of k is lost)
+            for p_q, p_k in pairs:
+                p_k.data = p_k.data * m + p_q.data * (1.0 - m)
+            return
+        for (p_q, p_k), k32 in zip(pairs, self.key_encoder_master(), strict=True):
+            if not torch.equal(k32.to(p_k.dtype), p_k.data):
+                # encoder_k was written from outside (weights copied in place, a cast down from float32):
+                # it is the truth, the master follows it
+                k32.copy_(p_k.data)
+            # the official expression, in float32; encoder_k gets it rounded to its dtype
+            new = k32 * m + p_q.data.float() * (1.0 - m)
+            k32.copy_(new)
+            p_k.data.copy_(new)
 
     @torch.no_grad()
     def _enqueue(self, keys: Tensor) -> None:
