@@ -47,6 +47,10 @@ def test_val_loss_is_the_full_criterion_and_moco_updates_on_validation(data_root
         for loader in dm.val_dataloader():  # the loaders in Lightning's order, one batch each
             batch = next(iter(loader))
             inputs = reference.net_inputs(batch, "point", with_contrastive=True)
+            # the official loop's EMA steps: one per batch of its loader (the training batch size), counted
+            # over the epoch (tests/test_moco_validation_updates.py counts them against that loop)
+            size = batch["query_image"].shape[0]
+            inputs["contrastive_ema_at"] = [j for j in range(size) if (count + j) % cfg.data.batch_size == 0]
             outputs = reference.net(inputs, return_aux=True)
             losses = reference.criterion(outputs, batch)
             seen_terms |= set(losses)

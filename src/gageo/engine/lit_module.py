@@ -15,7 +15,8 @@ Validation follows the official ``train.py``: the forward runs under the trainer
 as ``accelerator.autocast()``), returns the deep-supervision outputs and receives the contrastive masks,
 so ``val/loss`` is the full criterion (final + weighted intermediate + contrastive terms), and the MoCo
 head updates its key encoder and queue on validation batches (the network's
-``official_contrastive_eval_update`` quirk). The test phase follows ``evaluate_cmaloc.py``: float32
+``official_contrastive_eval_update`` quirk), one EMA step per official validation batch
+(``val_moco_updates``, ``gageo.engine.moco_validation``). The test phase follows ``evaluate_cmaloc.py``: float32
 weights and no autocast (``test_precision="32-true"``) whatever the training precision;
 ``test_precision="trainer"`` evaluates under the trainer's precision instead.
 """
@@ -35,6 +36,7 @@ from gageo.data.loaders import EvalLoader
 from gageo.data.prompts import draw_prompt_type
 from gageo.engine.baseline import mean_box_outputs, mean_target_box
 from gageo.engine.distributed import updated_on_any_rank
+from gageo.engine.moco_validation import ValidationMoCoSchedule
 from gageo.engine.nonfinite import NonFiniteGuard, gradients_finite, non_finite_inputs
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
 from gageo.engine.validation import ConfigError
@@ -72,6 +74,9 @@ class GAGeoLitModule(pl.LightningModule):
             ``"trainer"`` (evaluate under the trainer's precision, e.g. bf16-mixed autocast).
         official_schedule_length: official quirk (default True) of the LR schedule's length
             (``gageo.engine.schedule``).
+        val_moco_updates / val_moco_batch_size: the MoCo EMA steps of a validation epoch, ``official`` (one
+            per ``val_moco_batch_size`` samples, none in the sanity check) | ``per_batch``
+            (``gageo.engine.moco_validation``).
     """
 
     def __init__(
@@ -88,6 +93,8 @@ class GAGeoLitModule(pl.LightningModule):
         seed: int = 42,
         test_precision: str = "32-true",
         official_schedule_length: bool = True,
+        val_moco_updates: str = "official",
+        val_moco_batch_size: int | None = None,
     ) -> None:
         super().__init__()
         if test_precision not in TEST_PRECISIONS:
@@ -108,6 +115,7 @@ class GAGeoLitModule(pl.LightningModule):
         self.seed = int(seed)
         self.test_precision = test_precision
         self.official_schedule_length = bool(official_schedule_length)
+        self.val_moco = ValidationMoCoSchedule(val_moco_updates, val_moco_batch_size)
         self.save_hyperparameters(ignore=["net", "criterion", "metrics"], logger=False)
         if self.uses_contrastive and getattr(net, "contrastive_head", True) is None:
             # the criterion would otherwise skip the term on every batch, silently
@@ -300,6 +308,7 @@ class GAGeoLitModule(pl.LightningModule):
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
         self._val_losses = []
+        self.val_moco.reset()
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
         loader = self.eval_loader("val", dataloader_idx)
@@ -308,6 +317,9 @@ class GAGeoLitModule(pl.LightningModule):
         # (ground->drone triplets carry no masks: no contrastive term there)
         with_masks = "prompt_mask" in batch and "target_mask" in batch
         inputs = self.net_inputs(batch, self.val_prompt, with_contrastive=self.uses_contrastive and with_masks)
+        if self.uses_contrastive and with_masks:  # as many EMA steps as the official loop makes
+            sanity = self._trainer is not None and self.trainer.sanity_checking
+            inputs.update(self.val_moco.inputs(int(batch["query_image"].shape[0]), sanity))
         outputs = self.net(inputs, return_aux=True)
         if self.uses_contrastive and with_masks:
             self._require_contrastive(outputs)

@@ -374,9 +374,9 @@ class GAGeo(nn.Module):
         query_mask = inputs.get("contrastive_query_mask")
         reference_mask = inputs.get("contrastive_reference_mask")
         if self.contrastive_head is not None and query_mask is not None and reference_mask is not None:
-            update = self.training or self.official_contrastive_eval_update
+            update = inputs.get("contrastive_update", self.training or self.official_contrastive_eval_update)
             out["contrastive_loss"] = self.contrastive_head(reference, query, reference_mask, query_mask,
-                                                            update=update)
+                                                            update=bool(update), ema_at=inputs.get("contrastive_ema_at"))
         return out
 
     # ------------------------------------------------------------------ pretrained weights

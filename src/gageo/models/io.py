@@ -41,6 +41,10 @@ class NetInputs(TypedDict, total=False):
     priors: dict[str, Tensor]  # WorldMirror geometry priors
     contrastive_query_mask: Tensor  # [B,1,H,W]: with the reference mask, the MoCo loss is computed
     contrastive_reference_mask: Tensor  # [B,1,H,W]
+    # the MoCo state update of this call (default: in training, and in eval per official_contrastive_eval_update)
+    contrastive_update: bool
+    # positions in the batch before which the key encoder takes an EMA step (default [0]; ContrastiveHead)
+    contrastive_ema_at: list[int]
 
 
 class AuxOutputs(TypedDict, total=False):

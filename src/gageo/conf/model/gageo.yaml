@@ -40,6 +40,12 @@ scheduler:
 # validation uses one prompt type (official: point); test runs each of test_prompts
 val_prompt: point
 test_prompts: [point, box, mask]
+# MoCo EMA steps of a validation epoch (docs/moco_ema.md): official = one step per val_moco_batch_size
+# samples counted across the validation loaders (the official val_loader's batch is the training batch size;
+# one per batch of ours would be eval_batch_size / batch_size times fewer) and none in Lightning's sanity
+# check, which the official loop does not have | per_batch = one per validation batch, sanity check included
+val_moco_updates: official
+val_moco_batch_size: ${data.batch_size}
 # test / eval phase precision: 32-true (official evaluate_cmaloc.py: float32 weights, no autocast,
 # whatever the training precision) | trainer (under the trainer's precision, e.g. bf16-mixed)
 test_precision: 32-true

@@ -22,6 +22,7 @@ the rounded result into ``encoder_k`` (with float32 weights both are bit-identic
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 
 import torch
 import torch.distributed as dist
@@ -134,13 +135,28 @@ class ContrastiveHead(nn.Module):
     # that saved the queue for backward would see it changed by its own epilogue (autograd version error)
     @torch.compiler.disable
     def forward(self, reference_features: Tensor, query_features: Tensor, reference_mask: Tensor,
-                query_mask: Tensor, update: bool = True) -> Tensor:
-        """InfoNCE loss; ``update=False`` computes it without touching encoder_k / queue."""
+                query_mask: Tensor, update: bool = True, ema_at: Sequence[int] | None = None) -> Tensor:
+        """InfoNCE loss; ``update=False`` computes it without touching encoder_k / queue.
+
+        ``ema_at``: the sample positions in this batch before whose keys encoder_k takes one EMA step (the
+        keys from there on use the stepped encoder); default ``[0]``, one step before the whole batch (the
+        official call). ``[]`` makes no step but still enqueues. Validation uses it to step once per official
+        validation batch, whose boundaries need not fall on ours (``gageo.engine.moco_validation``).
+        """
         q = F.normalize(self.encoder_q(masked_average_pool(reference_features, reference_mask)), dim=1)
-        if update:
-            self._momentum_update()
+        n = q.shape[0]
+        steps = [0] if ema_at is None else sorted({int(i) for i in ema_at})
+        if steps and not 0 <= steps[0] <= steps[-1] < max(n, 1):
+            raise ValueError(f"ema_at {steps} must be positions in the batch of {n}")
         with torch.no_grad():
-            k = F.normalize(self.encoder_k(masked_average_pool(query_features.detach(), query_mask)), dim=1)
+            pooled = masked_average_pool(query_features.detach(), query_mask)
+            bounds = sorted({0, *steps, n}) if update else [0, n]
+            parts = []
+            for start, end in zip(bounds[:-1], bounds[1:], strict=True):
+                if update and start in steps:
+                    self._momentum_update()
+                parts.append(self.encoder_k(pooled[start:end]))
+            k = F.normalize(torch.cat(parts) if len(parts) > 1 else parts[0], dim=1)
         positive = (q * k).sum(dim=1, keepdim=True)
         negative = q @ self.queue.clone().detach().to(q.dtype)  # a float32 queue beside bf16 weights
         logits = torch.cat([positive, negative], dim=1) / self.temperature
