@@ -73,6 +73,10 @@ def test_schedule_steps_once_per_official_batch_across_loaders():
     assert schedule.inputs(2)["contrastive_ema_at"] == [0]
     assert schedule.inputs(4, sanity_checking=True) == {"contrastive_update": False}
     assert ValidationMoCoSchedule("per_batch", 3).inputs(8) == {}
+    unknown = ValidationMoCoSchedule("official")  # no batch size configured: the data module's, else per batch
+    assert unknown.inputs(8) == {}
+    unknown.reset(batch_size=3)
+    assert unknown.inputs(8) == {"contrastive_ema_at": [0, 3, 6]}
     with pytest.raises(ValueError, match="val_moco_updates"):
         ValidationMoCoSchedule("every_batch", 3)
 

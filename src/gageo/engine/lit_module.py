@@ -308,7 +308,7 @@ class GAGeoLitModule(pl.LightningModule):
     # ------------------------------------------------------------------ validation
     def on_validation_epoch_start(self) -> None:
         self._val_losses = []
-        self.val_moco.reset()
+        self.val_moco.reset(getattr(self.trainer.datamodule, "batch_size", None) if self._trainer else None)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0) -> None:
         loader = self.eval_loader("val", dataloader_idx)

@@ -19,7 +19,9 @@ loaders, and the key encoder steps before every ``batch_size``-th one (``batch_s
 loader's, our ``data.batch_size``). A validation epoch then makes exactly ``ceil(N / batch_size)`` EMA steps
 and enqueues N keys, as the official loop does over the same N samples, and each key is computed by the
 key encoder as stepped for its official batch. The sanity check runs the contrastive loss without touching
-the MoCo state. ``per_batch``: one step per validation batch of ours, the sanity check included.
+the MoCo state. ``per_batch``: one step per validation batch of ours, the sanity check included. ``official`` without a
+known training batch size (no ``val_moco_batch_size`` and a data module without ``batch_size``) steps once
+per batch too.
 
 Left different (``docs/moco_ema.md``): the order of the samples (ours setup by setup, the official one in the
 annotation file's order), so which keys sit in the queue when; the negatives of an official batch that
@@ -44,9 +46,12 @@ class ValidationMoCoSchedule:
         self.batch_size = None if batch_size is None else int(batch_size)
         self.seen = 0
 
-    def reset(self) -> None:
-        """At the start of a validation epoch (the official loop starts a new loader)."""
+    def reset(self, batch_size: int | None = None) -> None:
+        """At the start of a validation epoch (the official loop starts a new loader). ``batch_size``: the
+        training batch size of the data module, used when none was configured."""
         self.seen = 0
+        if self.batch_size is None and batch_size is not None:
+            self.batch_size = int(batch_size)
 
     def inputs(self, size: int, sanity_checking: bool = False) -> dict:
         """Network inputs that place the EMA steps of a validation batch of ``size`` samples."""
@@ -54,9 +59,8 @@ class ValidationMoCoSchedule:
             return {}
         if sanity_checking:  # the official loop has no sanity check: leave the MoCo state alone
             return {"contrastive_update": False}
-        if self.batch_size is None:
-            raise ValueError("val_moco_updates=official needs the official validation batch size "
-                             "(model.val_moco_batch_size, the training data.batch_size)")
+        if self.batch_size is None:  # no training batch size known (loaders without a GeoLocDataModule)
+            return {}
         first = (-self.seen) % self.batch_size  # the first sample of ours that starts an official batch
         self.seen += size
         return {"contrastive_ema_at": list(range(first, size, self.batch_size))}
