@@ -274,7 +274,7 @@ class LegacyGAGeoCriterion(GAGeoCriterion):
             target_box = cache["target_box"]
             matched = self.matcher(preds["pred_boxes"], preds["class_logits"], target_box)
             rows = torch.arange(matched.shape[0], device=matched.device)
-            boxes = sanitize_pred_boxes(preds["pred_boxes"].float())[rows, matched]
+            boxes = sanitize_pred_boxes(preds["pred_boxes"])[rows, matched]  # official dtypes (docs/precision.md)
             num_boxes = max(boxes.shape[0], 1)
             boxes_xyxy, target_xyxy = box_cxcywh_to_xyxy(boxes), box_cxcywh_to_xyxy(target_box)
             if "loss_bbox" in terms:
@@ -294,7 +294,7 @@ class LegacyGAGeoCriterion(GAGeoCriterion):
                     out["bbox_tgt_w_mean"] = target_box[:, 2].mean().detach()
                     out["bbox_tgt_h_mean"] = target_box[:, 3].mean().detach()
             if "loss_class" in terms:
-                logits = sanitize_class_logits(preds["class_logits"].float())
+                logits = sanitize_class_logits(preds["class_logits"])
                 labels = torch.zeros_like(logits)
                 labels[rows, matched] = 1.0
                 out["loss_class"] = sigmoid_focal_loss_sum(
@@ -314,7 +314,7 @@ class LegacyGAGeoCriterion(GAGeoCriterion):
     def _masks(self, mask_logits, rows, matched, terms, cache, with_metrics, out, where) -> None:
         if mask_logits.dim() != 4:
             raise ValueError(f"{where}['mask_logits'] must be [B,Q,H,W]; got {tuple(mask_logits.shape)}")
-        logits = mask_logits[rows, matched].float()  # losses in float32, also under bf16 autocast
+        logits = mask_logits[rows, matched]  # in the logits' dtype, as officially (docs/precision.md)
         size = tuple(logits.shape[-2:])
         if size not in cache["masks"]:
             if "target_mask" not in cache["batch"]:

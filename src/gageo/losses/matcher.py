@@ -35,12 +35,17 @@ class HungarianMatcher(nn.Module):
         self.cost_giou = float(cost_giou)
 
     def cost_matrix(self, pred_boxes: Tensor, class_logits: Tensor, target_box: Tensor) -> Tensor:
-        """Matching cost [B,Q] of every query against its sample's target."""
-        pred = sanitize_pred_boxes(pred_boxes).float()
-        target = validate_target_boxes(target_box).float()[:, None, :].expand_as(pred)
-        cost_bbox = (pred - target).abs().sum(-1)
+        """Matching cost [B,Q] of every query against its sample's target.
+
+        In the official dtypes (``docs/precision.md``): the L1 cost in float32 (the official ``cdist`` of
+        ``.float()`` inputs, ``utils/losses.py:66``); the GIoU cost on the predictions' corners in their own
+        dtype, promoted by the float32 target; the objectness sigmoid in the logits' dtype.
+        """
+        pred = sanitize_pred_boxes(pred_boxes)
+        target = validate_target_boxes(target_box).float()[:, None, :].expand(pred.shape)
+        cost_bbox = (pred.float() - target).abs().sum(-1)
         _, giou = box_iou_and_giou(box_cxcywh_to_xyxy(pred), box_cxcywh_to_xyxy(target))
-        prob = sanitize_class_logits(class_logits).float().sigmoid()[..., 0]
+        prob = sanitize_class_logits(class_logits).sigmoid()[..., 0]
         return self.cost_bbox * cost_bbox - self.cost_giou * giou - self.cost_class * prob
 
     @staticmethod

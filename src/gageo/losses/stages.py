@@ -118,7 +118,9 @@ class StagedTerms(nn.Module):
         index = self.matcher(boxes_raw.flatten(0, 1), logits_raw.flatten(0, 1),
                              target_box.repeat(n_layers, 1)).view(n_layers, b)
         num_boxes = max(b, 1)
-        pred = sanitize_pred_boxes(boxes_raw.float())
+        # the predictions' own dtype, as officially: L1 and GIoU are promoted to float32 by the float32
+        # targets (L1 also by autocast), the corners of a bf16 box are bf16 (docs/precision.md)
+        pred = sanitize_pred_boxes(boxes_raw)
         boxes = pred.gather(2, index[:, :, None, None].expand(n_layers, b, 1, 4)).squeeze(2)  # [L,B,4]
         target = target_box[None].expand(n_layers, b, 4)
         needs = set().union(*(stages[i]["terms"] for i in group))
@@ -131,7 +133,7 @@ class StagedTerms(nn.Module):
             if "loss_giou" in needs:
                 values["loss_giou"] = (1 - giou).sum(1) / num_boxes
         if "loss_class" in needs:
-            logits = sanitize_class_logits(logits_raw.float())
+            logits = sanitize_class_logits(logits_raw)  # official: the logits' dtype, targets alike
             labels = torch.zeros_like(logits).scatter_(2, index[:, :, None, None], 1.0)
             values["loss_class"] = sigmoid_focal_loss(
                 logits, labels, self.focal_alpha, self.focal_gamma
@@ -162,7 +164,8 @@ class StagedTerms(nn.Module):
         else:
             rows = torch.arange(raw[0].shape[0], device=raw[0].device)
             logits = _stack([m[rows, matched[i]] for m, i in zip(raw, group)])
-        logits = logits.float()  # [L,B,h,w]; losses in float32, also under bf16 autocast
+        # [L,B,h,w] in the logits' dtype, as officially: BCE is promoted to float32 by the float32 target (and
+        # autocast); Dice's probabilities and their sum stay bf16 without autocast (docs/precision.md)
         target = cache["masks"][tuple(logits.shape[-2:])]
         needs = set().union(*(stages[i]["terms"] for i in group))
         prob = logits.sigmoid()
@@ -206,6 +209,8 @@ class StagedTerms(nn.Module):
                         out["pos_error"] = masked_mean(error, valid).detach()
 
     def _rotation_terms(self, stages, group, batch, cache, found) -> None:
+        # float32 (the official pose matrices are float32 without autocast); under autocast the product
+        # below is bf16, as officially
         pred = _stack([stages[i]["preds"]["rotation_matrix"] for i in group]).float()  # [L,B,3,3]
         cos = rotation_cosine(pred, batch["rotation"].to(pred.device, pred.dtype))  # [L,B]
         valid = cache["has_rotation"]
