@@ -77,3 +77,21 @@ def test_deepspeed_gradient_equals_the_ddp_gradient(gradients):
     scale = float(torch.cat(list(ds.values())).norm() / torch.cat(list(ddp.values())).norm())
     # before the fix: scale == 1 / ACCUMULATION (the loss divided by Lightning and again by the engine)
     assert _relative_error(ds, ddp) <= RTOL, f"DeepSpeed / DDP gradient norm ratio {scale:.6f}"
+
+
+def test_deepspeed_keeps_the_batch_in_float32_as_the_official_loop():
+    """Lightning's DeepSpeed precision casts the whole batch (targets too) to bf16; the official loop keeps
+    fp32 batches and the bf16 model casts its own inputs. The strategy's precision keeps the batch as is."""
+    from lightning.pytorch.plugins.precision import DeepSpeedPrecision
+
+    from gageo.engine.strategies import BatchKeepingDeepSpeedPrecision, CPUDeepSpeedStrategy
+
+    strategy = CPUDeepSpeedStrategy(stage=2, process_group_backend="gloo")
+    strategy.precision_plugin = DeepSpeedPrecision("bf16-mixed")  # what the trainer's connector sets
+    plugin = strategy.precision_plugin
+    assert isinstance(plugin, BatchKeepingDeepSpeedPrecision) and plugin.precision == "bf16-mixed"
+    batch = {"target_box": torch.tensor([[0.3001, 0.4003, 0.2, 0.1]]), "query_image": torch.rand(1, 3, 4, 4)}
+    out = plugin.convert_input(batch)
+    assert out["target_box"].dtype == torch.float32 and torch.equal(out["target_box"], batch["target_box"])
+    # Lightning's own plugin rounds the target box to bf16 (what the training loop met before)
+    assert DeepSpeedPrecision("bf16-mixed").convert_input(batch)["target_box"].dtype == torch.bfloat16

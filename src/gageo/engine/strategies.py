@@ -9,6 +9,11 @@ micro-batch reached backward divided by 16, and the accumulated gradient was a q
 the official loop's (official ``train.py``: Accelerate leaves the one division to DeepSpeed). Here the engine
 is told not to divide (``scale_wrt_gas=False``), so the loss is divided once, by Lightning, as under DDP;
 ``tests/test_deepspeed_gradient_scale.py`` and ``tests/test_official_training_step.py`` hold both recipes to it.
+It also leaves the batch in float32 (``BatchKeepingDeepSpeedPrecision``): Lightning's DeepSpeed precision casts
+every floating tensor of the batch to bf16, the targets too (boxes, camera positions, rotations, masks), where
+the official loop hands fp32 batches to a bf16 model that casts its own inputs (``CrossViewLocalizer.forward``,
+``image_mean.dtype``) and to a criterion that meets fp32 targets. The GAGeo network casts its inputs to its
+weights' dtype the same way, so only the targets change: they stay exact.
 
 ``CPUDeepSpeedStrategy`` is Lightning's ``DeepSpeedStrategy`` (the ``trainer=deepspeed`` recipe: ZeRO-2, bf16
 weights) made to run on CPU processes talking gloo, so that the whole DeepSpeed path (engine set-up, bf16
@@ -30,14 +35,34 @@ from __future__ import annotations
 
 import torch
 from lightning.fabric.utilities.seed import reset_seed
+from lightning.pytorch.plugins.precision import DeepSpeedPrecision, Precision
 from lightning.pytorch.strategies import DDPStrategy
 from lightning.pytorch.strategies import DeepSpeedStrategy as LightningDeepSpeedStrategy
 
-__all__ = ["CPUDeepSpeedStrategy", "DeepSpeedStrategy"]
+__all__ = ["BatchKeepingDeepSpeedPrecision", "CPUDeepSpeedStrategy", "DeepSpeedStrategy"]
+
+
+class BatchKeepingDeepSpeedPrecision(DeepSpeedPrecision):
+    """Lightning's DeepSpeed precision less its cast of the batch: the network casts what it consumes."""
+
+    def convert_input(self, data):
+        return data
 
 
 class DeepSpeedStrategy(LightningDeepSpeedStrategy):
-    """Lightning's ``DeepSpeedStrategy`` whose backward does not divide the (already divided) loss again."""
+    """Lightning's ``DeepSpeedStrategy`` whose backward does not divide the (already divided) loss again
+    and whose precision plugin leaves the batch's dtypes alone."""
+
+    @property
+    def precision_plugin(self) -> Precision:
+        return super().precision_plugin
+
+    @precision_plugin.setter
+    def precision_plugin(self, plugin: Precision | None) -> None:
+        # the trainer's connector sets Lightning's DeepSpeedPrecision; keep its precision, not its batch cast
+        if type(plugin) is DeepSpeedPrecision:
+            plugin = BatchKeepingDeepSpeedPrecision(plugin.precision)
+        self._precision_plugin = plugin
 
     def backward(self, closure_loss: torch.Tensor, optimizer, *args, **kwargs) -> torch.Tensor:
         # Lightning's closure has divided the loss by accumulate_grad_batches; the engine must not divide it
