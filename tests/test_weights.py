@@ -94,6 +94,42 @@ def tiny_state(vectors_dir: Path) -> dict[str, torch.Tensor]:
     return load_file(str(vectors_dir / "tiny_model_weights.safetensors"))
 
 
+def four_task_token_set(vectors_dir: Path, folder: Path) -> Path:
+    """A copy of the reference set's reduced model (``tiny_model.json`` + its weights) with 4 task tokens, the
+    description saying 3 object + 1 position token: a set of the same format whose split the weights leave
+    open (every other tensor is the original's)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    state = load_file(str(vectors_dir / "tiny_model_weights.safetensors"))
+    queries = state["backbone.learnable_queries"]
+    extra = torch.randn(1, 4, queries.shape[2], generator=torch.Generator().manual_seed(0)) * 0.02
+    state["backbone.learnable_queries"] = torch.cat([queries, extra], dim=1)[:, :4].contiguous()
+    save_file(state, str(folder / "tiny_model_weights.safetensors"))
+    desc = json.loads((vectors_dir / "tiny_model.json").read_text())
+    desc["model_kwargs"].update(num_learnable_tokens=4, num_bbox_mask_queries=3, num_heatmap_queries=1)
+    (folder / "tiny_model.json").write_text(json.dumps(desc, indent=1))
+    return folder
+
+
+@pytest.fixture(scope="module", params=["reference", "four_task_tokens"])
+def described_set(request, vectors_dir: Path, tmp_path_factory) -> tuple[dict, dict[str, torch.Tensor]]:
+    """(``tiny_model.json``, its weights) of the reference set as given, and of its 4-task-token variant."""
+    folder = vectors_dir if request.param == "reference" else \
+        four_task_token_set(vectors_dir, tmp_path_factory.mktemp("four_task_tokens"))
+    return (json.loads((folder / "tiny_model.json").read_text()),
+            load_file(str(folder / "tiny_model_weights.safetensors")))
+
+
+def described_split(desc: dict, state: dict[str, torch.Tensor]) -> tuple[int, int] | None:
+    """The object / position split of the set's task tokens where the weights leave it open (more than 2
+    tokens: every split fits the same weights), read from ``tiny_model.json``'s ``model_kwargs`` as the
+    official ``train.py`` reads them; None where the weights fix it (2 tokens: 1 + 1)."""
+    if state["backbone.learnable_queries"].shape[1] == 2:
+        return None
+    split = weights.task_token_split_from_config({"model": desc["model_kwargs"]})
+    assert split is not None, "tiny_model.json names no task-token split (model_kwargs.num_*_queries)"
+    return split
+
+
 def official_checkpoint(tiny_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The tiny GAGeo state dict as DeepSpeed bf16 saves it: aliases present, legacy mask-head name."""
     state = {k: v.to(torch.bfloat16) if v.is_floating_point() else v.clone() for k, v in tiny_state.items()}
@@ -374,16 +410,23 @@ def test_aggregator_key_maps_route_every_official_key(reference_dir, manifest, k
 # conversion
 
 
-def test_convert_official_checkpoint_round_trips(tmp_path, tiny_state):
+def test_convert_official_checkpoint_round_trips(tmp_path, described_set):
+    desc, tiny_state = described_set
     src = tmp_path / "official"
     (src / "pytorch_model").mkdir(parents=True)
     torch.save({"module": official_checkpoint(tiny_state)}, src / "pytorch_model" / "mp_rank_00_model_states.pt")
     dst = tmp_path / "converted"
-    rc = convert.main([str(src), str(dst)])  # with the strict meta-device check
+    split = described_split(desc, tiny_state)
+    split_args = [] if split is None else ["--num-object-tokens", str(split[0]), "--num-position-tokens", str(split[1])]
+    if split is not None:  # the weights leave the split open: refused (a clean error, nothing written)
+        assert convert.main([str(src), str(dst)]) == 1 and not dst.exists()
+    rc = convert.main([str(src), str(dst), *split_args])  # with the strict meta-device check
     assert rc == 0
     settings = json.loads((dst / "gageo_config.json").read_text())
     assert settings["format"] == "gageo-converted-v1" and settings["num_tensors"] == len(tiny_state)
     assert any("checked against the network" in n for n in settings["conversion_notes"])
+    if split is not None:
+        assert (settings["task_tokens"]["num_object_tokens"], settings["task_tokens"]["num_position_tokens"]) == split
     written = load_file(str(dst / "model.safetensors"))
     assert set(written) == set(tiny_state)
     assert all(written[k].dtype == torch.float32 for k in written if written[k].is_floating_point())
@@ -393,23 +436,32 @@ def test_convert_official_checkpoint_round_trips(tmp_path, tiny_state):
     assert report.ok and len(report.loaded) == len(tiny_state)
     assert all(torch.equal(model.state_dict()[k], v) for k, v in bf16_round(tiny_state).items())
     # no silent overwrite; bad input is a clean error, not a trace
-    assert convert.main([str(src), str(dst), "--no-check"]) == 1
+    assert convert.main([str(src), str(dst), "--no-check", *split_args]) == 1
     assert convert.main([str(tmp_path / "absent"), str(tmp_path / "out")]) == 1
     # and the config entry point takes the converted checkpoint too
     reports = weights.load_pretrained(TensorTree(tiny_state), checkpoint=dst)
     assert [r.kind for r in reports] == ["gageo"] and reports[0].ok
 
 
-def test_inferred_settings_match_the_tiny_model_description(vectors_dir, tiny_state):
-    desc = json.loads((vectors_dir / "tiny_model.json").read_text())
-    settings = weights.infer_gageo_settings(tiny_state)
-    got, kw, dims = settings["gageo_kwargs"], desc["model_kwargs"], desc["tiny_cfg"]
+def test_inferred_settings_match_the_tiny_model_description(described_set):
+    desc, tiny_state = described_set
+    kw = desc["model_kwargs"]
+    split = described_split(desc, tiny_state)
+    if split is None:  # 2 task tokens: the weights fix the split
+        settings = weights.infer_gageo_settings(tiny_state)
+        assert "weights" in settings["task_tokens"]["from"]
+    else:  # the weights leave it open: refused without a split, read from the description with it
+        with pytest.raises(WeightsError, match=r"holds \d+ task tokens, and nothing in the weights tells"):
+            weights.infer_gageo_settings(tiny_state)
+        settings = weights.infer_gageo_settings(tiny_state, run_config={"model": kw})
+        assert settings["task_tokens"]["from"] == "run config"
+    got, dims = settings["gageo_kwargs"], desc["tiny_cfg"]
     assert got["supervision_layers"] == kw["supervision_layers"]
     assert got["contrastive"] is kw["contrastive"]
     assert got["contrastive_proj_dim"] == kw["contrastive_proj_dim"]
     assert got["contrastive_queue_size"] == kw["contrastive_queue_size"]
-    assert (got["num_object_tokens"], got["num_position_tokens"]) == (
-        kw["num_bbox_mask_queries"], kw["num_heatmap_queries"])
+    assert (got["num_object_tokens"], got["num_position_tokens"]) == \
+        weights.task_token_split_from_config({"model": kw}) == (split or (1, 1))
     assert got["sam_embed_dim"] == kw["sam_embed_dim"] and got["patch_size"] == kw["patch_size"]
     assert (got["embed_dim"], got["depth"], got["num_heads"]) == (dims["dim"], dims["dec_depth"], dims["dec_heads"])
     assert (got["encoder_dim"], got["encoder_depth"]) == (dims["dim"], dims["enc_depth"])
