@@ -119,6 +119,9 @@ def test_the_paper_run_finishes(rehearsal):
                "deepspeed": "initializing deepspeed distributed: GLOBAL_RANK: 1, MEMBER: 2/2"}
     assert started[rehearsal.trainer] in rehearsal.log
     assert json.loads((rehearsal.run_dir / "status.json").read_text())["status"] == "finished"
+    # no official weights here: the frozen encoders start random, by the one explicit opt-in, said loudly
+    assert "model.weights.allow_random_encoders=true: training with RANDOM weights" in rehearsal.log
+    assert "the numbers of this run mean nothing" in rehearsal.log
 
 
 def test_it_ran_the_paper_recipe(rehearsal):
@@ -142,6 +145,7 @@ def test_it_ran_the_paper_recipe(rehearsal):
         "lr_backbone": 1e-5, "lr_new_tokens": 5e-4, "lr_heads": 1e-4, "weight_decay": 1e-4}
     assert model["val_prompt"] == "point" and model["test_precision"] == "32-true"
     assert model["net"]["supervision_layers"] and model["net"]["contrastive"] is not False
+    assert model["net"]["freeze_encoder"] is True and model["weights"]["allow_random_encoders"] is True
     assert cfg["callbacks"]["model_checkpoint"]["monitor"] == "val/loss"
     assert cfg["callbacks"]["model_checkpoint"]["mode"] == "min"
 

@@ -35,7 +35,7 @@ from gageo.engine.jobs import (
 )
 from gageo.engine.lit_module import GAGeoLitModule
 from gageo.engine.resumable import ExactResumeCallback
-from gageo.engine.validation import validate_config
+from gageo.engine.validation import WEIGHT_OPTIONS, check_training_weights, validate_config
 from gageo.utils.instantiate import instantiate_children
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
@@ -109,10 +109,10 @@ def load_configured_weights(net: torch.nn.Module, weights: Mapping[str, Any] | N
     with ``gageo.weights.load_pretrained``: encoder, backbone variant, SAM2 prompt encoder, then a
     whole GAGeo checkpoint; each load is strict and reports missing / unexpected keys."""
     weights = dict(weights or {})
-    unknown = sorted(set(weights) - set(WEIGHT_FILE_KEYS) - {"allow_pickle", "load_camera_head"})
+    unknown = sorted(set(weights) - set(WEIGHT_FILE_KEYS) - set(WEIGHT_OPTIONS))
     if unknown:  # a misspelled key would otherwise load nothing without a word
         raise KeyError(f"model.weights: unknown key(s) {unknown}; known: {sorted(WEIGHT_FILE_KEYS)} + "
-                       "allow_pickle, load_camera_head")
+                       f"{', '.join(WEIGHT_OPTIONS)}")
     files = {WEIGHT_FILE_KEYS[k]: v for k, v in weights.items() if k in WEIGHT_FILE_KEYS and v}
     if not files:
         return
@@ -149,6 +149,8 @@ def _start_run(cfg: DictConfig, stage: str) -> Path:
     """What every run does first: validate the config, print it, save it resolved, seed; returns the run folder."""
     if cfg.get("validate_config", True):
         validate_config(cfg, stage=stage)
+    if stage == "fit" and cfg.get("train", True):  # not behind validate_config: one explicit opt-in passes it
+        check_training_weights(cfg)
     out_dir = output_dir_of(cfg)
     if cfg.get("print_config", False):
         print_config_tree(cfg)

@@ -4,6 +4,10 @@ Each problem raises ``ConfigError`` naming the offending key and the value, e.g.
 not a multiple of the patch size, deep-supervision layers outside the backbone depth, zero task tokens,
 a training / evaluation prompt type the data cannot provide, a weight file that does not exist, bf16
 precision on a CPU without bf16 support, or a GPU accelerator on a machine without CUDA.
+
+``check_training_weights`` is the one check a training run cannot switch off with ``validate_config=false``:
+a frozen encoder (the paper's recipe) without its pretrained weights would train around random features
+that never learn, so it refuses to start unless ``model.weights.allow_random_encoders=true``.
 """
 
 from __future__ import annotations
@@ -15,9 +19,17 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from gageo.constants import PROMPT_TYPES
+from gageo.utils.logging import get_logger
 from gageo.utils.precision import cpu_supports_bf16
 
+log = get_logger(__name__)
+
 PATCH_SIZE = 14  # DINOv2 encoder patch (every preset)
+# model.weights keys that are options, not files
+WEIGHT_OPTIONS = ("allow_pickle", "load_camera_head", "allow_random_encoders")
+# the official file of each backbone variant (gageo.weights.sources); each also carries the DINOv2 encoder
+BACKBONE_FILES = {"pi3": "π³ model.safetensors", "vggt": "VGGT model.pt or model.safetensors",
+                  "worldmirror": "WorldMirror model.safetensors"}
 
 
 class ConfigError(ValueError):
@@ -82,7 +94,7 @@ def validate_config(cfg: DictConfig, stage: str = "fit") -> None:
             raise ConfigError(f"model.test_prompts contains {value!r}; expected a subset of {PROMPT_TYPES}")
     weights = _select(cfg, "model.weights", {}) or {}
     for key, path in weights.items():
-        if key in ("allow_pickle", "load_camera_head"):
+        if key in WEIGHT_OPTIONS:
             continue
         if path and not Path(str(path)).exists():
             raise ConfigError(f"model.weights.{key}={path}: file not found (weights are never downloaded; "
@@ -129,3 +141,62 @@ def _check_constructor_keys(cfg: DictConfig, node: str) -> None:
     if unknown:
         raise ConfigError(f"{node}.{unknown[0]}: not an argument of {section._target_} "
                           f"(unknown keys {unknown}; accepted: {sorted(k for k in params if k != 'self')})")
+
+
+def frozen_parts_without_weights(cfg: DictConfig) -> list[str]:
+    """The pretrained weights a training run of ``cfg`` lacks, one line each naming the config key to set.
+
+    The rule: a network whose encoder is frozen (``model.net.freeze_encoder``; the size presets small / base /
+    large freeze it, tiny trains its own, and ``scale=paper`` freezes it at every size) must start from the
+    DINOv2 encoder (``model.weights.encoder``, or the backbone file, which carries it), from the SAM2.1 prompt
+    encoder when that is frozen too (``model.net.freeze_prompt_encoder``, default: as the encoder) and, at
+    ``size=large`` (the one width the official backbone files have), from the backbone file. A whole GAGeo
+    checkpoint (``model.weights.gageo``) or a checkpoint to resume from (``ckpt_path``) supplies them all."""
+    net = _select(cfg, "model.net", {}) or {}
+    weights = _select(cfg, "model.weights", {}) or {}
+    if weights.get("gageo") or _select(cfg, "ckpt_path"):
+        return []
+    size, backbone = str(net.get("size", "tiny")), str(net.get("backbone", "pi3"))
+    try:
+        from gageo.models.presets import preset_kwargs
+
+        preset = preset_kwargs(size, backbone)
+    except (ImportError, ValueError, KeyError):
+        preset = {}
+    frozen = net.get("freeze_encoder")
+    frozen = bool(preset.get("freeze_encoder", True)) if frozen is None else bool(frozen)
+    if not frozen:
+        return []
+    prompt_frozen = net.get("freeze_prompt_encoder")
+    prompt_frozen = frozen if prompt_frozen is None else bool(prompt_frozen)
+    backbone_file = BACKBONE_FILES.get(backbone, f"the {backbone} backbone file")
+    missing = []
+    if not (weights.get("encoder") or weights.get("backbone")):
+        missing.append(f"DINOv2 image encoder (frozen): model.weights.backbone=<{backbone_file}> (it carries the "
+                       "encoder) or model.weights.encoder=<a DINOv2 checkpoint>")
+    if size == "large" and not weights.get("backbone"):
+        missing.append(f"{backbone} backbone (fine-tuned from it): model.weights.backbone=<{backbone_file}>")
+    if prompt_frozen and not weights.get("sam2"):
+        missing.append("SAM2.1 prompt encoder (frozen): model.weights.sam2=<sam2.1_hiera_large.pt>")
+    return missing
+
+
+def check_training_weights(cfg: DictConfig) -> None:
+    """Refuse to train a frozen encoder from random weights (``frozen_parts_without_weights``): ``ConfigError``
+    naming each missing weight and its config key, before anything is built or written. With
+    ``model.weights.allow_random_encoders=true`` the run goes on, with a WARNING that its numbers mean
+    nothing (the CPU rehearsals of the paper recipe use it)."""
+    missing = frozen_parts_without_weights(cfg)
+    if not missing:
+        return
+    if _select(cfg, "model.weights.allow_random_encoders", False):
+        log.warning("model.weights.allow_random_encoders=true: training with RANDOM weights in place of the "
+                    f"pretrained {'; '.join(m.split(':')[0] for m in missing)}. A frozen random encoder never "
+                    "learns: the numbers of this run mean nothing (a rehearsal of the recipe, not a result).")
+        return
+    lines = "".join(f"\n  - {m}" for m in missing)
+    raise ConfigError(
+        "a frozen encoder trains only from its pretrained weights, and these are not set (local paths; "
+        f"nothing is downloaded):{lines}\nor give model.weights.gageo=<official mp_rank_00_model_states.pt or a "
+        "converted GAGeo checkpoint> for the whole network. To train from random weights anyway (a rehearsal; "
+        "the numbers mean nothing): model.weights.allow_random_encoders=true")

@@ -65,3 +65,10 @@ weights:
   load_camera_head: true
   # follows the run's one opt-in, allow_pickle=true (weight files that safe loading refuses; trusted only)
   allow_pickle: ${oc.select:allow_pickle,false}
+  # Training a frozen encoder needs its weights (gageo.engine.validation.check_training_weights): where
+  # model.net.freeze_encoder is true (presets small / base / large, and scale=paper at every size; tiny,
+  # the laptop default, trains its own encoder), the run refuses to start without the DINOv2 encoder
+  # (encoder, or backbone: every backbone file carries it), the SAM2.1 prompt encoder (sam2) when it is
+  # frozen too, and at size=large the backbone file; gageo (or resuming from ckpt_path) covers all.
+  # true: train from random weights anyway, with a WARNING (CPU rehearsals of the recipe; numbers mean nothing)
+  allow_random_encoders: false

@@ -2,8 +2,11 @@
 # Paper scale (datasets_metrics.md §1.6): large GAGeo on CMA-Loc with the official weights from local
 # paths, 518 px, per-GPU batch 3 x accumulation 4 x 8 GPUs = 96, 30 epochs with 5 warm-up, bf16,
 # AdamW (1e-5 / 5e-4 / 1e-4, wd 1e-4), grad clip 1.0, seed 42, best checkpoint = lowest val loss
-# with point prompts. Weight paths must be set (e.g. in conf/local/default.yaml):
-#   model.weights.encoder / .backbone / .sam2 (or model.weights.gageo for the official checkpoint).
+# with point prompts, frozen DINOv2 encoder and SAM2.1 prompt encoder at every size. Weight paths must be
+# set (e.g. in conf/local/default.yaml), or the run refuses to start, naming each missing key:
+#   model.weights.backbone (π³ model.safetensors; carries the encoder) and .sam2 (sam2.1_hiera_large.pt),
+#   or model.weights.gageo for the official checkpoint; model.weights.allow_random_encoders=true trains
+#   from random weights anyway (rehearsals only; see conf/model/gageo.yaml).
 defaults:
   - override /size: large
   - override /data: cmaloc
@@ -30,6 +33,9 @@ model:
   scheduler:
     warmup_epochs: 5
   val_prompt: point
+  net:
+    # the paper's recipe (official train.py): the encoder and the SAM2 prompt parts never train
+    freeze_encoder: true
 callbacks:
   model_checkpoint:
     monitor: val/loss
