@@ -45,9 +45,18 @@ def test_bad_setting_names_the_key(tmp_path, overrides, key):
         _check(tmp_path, overrides)
 
 
-def test_bf16_on_a_cpu_without_support(tmp_path):
+def test_bf16_on_a_cpu_without_support(tmp_path, monkeypatch, caplog):
+    monkeypatch.delenv("GAGEO_EMULATE_BF16", raising=False)
     with mock.patch("gageo.engine.validation.cpu_supports_bf16", return_value=False):
-        with pytest.raises(ConfigError, match=r"trainer\.precision=bf16-mixed on a CPU without native bf16"):
+        with pytest.raises(ConfigError, match=r"trainer\.precision=bf16-mixed on a CPU without native bf16.*"
+                                              r"GAGEO_EMULATE_BF16=1 to emulate"):
+            _check(tmp_path, ["trainer.precision=bf16-mixed"])
+        # the one named override: bf16 runs emulated, with a warning (the paper rehearsal on any CPU)
+        monkeypatch.setenv("GAGEO_EMULATE_BF16", "1")
+        _check(tmp_path, ["trainer.precision=bf16-mixed"])
+        assert "emulated in software (GAGEO_EMULATE_BF16=1)" in caplog.text
+        monkeypatch.setenv("GAGEO_EMULATE_BF16", "0")
+        with pytest.raises(ConfigError, match="without native bf16"):
             _check(tmp_path, ["trainer.precision=bf16-mixed"])
     with mock.patch("gageo.engine.validation.cpu_supports_bf16", return_value=True):
         _check(tmp_path, ["trainer.precision=bf16-mixed"])

@@ -6,7 +6,8 @@ Changed from the composed paper config (``helpers.tiny.paper_rehearsal_overrides
 size (``size=tiny``), the data (a small generated SynthCity folder at 112 px instead of CMA-Loc at 518 px,
 no loader workers), the accelerator (2 CPU processes with gloo instead of 8 GPUs with NCCL), a few batches
 per epoch, 2 epochs (warm-up shrunk with them from 5 of 30 to 1 of 2, so the schedule still has both
-phases) and an LR log every step (the paper's 5-step interval is longer than this run). DeepSpeed also
+phases), an LR log every step (the paper's 5-step interval is longer than this run) and no official
+weights (the frozen encoders start random: ``model.weights.allow_random_encoders=true``). DeepSpeed also
 needs its CPU shims: ``gageo.engine.strategies.CPUDeepSpeedStrategy`` (Lightning's strategy less its
 CUDA-only checks), gloo and ``DS_ACCELERATOR=cpu``. Everything else is the paper's: bf16 (autocast with
 fp32 weights under DDP with per-rank buffers; bf16 weights and buffers with the fp32 master copy in the
@@ -16,6 +17,11 @@ best checkpoint by the rank-reduced ``val/loss``, the fp32 test phase on seen / 
 point / box / mask beside the mean-box baseline, and the tables written. The DeepSpeed run needs the
 ``deepspeed`` extra (skipped without it); its first run on a machine builds one small op with the C++
 compiler.
+
+Every CPU runs it: where the CPU has no native bf16 (AVX512-BF16 / AMX; e.g. AVX2-only CI machines) the
+runs get ``GAGEO_EMULATE_BF16=1``, the named override of the start-up refusal, and bf16 autocast runs
+emulated (slower; the recipe and the path are the same). A ``slow`` rehearsal adds the ``small`` network on
+3 processes (an odd world size: the shards of validation / test are uneven) with DDP.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ import pytest
 import torch
 import yaml
 
-from gageo.engine.validation import cpu_supports_bf16
+from gageo.utils.precision import EMULATE_BF16_ENV, cpu_supports_bf16
 from helpers.tiny import (
     REHEARSAL_ACCUMULATION,
     REHEARSAL_BATCHES_PER_EPOCH,
@@ -55,6 +61,17 @@ TRAINERS: dict[str, tuple[list[str], dict[str, str]]] = {
                    f"trainer.strategy._target_={CPU_DEEPSPEED}", "+trainer.strategy.process_group_backend=gloo"],
                   {"DS_ACCELERATOR": "cpu"}),
 }
+# the slow rehearsal: the small network (frozen 12-block encoder, 24 pair-layers) on 3 DDP processes, with
+# 4 batches per epoch (one optimizer step each) to fit
+SMALL_DEVICES, SMALL_BATCHES_PER_EPOCH = 3, 4
+EMULATION_WARNING = "on a CPU without native bf16: emulated in software (GAGEO_EMULATE_BF16=1)"
+
+
+def rehearsal_env(extra: dict[str, str]) -> dict[str, str]:
+    """The environment of a rehearsal run: one torch thread, this checkout's sources and, on a CPU without
+    native bf16, the explicit emulation override (the paper recipe trains in bf16)."""
+    emulate = {} if cpu_supports_bf16() else {EMULATE_BF16_ENV: "1"}
+    return {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src"), **emulate, **extra}
 
 
 @dataclass
@@ -84,22 +101,22 @@ def data_root(tmp_path_factory) -> Path:
     return tiny_dataset(tmp_path_factory.mktemp("synthcity_tiny"))
 
 
-def _rehearse(trainer: str, data_root: Path, tmp_path_factory) -> Rehearsal:
+def _rehearse(trainer: str, data_root: Path, tmp_path_factory, name: str | None = None, **shrink) -> Rehearsal:
+    """Run (once per module) ``src/train.py`` with the shrunk paper overrides (``shrink``: the keyword
+    arguments of ``paper_rehearsal_overrides``) and what ``trainer`` adds."""
     if not torch.distributed.is_available() or not torch.distributed.is_gloo_available():
         pytest.skip(reason="torch.distributed with gloo is not available")
-    if not cpu_supports_bf16():
-        pytest.skip(reason="this CPU has no native bf16 support (the paper recipe trains in bf16)")
     if trainer == "deepspeed" and importlib.util.find_spec("deepspeed") is None:
         pytest.skip(reason="the DeepSpeed rehearsal needs the deepspeed extra (pip install -e '.[deepspeed]')")
-    if trainer not in _runs:
-        run_dir = tmp_path_factory.mktemp(f"paper_rehearsal_{trainer}")
+    name = name or trainer
+    if name not in _runs:
+        run_dir = tmp_path_factory.mktemp(f"paper_rehearsal_{name}")
         extra, extra_env = TRAINERS[trainer]
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO / "src"), **extra_env}
         proc = subprocess.run([sys.executable, str(REPO / "src" / "train.py"),
-                               *paper_rehearsal_overrides(data_root, run_dir), *extra],
-                              env=env, cwd=REPO, capture_output=True, text=True, timeout=1200)
-        _runs[trainer] = Rehearsal(trainer, proc, run_dir, data_root)
-    return _runs[trainer]
+                               *paper_rehearsal_overrides(data_root, run_dir, **shrink), *extra],
+                              env=rehearsal_env(extra_env), cwd=REPO, capture_output=True, text=True, timeout=1200)
+        _runs[name] = Rehearsal(trainer, proc, run_dir, data_root)
+    return _runs[name]
 
 
 @pytest.fixture(scope="module", params=list(TRAINERS))
@@ -122,6 +139,8 @@ def test_the_paper_run_finishes(rehearsal):
     # no official weights here: the frozen encoders start random, by the one explicit opt-in, said loudly
     assert "model.weights.allow_random_encoders=true: training with RANDOM weights" in rehearsal.log
     assert "the numbers of this run mean nothing" in rehearsal.log
+    # on a CPU without native bf16 the run took the emulation override and said so; elsewhere it needs none
+    assert (EMULATION_WARNING in rehearsal.log) is not cpu_supports_bf16()
 
 
 def test_it_ran_the_paper_recipe(rehearsal):
@@ -139,7 +158,9 @@ def test_it_ran_the_paper_recipe(rehearsal):
                                       "data_types": {"buffer_dtype": "bf16"}, "gradient_clipping": 1.0}
         assert trainer["plugins"] is None
     assert cfg["seed"] == 42 and cfg["data"]["batch_size"] == 3 and cfg["data"]["prompt_draw"] == "step"
-    assert cfg["data"]["val_style"] == "official_train" and cfg["data"]["style"] == "eval"
+    # loaders: training and validation read like the official CrossViewDataset, test like its EvalDataset
+    assert cfg["data"]["train_style"] == cfg["data"]["val_style"] == "official_train"
+    assert cfg["data"]["style"] == "official_test"
     model = cfg["model"]
     assert {k: model["optimizer"][k] for k in ("lr_backbone", "lr_new_tokens", "lr_heads", "weight_decay")} == {
         "lr_backbone": 1e-5, "lr_new_tokens": 5e-4, "lr_heads": 1e-4, "weight_decay": 1e-4}
@@ -255,3 +276,54 @@ def test_converted_deepspeed_folder_evaluates_in_float32(deepspeed_rehearsal, tm
     in_run = {(r["split"], r["setup"], r["prompt"]): r["metrics"]["count"]
               for r in json.loads((run.run_dir / "results.json").read_text())["rows"]}
     assert {(r["split"], r["setup"], r["prompt"]): r["metrics"]["count"] for r in rows} == in_run
+
+
+def test_a_cpu_without_native_bf16_rehearses_emulated(data_root, tmp_path, monkeypatch, caplog):
+    """Where the CPU lacks native bf16 the rehearsal does not skip: it runs with GAGEO_EMULATE_BF16=1, which
+    is what lets the bf16 paper config past the start-up check (simulated here: this CPU may have bf16)."""
+    import logging
+
+    from gageo.config import compose_config
+    from gageo.engine import validation
+
+    monkeypatch.setattr(sys.modules[__name__], "cpu_supports_bf16", lambda: False)
+    monkeypatch.setattr(validation, "cpu_supports_bf16", lambda: False)
+    env = rehearsal_env({})
+    assert env[EMULATE_BF16_ENV] == "1"
+    cfg = compose_config("train", paper_rehearsal_overrides(data_root, tmp_path / "run"), output_dir=tmp_path / "run")
+    assert cfg.trainer.precision == "bf16-mixed"  # bf16 autocast stays on: the recipe is not changed
+    monkeypatch.delenv(EMULATE_BF16_ENV, raising=False)
+    with pytest.raises(validation.ConfigError, match=f"on a CPU without native bf16.*{EMULATE_BF16_ENV}=1"):
+        validation.validate_config(cfg)
+    monkeypatch.setenv(EMULATE_BF16_ENV, env[EMULATE_BF16_ENV])
+    with caplog.at_level(logging.WARNING):
+        validation.validate_config(cfg)
+    assert EMULATION_WARNING in caplog.text
+
+
+@pytest.mark.slow
+def test_small_network_on_three_processes(data_root, tmp_path_factory):
+    """``size=small`` (frozen 12-block encoder, 24 pair-layers) with DDP on an odd world size: 3 gloo
+    processes, 4 batches per epoch (one optimizer step), 2 epochs. The uneven shards of validation and test
+    still count every sample once: the test counts equal the 2-process rehearsal's."""
+    small = _rehearse("ddp", data_root, tmp_path_factory, name="small_ddp3", size="small", devices=SMALL_DEVICES,
+                      batches_per_epoch=SMALL_BATCHES_PER_EPOCH)
+    assert small.proc.returncode == 0, small.log[-4000:]
+    assert f"MEMBER: {SMALL_DEVICES}/{SMALL_DEVICES}" in small.log
+    assert "training with RANDOM weights" in small.log
+    cfg = yaml.safe_load((small.run_dir / "config_resolved.yaml").read_text())
+    assert cfg["model"]["net"]["size"] == "small" and cfg["trainer"]["devices"] == SMALL_DEVICES
+    assert cfg["trainer"]["precision"] == "bf16-mixed" and cfg["model"]["net"]["freeze_encoder"] is True
+    val = small.val_losses()
+    assert sorted(val) == list(range(EPOCHS)) and all(math.isfinite(v) for v in val.values())
+    best = next((small.run_dir / "checkpoints").glob("best_*.ckpt"))
+    checkpoint = torch.load(best, map_location="cpu", weights_only=True)
+    assert checkpoint["global_step"] == (int(best.stem[-3:]) + 1) * SMALL_BATCHES_PER_EPOCH // ACCUMULATION
+    assert checkpoint["gageo_moco_per_rank"]["queue"].shape[0] == SMALL_DEVICES
+    rows = json.loads((small.run_dir / "results.json").read_text())["rows"]
+    assert {(r["model"], r["split"], r["setup"], r["prompt"]) for r in rows} == paper_result_keys()
+    counts = {(r["model"], r["split"], r["setup"], r["prompt"]): r["metrics"]["count"] for r in rows}
+    two = _rehearse("ddp", data_root, tmp_path_factory)
+    assert two.proc.returncode == 0, two.log[-4000:]
+    assert counts == {(r["model"], r["split"], r["setup"], r["prompt"]): r["metrics"]["count"]
+                      for r in json.loads((two.run_dir / "results.json").read_text())["rows"]}

@@ -122,6 +122,17 @@ def test_precision_errors_name_the_option():
         Predictor(build_gageo(size="tiny", image_size=112), device="cpu", precision="half")
 
 
+def test_inference_bf16_without_native_support_only_with_the_emulation_override(monkeypatch):
+    import gageo.utils.precision as precision
+
+    monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: False)
+    monkeypatch.delenv(precision.EMULATE_BF16_ENV, raising=False)
+    with pytest.raises(ValueError, match="without native bf16.*GAGEO_EMULATE_BF16=1"):
+        check_inference_precision("bf16", "cpu")
+    monkeypatch.setenv(precision.EMULATE_BF16_ENV, "1")
+    assert check_inference_precision("bf16", "cpu") == "bf16"
+
+
 def test_eval_precision_sets_the_trainer_and_test_precision():
     base = OmegaConf.create({"precision": None, "trainer": {"precision": "32-true"},
                              "model": {"test_precision": "32-true"}})

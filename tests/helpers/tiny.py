@@ -42,18 +42,20 @@ def free_port() -> int:
 REHEARSAL_BATCHES_PER_EPOCH, REHEARSAL_ACCUMULATION, REHEARSAL_EPOCHS = 8, 4, 2
 
 
-def paper_rehearsal_overrides(data_root: str | Path, run_dir: str | Path) -> list[str]:
-    """``scale=paper`` shrunk to what this machine runs: the tiny network on the tiny SynthCity at 112 px
-    with no loader workers, 2 CPU processes, 8 batches per epoch, 2 epochs with 1 of warm-up (the paper's
-    5 of 30, shrunk with them), an LR log every step, and no official weights: the frozen encoders start
-    random, which only ``model.weights.allow_random_encoders=true`` lets a run do (with a WARNING).
-    Everything else stays the paper's recipe."""
+def paper_rehearsal_overrides(data_root: str | Path, run_dir: str | Path, *, size: str = "tiny", devices: int = 2,
+                              batches_per_epoch: int = REHEARSAL_BATCHES_PER_EPOCH) -> list[str]:
+    """``scale=paper`` shrunk to what this machine runs: the tiny network (or ``size``) on the tiny SynthCity
+    at 112 px with no loader workers, 2 CPU processes (or ``devices``), 8 batches per epoch (or
+    ``batches_per_epoch``), 2 epochs with 1 of warm-up (the paper's 5 of 30, shrunk with them), an LR log
+    every step, and no official weights: the frozen encoders start random, which only
+    ``model.weights.allow_random_encoders=true`` lets a run do (with a WARNING). Everything else stays the
+    paper's recipe."""
     data = [o for o in tiny_overrides(data_root, batch_size=3)
             if o.startswith(("data.root", "+data.synthcity", "data.train_samples_per_epoch"))]
     return [
-        "scale=paper", "size=tiny", "data=synthcity", *data, "data.image_size=112", "data.num_workers=0",
-        "trainer.accelerator=cpu", "trainer.devices=2", f"trainer.max_epochs={REHEARSAL_EPOCHS}",
-        f"+trainer.limit_train_batches={REHEARSAL_BATCHES_PER_EPOCH}", "+trainer.limit_val_batches=2",
+        "scale=paper", f"size={size}", "data=synthcity", *data, "data.image_size=112", "data.num_workers=0",
+        "trainer.accelerator=cpu", f"trainer.devices={devices}", f"trainer.max_epochs={REHEARSAL_EPOCHS}",
+        f"+trainer.limit_train_batches={batches_per_epoch}", "+trainer.limit_val_batches=2",
         "model.scheduler.warmup_epochs=1", "trainer.log_every_n_steps=1", "print_config=false",
         "model.weights.allow_random_encoders=true",
         f"hydra.run.dir={Path(run_dir).as_posix()}",

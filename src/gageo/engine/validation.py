@@ -3,7 +3,8 @@
 Each problem raises ``ConfigError`` naming the offending key and the value, e.g. an image size that is
 not a multiple of the patch size, deep-supervision layers outside the backbone depth, zero task tokens,
 a training / evaluation prompt type the data cannot provide, a weight file that does not exist, bf16
-precision on a CPU without bf16 support, or a GPU accelerator on a machine without CUDA.
+precision on a CPU without bf16 support (unless ``GAGEO_EMULATE_BF16=1``), or a GPU accelerator on a
+machine without CUDA.
 
 ``check_training_weights`` is the one check a training run cannot switch off with ``validate_config=false``:
 a frozen encoder (the paper's recipe) without its pretrained weights would train around random features
@@ -20,7 +21,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from gageo.constants import PROMPT_TYPES
 from gageo.utils.logging import get_logger
-from gageo.utils.precision import cpu_supports_bf16
+from gageo.utils.precision import EMULATE_BF16_ENV, bf16_emulation_requested, cpu_supports_bf16
 
 log = get_logger(__name__)
 
@@ -107,8 +108,12 @@ def validate_config(cfg: DictConfig, stage: str = "fit") -> None:
         raise ConfigError(f"trainer.accelerator={accelerator} but no CUDA device is available "
                           "(use trainer=cpu, or trainer=ddp for CPU processes)")
     if on_cpu and "bf16" in precision and not cpu_supports_bf16():
-        raise ConfigError(f"trainer.precision={precision} on a CPU without native bf16 support; "
-                          "use trainer.precision=32-true")
+        if not bf16_emulation_requested():
+            raise ConfigError(f"trainer.precision={precision} on a CPU without native bf16 support; "
+                              f"use trainer.precision=32-true (or {EMULATE_BF16_ENV}=1 to emulate bf16: slow, "
+                              "for rehearsing a bf16 recipe)")
+        log.warning(f"trainer.precision={precision} on a CPU without native bf16: emulated in software "
+                    f"({EMULATE_BF16_ENV}=1), the same autocast several times slower than fp32")
 
     _check_constructor_keys(cfg, "data")
 

@@ -12,10 +12,14 @@ metric or pixel mapping.
 from __future__ import annotations
 
 import contextlib
+import os
 
 import torch
 
 INFERENCE_PRECISIONS = ("fp32", "bf16")
+# the one override of the refusal of bf16 on a CPU without native bf16: bf16 then runs emulated (the same
+# autocast, several times slower than fp32); for rehearsing a bf16 recipe on any CPU, never for speed
+EMULATE_BF16_ENV = "GAGEO_EMULATE_BF16"
 
 
 def cpu_supports_bf16() -> bool:
@@ -26,13 +30,19 @@ def cpu_supports_bf16() -> bool:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
+def bf16_emulation_requested() -> bool:
+    """Whether ``GAGEO_EMULATE_BF16`` asks to run bf16 on a CPU without native bf16 (``1`` / ``true`` / ``yes``)."""
+    return os.environ.get(EMULATE_BF16_ENV, "").strip().lower() in ("1", "true", "yes")
+
+
 def check_inference_precision(precision: str, device_type: str) -> str:
     """``precision`` validated for ``device_type`` ("cpu" | "cuda"); a clear error names the option."""
     if precision not in INFERENCE_PRECISIONS:
         raise ValueError(f"precision={precision!r} is not one of {INFERENCE_PRECISIONS}")
-    if precision == "bf16" and device_type == "cpu" and not cpu_supports_bf16():
+    if precision == "bf16" and device_type == "cpu" and not cpu_supports_bf16() and not bf16_emulation_requested():
         raise ValueError("precision=bf16 on a CPU without native bf16 (AVX512-BF16 / AMX): it would be "
-                         "emulated and slower than fp32; use precision=fp32")
+                         f"emulated and slower than fp32; use precision=fp32 (or {EMULATE_BF16_ENV}=1 to "
+                         "emulate it anyway)")
     return precision
 
 
