@@ -168,7 +168,7 @@ def test_merge_checkpoint_config_takes_model_and_data_from_the_checkpoint(tmp_pa
     from gageo.engine.run import merge_checkpoint_config
 
     embedded = {"model": {"net": {"size": "small", "image_size": 224}, "val_prompt": "box"},
-                "data": {"_target_": "some.DataModule", "root": "/trained/on", "image_size": 224, "batch_size": 3}}
+                "data": {"_target_": "gageo.data.datamodule.GeoLocDataModule", "root": "/trained/on", "image_size": 224, "batch_size": 3}}
     cfg = compose_config("eval", [*EVAL_QUIET, "ckpt_path=x.ckpt"], output_dir=tmp_path)
     merged = merge_checkpoint_config(cfg, {"gageo_config": embedded}, tmp_path / "x.ckpt")
     assert OmegaConf.to_container(merged.model) == embedded["model"]

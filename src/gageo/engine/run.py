@@ -36,6 +36,7 @@ from gageo.engine.jobs import (
 from gageo.engine.lit_module import GAGeoLitModule
 from gageo.engine.resumable import ExactResumeCallback
 from gageo.engine.validation import validate_config
+from gageo.stored_config import check_stored_config
 from gageo.utils.instantiate import instantiate_children
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
@@ -302,6 +303,7 @@ def merge_checkpoint_config(cfg: DictConfig, checkpoint: Mapping[str, Any], ckpt
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config' (not written by gageo's train job?); "
                        "pass use_checkpoint_config=false and the model groups instead")
+    check_stored_config(embedded, f"checkpoint {ckpt_path} (gageo_config)")  # before anything is built from it
     embedded = OmegaConf.create({**embedded, "model": upgrade_model_config(dict(embedded["model"])),
                                  **({"data": upgrade_data_config(dict(embedded["data"]))} if "data" in embedded else {})})
     cfg = cfg.copy()
@@ -342,6 +344,7 @@ def load_model(ckpt_path: str | Path, map_location: str | torch.device = "cpu",
     embedded = checkpoint.get("gageo_config")
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config'")
+    check_stored_config(embedded, f"checkpoint {ckpt_path} (gageo_config)")
     cfg = OmegaConf.create({**embedded, "model": upgrade_model_config(dict(embedded["model"]))})
     with open_dict(cfg):
         cfg.model.weights = None

@@ -111,7 +111,12 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
             "(not written by gageo's train job?); convert it or pass an official GAGeo checkpoint"
         )
     from gageo.config import upgrade_net_settings
+    from gageo.stored_config import StoredConfigError, check_stored_config
 
+    try:  # the whole stored config, before any of it becomes an OmegaConf node or an object
+        check_stored_config(embedded, f"checkpoint {path} (gageo_config)")
+    except StoredConfigError as err:
+        raise _mismatch(str(err)) from err
     net_cfg = OmegaConf.create(upgrade_net_settings(dict(embedded["model"]["net"])))
     for key, value in overrides.items():
         OmegaConf.update(net_cfg, key, value, force_add=True)
@@ -137,8 +142,14 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     except WeightsError as err:
         raise _mismatch(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
     if config_file.is_file():
+        from gageo.stored_config import StoredConfigError, check_stored_config
+
         kind, settings = "converted", json.loads(config_file.read_text())
         described = str(config_file)
+        try:  # not instantiated today, but a stored config is checked the same way wherever it comes from
+            check_stored_config(settings, config_file)
+        except StoredConfigError as err:
+            raise _mismatch(str(err)) from err
     else:
         kind, described = "official", "the settings inferred from its weights"
         # the task-token split is not in the weights: the overrides, else the official run's config.yaml
