@@ -182,3 +182,51 @@ def test_search_export_demo_and_from_pretrained_refuse(crafted, crafted_folder, 
         from_pretrained(folder)
     _names_key_and_target(err.value, "gageo_kwargs.encoder._target_")
     assert not folder_marker.exists()
+
+
+# ---------------------------------------------------------------------------------------------- duplicate ids
+def _pair_files(tmp_path: Path) -> tuple[Path, Path]:
+    return _png(tmp_path / "q.png"), _png(tmp_path / "r.png")
+
+
+def test_pair_list_with_a_duplicate_id_is_refused_naming_both_lines(tmp_path):
+    from gageo.inference import PredictInputError, read_pair_list
+
+    _pair_files(tmp_path)
+    records = [{"id": "a", "query": "q.png", "reference": "r.png", "point": [5, 5]},
+               {"id": "b", "query": "q.png", "reference": "r.png", "point": [6, 6]},
+               {"id": "a", "query": "q.png", "reference": "r.png", "point": [7, 7]}]
+    listing = tmp_path / "pairs.json"
+    listing.write_text("[\n" + ",\n".join(json.dumps(r) for r in records) + "\n]\n")  # records on lines 2, 3, 4
+    with pytest.raises(PredictInputError) as err:
+        read_pair_list(listing)
+    assert str(listing) in str(err.value) and "lines 2 and 4" in str(err.value) and "'a'" in str(err.value)
+    wrapped = tmp_path / "wrapped.json"
+    wrapped.write_text(json.dumps({"note": {"x": [1, 2]}, "pairs": records}, indent=1))
+    with pytest.raises(PredictInputError, match=r"lines \d+ and \d+ \(records 0 and 2\)"):
+        read_pair_list(wrapped)
+    csv_file = tmp_path / "pairs.csv"
+    csv_file.write_text("id,query,reference,point_x,point_y\nx,q.png,r.png,5,5\ny,q.png,r.png,5,5\n"
+                        "x y,q.png,r.png,5,5\n")  # "x y" becomes x_y: no clash with x
+    assert [r.id for r in read_pair_list(csv_file)] == ["x", "y", "x_y"]
+    csv_file.write_text("id,query,reference,point_x,point_y\nx,q.png,r.png,5,5\ny,q.png,r.png,5,5\n"
+                        "x,q.png,r.png,5,5\n")
+    with pytest.raises(PredictInputError, match=r"pairs.csv: lines 2 and 4 \(records 0 and 2\)"):
+        read_pair_list(csv_file)
+
+
+def test_query_list_with_a_duplicate_id_is_refused_naming_both_lines(tmp_path):
+    from gageo.inference import PredictInputError
+    from gageo.search.batch import read_query_list
+
+    _png(tmp_path / "q.png")
+    listing = tmp_path / "queries.json"
+    listing.write_text(json.dumps({"queries": [{"id": "same", "query": "q.png", "point": [5, 5]},
+                                               {"id": "same", "query": "q.png", "point": [9, 9]}]}, indent=2))
+    with pytest.raises(PredictInputError) as err:
+        read_query_list(listing, 112)
+    assert str(listing) in str(err.value) and "lines 3 and 11" in str(err.value), err.value  # indent=2: 8 lines a record
+    csv_file = tmp_path / "queries.csv"
+    csv_file.write_text("id,query,point_x,point_y\nsame,q.png,5,5\nsame,q.png,9,9\n")
+    with pytest.raises(PredictInputError, match=r"queries.csv: lines 2 and 3"):
+        read_query_list(csv_file, 112)

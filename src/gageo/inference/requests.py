@@ -33,8 +33,8 @@ from PIL import Image
 from gageo.data.transforms import DataError, load_rgb, read_image_size
 from gageo.inference.errors import PredictInputError
 
-__all__ = ["ImageSource", "PairRequest", "as_rgb", "describe", "make_request", "read_pair_list", "requests_from_values",
-           "validate_request", "read_image", "read_mask"]
+__all__ = ["ImageSource", "PairRequest", "as_rgb", "describe", "make_request", "read_pair_list", "refuse_duplicate_id",
+           "requests_from_values", "validate_request", "read_image", "read_mask"]
 
 PROMPT_FIELDS = ("point", "box", "mask")
 EXIF_ORIENTATION = 274  # EXIF tag; values 5-8 rotate the image by 90 degrees
@@ -175,21 +175,73 @@ def read_json_records(path: Path, list_key: str, noun: str) -> list:
     return data
 
 
+def json_record_lines(text: str, list_key: str) -> list[int] | None:
+    """The line on which each record of a JSON list file starts (the top-level list, or the list under
+    ``list_key``), for messages that point into the file; None when the text is not laid out that way."""
+    decoder, space = json.JSONDecoder(), re.compile(r"\s*")
+
+    def skip(i: int) -> int:
+        return space.match(text, i).end()
+
+    try:
+        i = skip(0)
+        if text.startswith("{", i):  # {"pairs": [...], ...}: step over the other members to the list
+            i = skip(i + 1)
+            while True:
+                key, i = decoder.raw_decode(text, i)
+                i = skip(skip(i) + 1)  # the ':'
+                if key == list_key and text.startswith("[", i):
+                    break
+                _, i = decoder.raw_decode(text, i)
+                i = skip(i)
+                if not text.startswith(",", i):
+                    return None
+                i = skip(i + 1)
+        if not text.startswith("[", i):
+            return None
+        i, starts = skip(i + 1), []
+        while not text.startswith("]", i):
+            starts.append(i)
+            _, i = decoder.raw_decode(text, i)
+            i = skip(i)
+            if text.startswith(",", i):
+                i = skip(i + 1)
+    except (ValueError, AttributeError):
+        return None
+    return [text.count("\n", 0, start) + 1 for start in starts]
+
+
+def refuse_duplicate_id(path: Path, record_id: str, first: int, second: int, lines: Sequence[int] | None,
+                        list_key: str) -> None:
+    """Raise the error for two records (indices ``first`` < ``second``) whose ids name the same output files;
+    ``lines`` are the records' line numbers (a CSV's, collected while reading), else found in the JSON."""
+    if lines is None:
+        lines = json_record_lines(path.read_text(), list_key)
+    where = f"records {first} and {second}"
+    if lines is not None and len(lines) > second:
+        where = f"lines {lines[first]} and {lines[second]} ({where})"
+    raise PredictInputError(f"{path}: {where} have the same id {record_id!r}; each id names its output files, so "
+                            "one result would overwrite the other: give every record its own id")
+
+
 def read_pair_list(path: str | Path) -> list[PairRequest]:
-    """Requests from a JSON (list of records, or ``{"pairs": [...]}``) or CSV file; ids made unique."""
+    """Requests from a JSON (list of records, or ``{"pairs": [...]}``) or CSV file; two records with the same
+    id (after making it a safe file name) are refused, naming both lines."""
     path = Path(str(path)).expanduser()
     if not path.is_file():
         raise PredictInputError(f"pairs: list file not found: {path}")
     base = path.parent
     records: list[Mapping[str, Any]]
+    lines: list[int] | None = None  # of each record, for messages (a CSV's now, a JSON's when needed)
     if path.suffix.lower() == ".csv":
         with open(path, newline="") as fh:
             reader = csv.DictReader(fh)
             if not reader.fieldnames or not {"query", "reference"} <= set(reader.fieldnames):
                 raise PredictInputError(f"{path}: CSV needs a header with 'query' and 'reference' columns "
                                         f"(got {reader.fieldnames})")
-            records = []
+            records, lines = [], []
             for row in reader:
+                lines.append(reader.line_num)
                 rec: dict[str, Any] = {k: (v or "").strip() for k, v in row.items() if k}
                 if rec.get("point_x") or rec.get("point_y"):
                     rec["point"] = [rec.get("point_x"), rec.get("point_y")]
@@ -206,7 +258,7 @@ def read_pair_list(path: str | Path) -> list[PairRequest]:
         records = read_json_records(path, "pairs", "pair")
     if not records:
         raise PredictInputError(f"{path}: no pairs listed")
-    requests, seen = [], set()
+    requests, seen = [], {}
     for i, rec in enumerate(records):
         where = f"{path.name} record {i}"
         if not isinstance(rec, Mapping):
@@ -217,9 +269,9 @@ def read_pair_list(path: str | Path) -> list[PairRequest]:
         req = make_request(rec.get("query"), rec.get("reference"), rec.get("point"), rec.get("box"),
                            rec.get("mask"), id=rec.get("id") or f"{i:05d}_{Path(str(rec.get('query'))).stem}",
                            where=where, base_dir=base, gt_box=rec.get("gt_box"), gt_camera=rec.get("gt_camera"))
-        if req.id in seen:
-            req.id = f"{req.id}_{i}"
-        seen.add(req.id)
+        if req.id in seen:  # a renamed duplicate would no longer be found under the id its user gave it
+            refuse_duplicate_id(path, req.id, seen[req.id], i, lines, "pairs")
+        seen[req.id] = i
         requests.append(req)
     return requests
 

@@ -131,7 +131,7 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
     from pathlib import Path
 
     from gageo.inference.errors import PredictInputError
-    from gageo.inference.requests import read_json_records
+    from gageo.inference.requests import read_json_records, refuse_duplicate_id
     from gageo.search.searcher import Prior, prepare_query
 
     p = Path(str(path)).expanduser()
@@ -142,8 +142,9 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
             reader = csv.DictReader(fh)
             if not reader.fieldnames or "query" not in reader.fieldnames:
                 raise PredictInputError(f"{p}: CSV needs a header with a 'query' column (got {reader.fieldnames})")
-            records = []
+            records, lines = [], []
             for row in reader:
+                lines.append(reader.line_num)
                 rec: dict[str, Any] = {k: (v or "").strip() for k, v in row.items() if k}
                 out: dict[str, Any] = {k: rec[k] for k in ("id", "query", "mask") if rec.get(k)}
                 if rec.get("point_x") or rec.get("point_y"):
@@ -158,10 +159,10 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
                     raise PredictInputError(f"{p}: unknown CSV column(s) {sorted(unknown)}")
                 records.append(out)
     else:
-        records = read_json_records(p, "queries", "query")
+        records, lines = read_json_records(p, "queries", "query"), None
     if not records:
         raise PredictInputError(f"{p}: no queries listed")
-    queries, priors, seen = [], [], set()
+    queries, priors, seen = [], [], {}
     for i, rec in enumerate(records):
         where = f"{p.name} record {i}"
         if not isinstance(rec, dict):
@@ -172,9 +173,9 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
         q = prepare_query(rec.get("query"), image_size, point=rec.get("point"), box=rec.get("box"),
                           mask=rec.get("mask"), id=rec.get("id") or f"{i:05d}_{Path(str(rec.get('query'))).stem}",
                           where=where, base_dir=p.parent)
-        if q.id in seen:
-            q.id = f"{q.id}_{i}"
-        seen.add(q.id)
+        if q.id in seen:  # one output file for both: refused, as predict's pair lists
+            refuse_duplicate_id(p, q.id, seen[q.id], i, lines, "queries")
+        seen[q.id] = i
         prior = rec.get("prior")
         if prior:
             try:
