@@ -2,7 +2,8 @@
 
 ``register_resolvers()`` adds the resolvers the configs use (``${gageo_preset:NAME,SIZE,BACKBONE}``: a value
 of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name;
-``${gageo_device_count:DEVICES}``: processes per node). Nothing registers them as a side effect of an import
+``${gageo_device_count:DEVICES}``: processes per node; ``${gageo_new_dir:PATH}``: a run or sweep folder of its
+own, created atomically, ``PATH`` or ``PATH_1``, ``PATH_2``, ... when another run took it first). Nothing registers them as a side effect of an import
 elsewhere: the entry points (``gageo.cli.*``, whose module bodies a launcher's worker also runs when it
 unpickles the task function), ``compose_config`` and the engine's jobs call it, and it is idempotent.
 ``compose_config("train", ["backbone=vggt"], output_dir=tmp)`` returns the composed config with the
@@ -13,6 +14,8 @@ lists every group and its options.
 
 from __future__ import annotations
 
+import contextvars
+import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -61,6 +64,29 @@ def device_count(devices: object) -> int:
     return count
 
 
+# False while compose_config picks a folder nobody runs in (it then names the folder without creating it)
+_CLAIM_RUN_DIRS: contextvars.ContextVar[bool] = contextvars.ContextVar("gageo_claim_run_dirs", default=True)
+
+
+def new_dir(base: str) -> str:
+    """Create and return ``base``, or ``base_1``, ``base_2``, ... if it exists: runs started in the same second
+    (same timestamp) each get a folder of their own. ``os.mkdir`` fails when the folder exists, so of two
+    processes racing for a name exactly one gets it. The resolver is cached per config, and Hydra copies a
+    sweep's cache into each job's config (as it does for ``${now:...}``), so one run or sweep claims one folder."""
+    base = str(base)
+    if not _CLAIM_RUN_DIRS.get():
+        return base
+    Path(base).parent.mkdir(parents=True, exist_ok=True)
+    for n in range(100_000):
+        candidate = base if n == 0 else f"{base}_{n}"
+        try:
+            os.mkdir(candidate)
+        except FileExistsError:
+            continue
+        return candidate
+    raise FileExistsError(f"{base}: no free run folder name left (_1 .. _99999 exist)")
+
+
 def register_resolvers() -> None:
     """Register (idempotent) ``gageo_preset`` (``${gageo_preset:supervision_layers,${.size},${.backbone}}``
     is the preset's value for that size and backbone variant) and ``gageo_run_name`` (``run_name``)."""
@@ -70,6 +96,8 @@ def register_resolvers() -> None:
         OmegaConf.register_new_resolver("gageo_run_name", run_name)
     if not OmegaConf.has_resolver("gageo_device_count"):
         OmegaConf.register_new_resolver("gageo_device_count", device_count)
+    if not OmegaConf.has_resolver("gageo_new_dir"):
+        OmegaConf.register_new_resolver("gageo_new_dir", new_dir, use_cache=True)
 
 
 def compose_config(config_name: str = "train", overrides: Sequence[str] = (),
@@ -82,8 +110,16 @@ def compose_config(config_name: str = "train", overrides: Sequence[str] = (),
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(Path(conf_dir).resolve()), version_base="1.3"):
         cfg = compose(config_name=config_name, overrides=overrides, return_hydra_config=True)
+    # composing names the run and sweep folders but creates neither (no job runs in them): read here with
+    # claiming off, they stay in the config's resolver cache, so later reads do not create them either
+    token = _CLAIM_RUN_DIRS.set(False)
+    try:
+        str(cfg.hydra.sweep.dir)
+        run_dir = str(Path(output_dir).resolve()) if output_dir is not None else str(cfg.hydra.run.dir)
+    finally:
+        _CLAIM_RUN_DIRS.reset(token)
     with open_dict(cfg):
-        cfg.hydra.runtime.output_dir = str(Path(output_dir).resolve()) if output_dir is not None else cfg.hydra.run.dir
+        cfg.hydra.runtime.output_dir = run_dir
         cfg.hydra.job.num = 0
         cfg.hydra.job.id = "0"
     HydraConfig.instance().set_config(cfg)
