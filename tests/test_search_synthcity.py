@@ -52,7 +52,11 @@ def test_geotiff_adds_files_and_changes_no_other_byte(folders, tmp_path):
     assert not (plain / "geo").exists()
     # written afterwards into the plain folder: the same geo/ bytes, the rest untouched
     ensure_orthophotos(plain)
-    assert _hashes(plain) == a
+    after = _hashes(plain)
+    assert {k: v for k, v in after.items() if k != "synthcity.json"} == {k: v for k, v in a.items() if k != "synthcity.json"}
+    # the manifest now also lists the geo/ files (so that a regeneration may remove them), the same as generated
+    listed = json.loads((plain / "synthcity.json").read_text())["files"]
+    assert listed == json.loads((geo / "synthcity.json").read_text())["files"]
     geo_a = {k: v for k, v in _hashes(plain, skip_geo=False).items() if k.startswith("geo")}
     geo_b = {k: v for k, v in _hashes(geo, skip_geo=False).items() if k.startswith("geo")}
     assert geo_a == geo_b and len(geo_a) == 2 * 2 + 5   # per city .tif + .geojson; 4 splits + geo.json

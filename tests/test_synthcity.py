@@ -317,6 +317,74 @@ def test_ensure_dataset_reuses_and_regenerates_by_fingerprint(tmp_path):
     assert (foreign / "notes.txt").read_text() == "user data"
 
 
+def _all_bytes(root: Path) -> dict[str, str]:
+    """Every file but the generator's lock (which ensure_dataset takes first)."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.name != ".synthcity.lock"}
+
+
+@pytest.mark.parametrize("stray", ["old_manifest", "copied_manifest"])
+def test_a_stray_manifest_in_a_cmaloc_folder_deletes_nothing(tmp_path, stray):
+    """json/ + urban/ is real CMA-Loc's layout: a synthcity.json standing in such a folder (an older
+    manifest without a file list, or one copied from a real SynthCity output) must not make a generation
+    remove the user's files."""
+    root = tmp_path / "CMA-Loc"
+    (root / "json").mkdir(parents=True)
+    (root / "json" / "test_all.json").write_text('[{"real": "annotations"}]')
+    (root / "urban" / "city" / "mono").mkdir(parents=True)
+    (root / "urban" / "city" / "mono" / "photo.png").write_bytes(b"a user's photo")
+    if stray == "old_manifest":
+        manifest = {"generator": "synthcity-6", "fingerprint": "0" * 16, "settings": {}, "complete": True}
+    else:
+        other = generate(tmp_path / "other", dict(TINY, seed=5), progress=False)
+        manifest = read_manifest(other)
+    (root / "synthcity.json").write_text(json.dumps(manifest))
+    before = _all_bytes(root)
+    with pytest.raises(FileExistsError) as err:
+        ensure_dataset(root, dict(TINY, seed=6), progress=False)
+    assert str(root) in str(err.value)
+    if stray == "old_manifest":
+        assert "delete the folder by hand" in str(err.value)
+    else:
+        assert "json/test_all.json" in str(err.value)  # the first file it did not write
+    assert _all_bytes(root) == before
+
+
+def test_regeneration_removes_only_its_own_unchanged_files(tmp_path):
+    root = generate(tmp_path / "d", dict(TINY, seed=3), progress=False)
+    listed = read_manifest(root)["files"]
+    assert "json/test_all.json" in listed and any(k.startswith("urban/") for k in listed)
+    assert set(listed) == {str(p.relative_to(root)) for p in root.rglob("*")
+                           if p.is_file() and p.name not in ("synthcity.json", ".synthcity.lock")}
+    (root / "preview_test.png").write_bytes(b"beside the layout folders: kept")
+    added = root / "urban" / "notes.txt"
+    added.write_text("mine")
+    with pytest.raises(FileExistsError, match=r"urban/notes.txt is not a file SynthCity generated"):
+        ensure_dataset(root, dict(TINY, seed=4), progress=False)
+    added.unlink()
+    changed = root / "json" / "val_all.json"
+    changed.write_text(changed.read_text() + " ")
+    before = _all_bytes(root)
+    with pytest.raises(FileExistsError, match=rf"{root}: json/val_all.json changed since SynthCity generated it"):
+        ensure_dataset(root, dict(TINY, seed=4), progress=False)
+    assert _all_bytes(root) == before  # checked before anything was removed
+    changed.write_text(changed.read_text()[:-1])
+    ensure_dataset(root, dict(TINY, seed=4), progress=False)
+    assert read_manifest(root)["settings"]["seed"] == 4
+    assert (root / "preview_test.png").read_bytes() == b"beside the layout folders: kept"
+
+
+def test_an_interrupted_generation_is_refused_with_what_to_do(tmp_path):
+    root = tmp_path / "d"
+    (root / "urban" / "city").mkdir(parents=True)
+    (root / "urban" / "city" / "half_written.png").write_bytes(b"x")
+    (root / "synthcity.json").write_text(json.dumps({"fingerprint": "0", "settings": {}, "complete": False,
+                                                     "files": {}}))
+    with pytest.raises(FileExistsError, match="interrupted generation.*delete the folder by hand"):
+        ensure_dataset(root, dict(TINY), progress=False)
+    assert (root / "urban" / "city" / "half_written.png").is_file()
+
+
 def test_settings_fingerprint_and_validation():
     base = SynthCitySettings()
     assert base.fingerprint() == SynthCitySettings(workers=5).fingerprint()

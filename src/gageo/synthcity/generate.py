@@ -11,7 +11,9 @@ Output under ``root``::
     triplets/{seen,unseen}_triplets.json   ground -> drone triplets (University-1652 style; paths from root)
     geo/                            with ``geotiff``: city orthophoto GeoTIFFs, footprints, map-frame records
                                     (``gageo.synthcity.geotiff``)
-    synthcity.json                  manifest: settings, fingerprint, statistics, ``complete`` flag
+    synthcity.json                  manifest: settings, fingerprint, statistics, ``complete`` flag, and
+                                    ``files``: what the generation wrote (``gageo.synthcity.owned_files``),
+                                    the only files a later regeneration removes
 
 Work is split into units (one city x one setup, ``gageo.synthcity.units``), each seeded from (seed, city,
 setup) only, so the bytes do not depend on the number of processes; records are concatenated in unit
@@ -28,13 +30,13 @@ import fcntl
 import json
 import multiprocessing as mp
 import os
-import shutil
 import time
 from collections.abc import Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from gageo.synthcity.owned_files import owned_file_list, remove_owned_files
 from gageo.synthcity.settings import GENERATOR_VERSION, SynthCitySettings
 from gageo.synthcity.units import SETUPS, run_unit
 
@@ -92,7 +94,7 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
     root.mkdir(parents=True, exist_ok=True)
     manifest = {"generator": GENERATOR_VERSION, "fingerprint": settings.fingerprint(),
                 "settings": settings.recorded_dict(),  # bytes: no worker count, no default-valued later extras
-                "complete": False}
+                "complete": False, "files": {}}  # an interrupted run lists nothing: its files are never removed
     _dump(root / MANIFEST, manifest)
     units = [(settings.to_dict(), str(root), i, setup)
              for i in range(settings.cities + settings.unseen_cities) for setup in SETUPS]
@@ -129,6 +131,7 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
             _dump(root / "triplets" / f"{name}_triplets.json", trip)
     manifest["stats"] = dataset_stats(by_split, results, n_triplets)
     manifest["complete"] = True
+    manifest["files"] = owned_file_list(root)  # last key: long; sizes and hashes are the same for the same bytes
     _dump(root / MANIFEST, manifest)
     if progress:
         _print_summary(manifest["stats"], time.perf_counter() - t0)
@@ -186,7 +189,8 @@ def _progress(enabled: bool, total: int):
 
 
 def _clear_previous(root: Path) -> None:
-    """Remove a previous SynthCity output in ``root``; refuse to touch a folder that is not one."""
+    """Remove a previous SynthCity output in ``root`` (only the files its manifest lists, each unchanged);
+    refuse to touch a folder that is not one, or files it did not write (``owned_files``)."""
     if not root.exists():
         return
     entries = [p for p in root.iterdir() if p.name != ".synthcity.lock"]
@@ -195,12 +199,7 @@ def _clear_previous(root: Path) -> None:
     if not (root / MANIFEST).is_file():
         raise FileExistsError(f"{root} is not empty and holds no {MANIFEST}: refusing to overwrite it with "
                               f"SynthCity (choose an empty folder)")
-    for name in ("json", "urban", "meta", "triplets", "geo", MANIFEST):
-        p = root / name
-        if p.is_dir():
-            shutil.rmtree(p)
-        elif p.exists():
-            p.unlink()
+    remove_owned_files(root, read_manifest(root), MANIFEST)
 
 
 def read_manifest(root: str | os.PathLike) -> dict | None:

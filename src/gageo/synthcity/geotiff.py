@@ -179,6 +179,9 @@ def ensure_orthophotos(root: str | os.PathLike, cities: Iterable[str] | None = N
     if settings.fingerprint() != manifest.get("fingerprint"):
         raise ValueError(f"{root}/synthcity.json: its settings give fingerprint {settings.fingerprint()}, not the "
                          f"recorded {manifest.get('fingerprint')} (another generator version?); regenerate it")
+    from gageo.synthcity.owned_files import adopt_new_files, present_files
+
+    before = present_files(root)
     wanted = set(cities) if cities is not None else None
     names = [n for n, _, _ in city_names(settings)]
     if wanted is not None and wanted - set(names):
@@ -188,6 +191,10 @@ def ensure_orthophotos(root: str | os.PathLike, cities: Iterable[str] | None = N
             write_city_geodata(root, settings, index, city_context(settings, index))
     if not all((geo_dir(root) / f).is_file() for f in ("geo.json", "unseen_test.json")):
         write_geo_records(root, settings)
+    from gageo.synthcity.generate import MANIFEST, _dump
+
+    # listed as the generator's own, so that a regeneration may remove them (and only them)
+    adopt_new_files(root, before, manifest, lambda m: _dump(root / MANIFEST, m))
     return geo_dir(root)
 
 
