@@ -243,3 +243,59 @@ def test_eval_in_bf16_is_within_the_stated_tolerance_of_fp32(trained, tmp_path):
         for name in ("box_miou", "mask_miou"):
             assert abs(bf16[name] - fp32[name]) * 100 <= 0.2, (key, name)
         assert abs(bf16["pos_err"] - fp32["pos_err"]) <= 3.0 and abs(bf16["rot_err"] - fp32["rot_err"]) <= 1.0, key
+
+
+# ---------------------------------------------------------------------------------------------- data=<group> wins
+def _untrained_checkpoint(tmp_path):
+    """A gageo checkpoint of the tiny network (untrained) whose stored data is SynthCity at 112 px, written
+    without training: what eval reads from a real one (state dict + resolved run config)."""
+    from gageo.engine.run import build_lit_module, resolved_config
+
+    cfg = compose_config("train", ["size=tiny", "data=synthcity", f"data.root={tmp_path / 'trained_on'}"],
+                         output_dir=tmp_path / "train")
+    module = build_lit_module(cfg.model)
+    path = tmp_path / "model.ckpt"
+    torch.save({"state_dict": module.state_dict(), "gageo_config": resolved_config(cfg)}, path)
+    return path, resolved_config(cfg)
+
+
+def test_an_explicit_data_group_wins_over_the_checkpoints_data(tmp_path):
+    from gageo.engine.run import merge_checkpoint_config
+
+    ckpt, stored = _untrained_checkpoint(tmp_path)
+    assert stored["data"]["synthcity"] and stored["data"]["image_size"] == 112
+    cfg = compose_config("eval", [*EVAL_QUIET, f"ckpt_path={ckpt}", "data=cmaloc", "data.root=/real/CMA-Loc"],
+                         output_dir=tmp_path / "eval")
+    merged = merge_checkpoint_config(cfg, {"gageo_config": stored}, ckpt)
+    assert merged.data.synthcity is None and merged.data.root == "/real/CMA-Loc"  # nothing to generate
+    assert merged.data.raw_satellite_size == 1280  # the cmaloc group's own keys
+    assert merged.data.image_size == 112  # the model's resolution
+    sized = compose_config("eval", [*EVAL_QUIET, f"ckpt_path={ckpt}", "data=cmaloc", "data.image_size=224"],
+                           output_dir=tmp_path / "eval2")
+    assert merge_checkpoint_config(sized, {"gageo_config": stored}, ckpt).data.image_size == 224
+    # without data= the stored data still wins (with the data.* keys given)
+    plain = compose_config("eval", [*EVAL_QUIET, f"ckpt_path={ckpt}", "data.root=/elsewhere"],
+                           output_dir=tmp_path / "eval3")
+    merged = merge_checkpoint_config(plain, {"gageo_config": stored}, ckpt)
+    assert merged.data.synthcity and merged.data.root == "/elsewhere"
+
+
+def test_eval_on_a_missing_cmaloc_root_fails_naming_it_and_creates_nothing(tmp_path):
+    """``data=cmaloc data.root=<missing>`` used to generate SynthCity into that folder (the checkpoint's
+    SynthCity settings won); now it exits non-zero naming the folder and the missing annotation file."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ckpt, _ = _untrained_checkpoint(tmp_path)
+    missing = tmp_path / "no" / "CMA-Loc"
+    repo = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, str(repo / "src" / "eval.py"), f"ckpt_path={ckpt}", "data=cmaloc",
+                          f"data.root={missing}", f"hydra.run.dir={tmp_path / 'eval'}", *EVAL_QUIET],
+                         capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(repo / "src"), "OMP_NUM_THREADS": "1"})
+    assert run.returncode != 0
+    assert str(missing) in run.stderr and "json/test_all.json" in run.stderr, run.stderr[-3000:]
+    assert f"the data folder {missing} does not exist" in run.stderr
+    assert not missing.exists() and not missing.parent.exists()

@@ -69,7 +69,10 @@ def load_json_records(json_path: Path) -> list:
 
     json_path = Path(json_path)
     if not json_path.is_file():
-        raise DataError(f"annotation file not found: {json_path}")
+        root = json_path.parent.parent if json_path.parent.name == "json" else json_path.parent
+        where = (f"the data folder {root} does not exist" if not root.exists() else
+                 f"{root} is not a complete CMA-Loc folder (json/<split>.json + urban/)")
+        raise DataError(f"annotation file not found: {json_path} ({where}; data.root names the folder)")
     try:
         with open(json_path, encoding="utf-8") as handle:
             records = json.load(handle)

@@ -298,7 +298,8 @@ def apply_eval_precision(cfg: DictConfig) -> DictConfig:
 
 def merge_checkpoint_config(cfg: DictConfig, checkpoint: Mapping[str, Any], ckpt_path: Path) -> DictConfig:
     """Take the ``model`` node (and, unless overridden, the data settings the model depends on) from the
-    config embedded in the checkpoint; the eval config keeps trainer / logger / paths / test data."""
+    config embedded in the checkpoint; the eval config keeps trainer / logger / paths / test data. A ``data=``
+    group on the command line wins over the stored data node (all but the model's image size)."""
     embedded = checkpoint.get("gageo_config")
     if embedded is None:
         raise KeyError(f"{ckpt_path}: no embedded 'gageo_config' (not written by gageo's train job?); "
@@ -309,14 +310,30 @@ def merge_checkpoint_config(cfg: DictConfig, checkpoint: Mapping[str, Any], ckpt
     cfg = cfg.copy()
     with open_dict(cfg):
         cfg.model = embedded.model
-        if cfg.get("inherit_data_from_checkpoint", True) and "data" in embedded:
+        explicit = _explicit_data_overrides(cfg)
+        if _explicit_data_group() is not None and "data" in embedded:
+            # `data=<group>` on the command line: the user names the data, so the group as composed (with
+            # its data.* overrides) replaces the stored data node, SynthCity settings and root included;
+            # only the resolution stays the model's unless data.image_size is given too
+            if "image_size" in embedded.data and "image_size" not in explicit:
+                cfg.data.image_size = embedded.data.image_size
+        elif cfg.get("inherit_data_from_checkpoint", True) and "data" in embedded:
             # evaluation must see the data the model was trained for (image size, dataset root), but
             # test-time keys given in the eval config (e.g. a zero-shot set) replace the embedded ones.
             merged = embedded.data.copy()
-            for key, value in _explicit_data_overrides(cfg).items():
+            for key, value in explicit.items():
                 OmegaConf.update(merged, key, value, merge=False, force_add=True)
             cfg.data = merged
     return cfg
+
+
+def _explicit_data_group() -> str | None:
+    """The option of the ``data`` group given on the command line (``data=cmaloc``), else None."""
+    for override in job_overrides():
+        key, sep, value = override.lstrip("+~").partition("=")
+        if sep and key.strip() == "data":
+            return value
+    return None
 
 
 def _explicit_data_overrides(cfg: DictConfig) -> dict[str, Any]:
