@@ -230,3 +230,65 @@ def test_query_list_with_a_duplicate_id_is_refused_naming_both_lines(tmp_path):
     csv_file.write_text("id,query,point_x,point_y\nsame,q.png,5,5\nsame,q.png,9,9\n")
     with pytest.raises(PredictInputError, match=r"queries.csv: lines 2 and 3"):
         read_query_list(csv_file, 112)
+
+
+# ---------------------------------------------------------------------------------------------- the demo's files
+@pytest.fixture
+def demo_folders(tmp_path, monkeypatch):
+    """(Gradio's upload folder, the allowed folder, a server file outside both)."""
+    uploads = tmp_path / "gradio"
+    uploads.mkdir()
+    monkeypatch.setenv("GRADIO_TEMP_DIR", str(uploads))
+    allowed = tmp_path / "examples"
+    allowed.mkdir()
+    secret = _png(tmp_path / "server_secret.png")
+    return uploads, allowed, secret
+
+
+def test_demo_uploads_come_only_from_uploads_and_the_configured_folder(demo_folders, tmp_path):
+    from gageo.demo.app import DemoApp, DemoSettings
+    from gageo.demo.model import DemoError
+
+    uploads, allowed, secret = demo_folders
+    settings = DemoSettings(ckpt_path=None)
+    settings.files_dir = str(allowed)  # (set as an attribute: the test then also runs, and fails, on older code)
+    session = DemoApp(settings).new_session()
+    messages = set()
+    link = uploads / "link.png"
+    link.symlink_to(secret)
+    for path in (secret, tmp_path / "missing.png", uploads / "missing.png", uploads / ".." / secret.name, link):
+        with pytest.raises(DemoError) as err:
+            session.upload_query(path)
+        messages.add(str(err.value))
+    assert messages == {"No query file was received; choose an image file (PNG, JPEG, WebP, BMP or TIFF)."}
+    with pytest.raises(DemoError, match="No satellite tile file was received"):
+        session.upload_reference(secret)
+    session.upload_query(_png(uploads / "q.png"))  # an upload
+    session.upload_reference(_png(allowed / "r.png"))  # the configured folder
+    with pytest.raises(DemoError, match="No mask file was received"):
+        session.upload_mask(secret)
+    assert session.query is not None and session.reference is not None
+    session.close()
+
+
+def test_demo_checkpoint_box_reads_only_the_allowed_folders_and_says_the_same_for_missing(demo_folders, tmp_path):
+    from gageo.demo.app import DemoApp, DemoSettings
+
+    uploads, allowed, _ = demo_folders
+    outside = tmp_path / "elsewhere.ckpt"
+    outside.write_bytes(b"a server file")
+    # files_dir unset: the examples folder (data_root) is the allowed one
+    app = DemoApp(DemoSettings(ckpt_path=None, data_root=str(allowed)))
+    assert app.page_folders()[1:] == [allowed.resolve()]
+    said = {}
+    for name, path in (("exists", outside), ("missing", tmp_path / "nothing.ckpt"),
+                       ("missing_inside", allowed / "nothing.ckpt")):
+        app.load_from_page(str(path))
+        said[name] = app.model_message.replace(str(path), "<path>")
+        assert app.model is None
+    assert said["exists"] == said["missing"] == said["missing_inside"], said
+    assert "No checkpoint the page may read" in said["exists"] and "Cannot use" not in said["exists"]
+    inside = allowed / "garbage.ckpt"
+    inside.write_bytes(b"not a torch file")
+    app.load_from_page(str(inside))  # inside: read, and refused for what it is
+    assert "Cannot use this checkpoint" in app.model_message

@@ -26,6 +26,11 @@ allow_pickle: false
 device: auto
 # examples: the CMA-Loc-layout folder to read; null = the data folder the checkpoint's embedded config names
 data_root: null
+# the one server folder whose files the page may read (a checkpoint typed into the page); uploads are always
+# allowed, nothing else is, and a path outside gets the same message as a missing one. null = the examples
+# folder above. A checkpoint elsewhere is given here as ckpt_path= (not restricted), or allow its folder:
+# files_dir=outputs
+files_dir: null
 splits: [test, unseen_test]
 examples_per_split: 6
 # served on host:port only (local); port 0 or null = a free port

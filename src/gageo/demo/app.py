@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from gageo.demo.examples import Example, load_examples, thumbnail
+from gageo.demo.files import checkpoint_from_page, page_folders, upload_path
 from gageo.demo.model import DemoError, DemoModel, load_model, no_checkpoint_message
 from gageo.demo.session import (
     PROMPTS,
@@ -76,6 +77,7 @@ class DemoSettings:
     thumbnail_height: int = 96
     cache_size: int = 64
     log_dir: str | None = None  # where run folders are looked for (the no-checkpoint message)
+    files_dir: str | None = None  # the one server folder the page may read (None: the examples folder)
 
 
 class DemoApp:
@@ -109,13 +111,22 @@ class DemoApp:
             model = load_model(ckpt_path, self.settings.net, self.settings.device, self.settings.allow_pickle,
                                self.settings.cache_size)
         except DemoError as err:
-            still = (f"Still using the model loaded before: {self.model.describe()}" if self.model
-                     else no_checkpoint_message(self.settings.log_dir))
-            self.model_message = f"**Error:** {err}\n\n{still}"
+            self._refuse(str(err))
             return
         with self.lock:
             self.model = model
         self._after_load()
+
+    def _refuse(self, message: str) -> None:
+        still = (f"Still using the model loaded before: {self.model.describe()}" if self.model
+                 else no_checkpoint_message(self.settings.log_dir))
+        self.model_message = f"**Error:** {message}\n\n{still}"
+
+    def page_folders(self) -> list[Path]:  # the folders the page may read files from (gageo.demo.files)
+        return page_folders(self.settings.files_dir, self.settings.data_root or (self.model and self.model.data_root))
+
+    def load_from_page(self, text: str | None) -> None:  # a checkpoint typed into the page: only from those
+        checkpoint_from_page(text, self.page_folders(), self.load, self._refuse)
 
     def _after_load(self) -> None:
         assert self.model is not None
@@ -140,7 +151,7 @@ class DemoApp:
         return self.model
 
     def new_session(self) -> DemoSession:
-        return DemoSession(base=self.base)
+        return DemoSession(base=self.base, allowed_folders=self.page_folders)
 
 
 # ---------------------------------------------------------------------------------------------- the page
@@ -288,7 +299,7 @@ def build_app(app: DemoApp):
 
         @guard
         def on_load_ckpt(path: str, s: DemoSession | None) -> dict:
-            app.load(path)
+            app.load_from_page(path)
             failed = app.model is None or app.model_message.startswith("**Error:**")
             return {model_info: app.model_message, examples_info: app.examples_message,
                     gallery: app.thumbnails, state: session_of(s),
@@ -371,7 +382,7 @@ def build_app(app: DemoApp):
         @guard
         def on_upload_query(s: DemoSession | None, m: str, file: Any) -> dict:
             s = session_of(s)
-            s.upload_query(_upload_path(file))
+            s.upload_query(upload_path(file))
             view = pair_view(s, m)
             view[state], view[three], view[three_md], view[box_text] = s, [], "", ""
             h0, w0 = s.query_rgb.shape[:2]  # type: ignore[union-attr]
@@ -382,7 +393,7 @@ def build_app(app: DemoApp):
         @guard
         def on_upload_tile(s: DemoSession | None, m: str, file: Any) -> dict:
             s = session_of(s)
-            s.upload_reference(_upload_path(file))
+            s.upload_reference(upload_path(file))
             view = pair_view(s, m)
             view[state], view[three], view[three_md] = s, [], ""
             h0, w0 = s.reference_rgb.shape[:2]  # type: ignore[union-attr]
@@ -393,7 +404,7 @@ def build_app(app: DemoApp):
         @guard
         def on_upload_mask(s: DemoSession | None, file: Any) -> dict:
             s = session_of(s)
-            s.upload_mask(_upload_path(file))
+            s.upload_mask(upload_path(file))
             return {state: s, mode: "mask", query_img: render_query(s, h, "mask")[0],
                     status: "Mask prompt loaded: press Run (mask mode) or Run all three prompts."}
 
@@ -415,14 +426,6 @@ def _theme():
     """Gradio's default look with the system fonts (no web fonts: the page works offline)."""
     return gr.themes.Default(font=[gr.themes.Font("system-ui"), "sans-serif"],
                              font_mono=[gr.themes.Font("monospace"), "monospace"])
-
-
-def _upload_path(file: Any) -> str | None:
-    if file is None:
-        return None
-    if isinstance(file, (list, tuple)):
-        file = file[0] if file else None
-    return getattr(file, "name", file)
 
 
 def launch(app: DemoApp, host: str = "127.0.0.1", port: int | None = None, block: bool = True,

@@ -38,6 +38,7 @@ def settings_from_config(cfg: DictConfig):
         examples_per_split=int(cfg.get("examples_per_split", 6)), display_height=int(cfg.get("display_height", 320)),
         thumbnail_height=int(cfg.get("thumbnail_height", 96)), cache_size=int(cfg.get("cache_size", 64)),
         log_dir=str(cfg.paths.log_dir) if cfg.get("paths") and cfg.paths.get("log_dir") else None,
+        files_dir=str(cfg.files_dir) if cfg.get("files_dir") else None,
     )
 
 
@@ -51,7 +52,8 @@ def run_demo(cfg: DictConfig, block: bool = True):
     settings = settings_from_config(cfg)
     if settings.ckpt_path is None:
         print(no_checkpoint_message(settings.log_dir).replace("**", ""))
-        print("\nThe page starts anyway: type a checkpoint path there.")
+        print("\nThe page starts anyway: type a checkpoint path there (one under files_dir, default the examples "
+              "folder; the page reads no other server files).")
     app = DemoApp(settings)
     if settings.ckpt_path is not None:
         print(app.model_message.replace("**", ""))

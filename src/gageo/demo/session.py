@@ -11,6 +11,7 @@ import re
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ import numpy as np
 from gageo.constants import PROMPT_TYPES
 from gageo.data.transforms import DataError, load_rgb, read_image_size
 from gageo.demo.examples import Example
+from gageo.demo.files import page_file
 from gageo.demo.model import DemoError, DemoModel
 from gageo.inference.errors import PredictError
 from gageo.inference.requests import MIN_IMAGE_SIDE, read_mask
@@ -138,6 +140,13 @@ class DemoSession:
     corner: tuple[float, float] | None = None  # first click of a box
     mask: Path | None = None  # mask prompt file (the example's, or uploaded)
     answers: dict[str, Answer] = field(default_factory=dict)
+    # the folders uploads may come from (the page's: gageo.demo.files); None reads any path (Python callers)
+    allowed_folders: Callable[[], list[Path]] | None = None
+
+    def _from_page(self, path: str | Path | None) -> str | Path | None:
+        """An upload's path, or None (then "no file was received", as for a missing one) when it lies outside
+        the folders the page may read."""
+        return path if self.allowed_folders is None else page_file(path, self.allowed_folders())
 
     @property
     def folder(self) -> Path:
@@ -170,12 +179,14 @@ class DemoSession:
         self._reset_prompt()
 
     def upload_query(self, path: str | Path | None) -> None:
+        path = self._from_page(path)
         rgb = check_image_upload(path, "query")
         self.query = to_predictor_file(Path(str(path)), self.folder, "query")
         self.query_rgb, self.example, self.mask = rgb, None, None
         self._reset_prompt()
 
     def upload_reference(self, path: str | Path | None) -> None:
+        path = self._from_page(path)
         rgb = check_image_upload(path, "satellite tile")
         self.reference = to_predictor_file(Path(str(path)), self.folder, "tile")
         self.reference_rgb = rgb
@@ -187,6 +198,7 @@ class DemoSession:
     def upload_mask(self, path: str | Path | None) -> None:
         if self.query is None or self.query_rgb is None:
             raise DemoError("Load a query image first (upload one or pick an example), then its mask.")
+        path = self._from_page(path)
         if path is None or not Path(str(path)).is_file():
             raise DemoError("No mask file was received; choose a PNG the size of the query (building = non-zero).")
         h, w = self.query_rgb.shape[:2]
