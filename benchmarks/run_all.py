@@ -17,7 +17,7 @@ HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "outputs" / "benchmarks"
 SCRIPTS = [
     "bench_matmul.py", "bench_model.py", "bench_train_step.py", "bench_dataloader.py", "bench_data_setup.py",
-    "bench_synthcity.py", "bench_train_large.py", "bench_parallel_jobs.py",
+    "bench_synthcity.py", "bench_train_large.py", "bench_parallel_jobs.py", "bench_front_door.py",
 ]
 
 

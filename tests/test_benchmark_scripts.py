@@ -60,3 +60,12 @@ def test_bench_parallel_jobs_times_one_job_and_two_side_by_side(tmp_path):
     for row in rows:
         assert not row["error"] and float(row["pairs_per_s"]) > 0 and 0 <= float(row["overlap"]) <= 1, row
     assert float(rows[0]["vs_single_job"]) == 1.0
+
+
+def test_bench_front_door_times_help_beside_import_torch(tmp_path):
+    out = _run("bench_front_door.py", "--repeats", "1", out=tmp_path)
+    assert out.startswith("CPU: ")
+    with open(tmp_path / "front_door.csv") as f:
+        rows = {r["case"]: r for r in csv.DictReader(f)}
+    assert {"import torch", "python src/train.py --help", "python src/eval.py --help"} <= set(rows)
+    assert all(float(r["median_s"]) > 0 for r in rows.values())

@@ -6,7 +6,6 @@ import hydra
 from omegaconf import DictConfig
 
 from gageo.config import register_resolvers
-from gageo.engine.run import evaluate
 
 # explicit, before Hydra resolves the run folder (conf/hydra/default.yaml); a launcher's worker (submitit)
 # imports this module to unpickle the task function below, so they are registered there too
@@ -15,6 +14,9 @@ register_resolvers()
 
 def eval_task(cfg: DictConfig) -> dict[str, float]:
     """The Hydra task (module level, so that launchers pickle it by reference to this module)."""
+    # the engine (torch, Lightning) is imported when a job runs, so --help and --cfg answer at once
+    from gageo.engine.run import evaluate
+
     return evaluate(cfg)
 
 

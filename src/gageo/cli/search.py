@@ -9,13 +9,14 @@ import hydra
 from omegaconf import DictConfig
 
 from gageo.config import register_resolvers
-from gageo.inference.errors import PredictError
 
 register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="search")
 def main(cfg: DictConfig) -> None:
+    # the network code (torch, Lightning) is imported when a job runs, so --help and --cfg answer at once
+    from gageo.inference.errors import PredictError
     from gageo.search.cli import run_search
 
     try:

@@ -7,7 +7,6 @@ import hydra
 from omegaconf import DictConfig
 
 from gageo.config import register_resolvers
-from gageo.engine.run import metric_value, train
 
 # explicit, before Hydra resolves the run folder (conf/hydra/default.yaml); a launcher's worker (submitit)
 # imports this module to unpickle the task function below, so they are registered there too
@@ -17,6 +16,9 @@ register_resolvers()
 def train_task(cfg: DictConfig) -> float | None:
     """The Hydra task: train, then the value the sweeper optimises. A module-level function (not the
     decorated ``main``), so that launchers pickle it by reference to this module."""
+    # the engine (torch, Lightning) is imported when a job runs, so --help and --cfg answer at once
+    from gageo.engine.run import metric_value, train
+
     metrics = train(cfg)
     return metric_value(metrics, cfg.get("optimized_metric"))
 
