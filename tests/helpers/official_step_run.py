@@ -162,7 +162,7 @@ def main(strategy: str, out: Path) -> None:
     meta, tensors = reference()
     tiny = json.loads((TINY / "tiny_model.json").read_text())
     kw = tiny["model_kwargs"]
-    net = [f"+model.net.{k}={v}" for k, v in dict(
+    net = [f"++model.net.{k}={v}" for k, v in dict(
         encoder_dim=tiny["tiny_cfg"]["dim"], encoder_depth=tiny["tiny_cfg"]["enc_depth"],
         encoder_heads=tiny["tiny_cfg"]["enc_heads"], embed_dim=tiny["tiny_cfg"]["dim"],
         depth=tiny["tiny_cfg"]["dec_depth"], num_heads=tiny["tiny_cfg"]["dec_heads"],

@@ -39,6 +39,8 @@ from lightning.pytorch.plugins.precision import DeepSpeedPrecision, Precision
 from lightning.pytorch.strategies import DDPStrategy
 from lightning.pytorch.strategies import DeepSpeedStrategy as LightningDeepSpeedStrategy
 
+from gageo.extras import require
+
 __all__ = ["BatchKeepingDeepSpeedPrecision", "CPUDeepSpeedStrategy", "DeepSpeedStrategy"]
 
 
@@ -52,6 +54,10 @@ class BatchKeepingDeepSpeedPrecision(DeepSpeedPrecision):
 class DeepSpeedStrategy(LightningDeepSpeedStrategy):
     """Lightning's ``DeepSpeedStrategy`` whose backward does not divide the (already divided) loss again
     and whose precision plugin leaves the batch's dtypes alone."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        require("deepspeed", "trainer=deepspeed")
+        super().__init__(*args, **kwargs)
 
     @property
     def precision_plugin(self) -> Precision:

@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from gageo.extras import require
+
 PROMPT_INPUTS = {"point": "prompt_point", "box": "prompt_box", "mask": "prompt_mask"}
 OUTPUT_NAMES = ("pred_boxes", "bbox_scores", "mask_logits", "position", "rotation_matrix", "heatmap")
 ONNX_OUTPUT_NAMES = ("pred_boxes", "bbox_scores", "mask_logits", "position", "rotation_raw", "heatmap")
@@ -96,6 +98,7 @@ def finish_rotation(raw: np.ndarray) -> np.ndarray:
 def export_onnx(net: nn.Module, path: str | Path, prompt_type: str = "point", batch: int = 1,
                 opset: int = 18) -> Path:
     """Write ``net`` (eval mode, fixed S, ``prompt_type``, fixed batch) as an ONNX file; returns the path."""
+    require("export", "ONNX export")
     wrapper = ExportedGAGeo(net, prompt_type, raw_rotation=True)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -122,7 +125,8 @@ def export_torch(net: nn.Module, path: str | Path, prompt_type: str = "point", b
 def run_onnx(path: str | Path, *inputs: Any) -> dict[str, np.ndarray]:
     """Run an exported ONNX file with ONNX Runtime (CPU) on NumPy / torch inputs; the outputs by name, with
     ``rotation_matrix`` finished from ``rotation_raw`` (``finish_rotation``)."""
-    import onnxruntime as ort
+    require("export", "checking an ONNX export with ONNX Runtime")
+    import onnxruntime as ort  # the optional export extra (checked above)
 
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in session.get_inputs()]

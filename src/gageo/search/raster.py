@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from gageo.extras import require
 from gageo.inference.errors import PredictInputError
 
 __all__ = ["AreaRaster", "RasterError", "apply", "map_to_pixel", "open_area", "pixel_to_map", "read_overview", "read_window"]
@@ -29,10 +30,9 @@ class RasterError(PredictInputError):
 
 
 def _rasterio():
-    try:
-        import rasterio
-    except ImportError as err:
-        raise ImportError("area search needs rasterio and shapely: pip install -e '.[geo]'") from err
+    require("geo", "area search")
+    import rasterio  # the optional geo extra (checked above)
+
     return rasterio
 
 

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from gageo.extras import require
+
 GEO_DIR = "geo"
 GEO_CRS = "EPSG:32632"            # WGS 84 / UTM zone 32N (metres)
 _BASE_EASTING = 400_000.0         # the first city's west edge
@@ -40,10 +42,9 @@ _SPLITS = ("train", "val", "test", "unseen_test")
 
 
 def _rasterio():
-    try:
-        import rasterio
-    except ImportError as err:  # the optional extra
-        raise ImportError("SynthCity GeoTIFF output needs rasterio: pip install -e '.[geo]'") from err
+    require("geo", "SynthCity GeoTIFF output (data.synthcity.geotiff=true)")
+    import rasterio  # the optional geo extra (checked above)
+
     return rasterio
 
 
