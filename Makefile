@@ -13,7 +13,8 @@ HAS_GPU := $(shell command -v nvidia-smi >/dev/null 2>&1 && echo yes)
 help: ## show this help
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "%-14s %s\n", $$1, $$2}'
 
-$(BIN)/.installed: pyproject.toml
+# the core: torch and what the main job uses (make train); the extras come with `make setup`
+$(BIN)/.core: pyproject.toml
 	$(PY) -m venv $(VENV)
 ifeq ($(HAS_GPU),yes)
 	$(BIN)/pip install -q "$(TORCH_SPEC)"
@@ -22,12 +23,17 @@ else
 	PIP_CONFIG_FILE=/dev/null $(BIN)/pip install -q --no-deps --retries 0 --timeout 15 \
 		--index-url https://download.pytorch.org/whl/cpu "$(TORCH_SPEC)" || $(BIN)/pip install -q "$(TORCH_SPEC)"
 endif
+	$(BIN)/pip install -q -e .
+	touch $@
+
+# the test tools and every extra the tests exercise (the README's extras table says what each is for)
+$(BIN)/.installed: $(BIN)/.core
 	$(BIN)/pip install -q -e ".[dev,tensorboard,wandb,deepspeed,export,submitit,parallel,geo]"
 	touch $@
 
-setup: $(BIN)/.installed ## create .venv and install gageo with its dev tools
+setup: $(BIN)/.installed ## create .venv and install gageo with its dev tools and extras
 
-train: setup ## the main job: train tiny GAGeo on SynthCity, validate, test, print the metrics table
+train: $(BIN)/.core ## the main job: train tiny GAGeo on SynthCity, validate, test, print the metrics table
 	$(BIN)/python src/train.py $(ARGS)
 
 # the test files shared between two pytest-xdist workers (one file stays in one worker, so its module

@@ -34,8 +34,9 @@ def test_require_names_the_extra_and_the_pip_command(without):
 
 
 def test_every_extra_of_pyproject_is_known():
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
     optional = set(project["optional-dependencies"]) - {"dev", "browser"}  # test tools, not features
