@@ -24,7 +24,8 @@ _PUBLIC: dict[str, str] = {
     "Predictor": "gageo.inference", "Prediction": "gageo.inference",
     "AreaSearcher": "gageo.search", "SearchResult": "gageo.search", "SearchSettings": "gageo.search",
 }
-__all__ = ["__version__", *_PUBLIC]
+__all__ = ["AreaSearcher", "GAGeo", "NetInputs", "NetOutputs", "Prediction", "Predictor", "SearchResult",
+           "SearchSettings", "__version__", "build_gageo", "from_pretrained", "save_pretrained"]
 
 if TYPE_CHECKING:  # what type checkers and IDEs see
     from gageo.inference import Prediction, Predictor
