@@ -27,7 +27,7 @@ def test_require_names_the_extra_and_the_pip_command(without):
     with pytest.raises(MissingExtraError, match=r"area search needs the optional 'geo' extra .*rasterio, shapely"
                                                 r".*pip install -e '\.\[geo\]'"):
         require("geo", "area search")
-    require("deepspeed", "trainer=deepspeed")  # installed by make setup: no error
+    require("tensorboard", "logger=tensorboard")  # installed in both CI environments: no error
     with pytest.raises(KeyError, match="unknown extra"):
         require("gpu", "x")
     assert issubclass(MissingExtraError, ImportError)  # callers that catch ImportError still do
