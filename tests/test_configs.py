@@ -311,3 +311,9 @@ def test_model_nodes_of_earlier_versions_build_the_same_objective(tmp_path):
                                                                                  "supervision_layers": []}
     assert upgrade_data_config({"style": "eval", "train_style": "crossview", "val_style": "crossview"}) == {
         "style": "official_test", "train_style": "official_train", "val_style": "official_train"}
+
+
+def test_a_quoted_value_with_a_comma_is_one_value_as_the_readme_says(tmp_path):
+    # README (Quick start): a comma in an unquoted override value makes Hydra read a sweep
+    cfg = compose_config("train", ['model.weights.backbone="/w/a,b.safetensors"'], output_dir=tmp_path)
+    assert cfg.model.weights.backbone == "/w/a,b.safetensors"

@@ -59,6 +59,12 @@ def test_parallel_launcher_runs_the_jobs_side_by_side(data_root, tmp_path):
     finish with their run files, their run times overlap, and report.py reads the folder as a sweep."""
     from datetime import datetime
 
+    from gageo.extras import MissingExtraError, require
+
+    try:  # the test command must install the extra (make setup does); say so instead of Hydra's "cannot load"
+        require("parallel", "hydra/launcher=parallel")
+    except MissingExtraError as err:
+        pytest.fail(f"{err}; the test environment lacks it", pytrace=False)
     sweep = tmp_path / "multirun"
     proc = _sweep([*tiny_overrides(data_root), "debug=fdr", "hydra/launcher=parallel", "seed=0,1",
                    f"hydra.sweep.dir={sweep}"])
