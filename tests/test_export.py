@@ -16,6 +16,7 @@ import torch
 from gageo.config import compose_config
 from gageo.export import OUTPUT_NAMES, ExportedGAGeo, export_onnx, export_torch, run_onnx
 from gageo.models.layers import RoPE2D
+from gageo.pretrained import save_pretrained
 
 TOLERANCE = 1e-5
 
@@ -41,7 +42,7 @@ def test_export_command_exports_a_saved_network_and_checks_it(net, tmp_path):
     """``python -m gageo.export ckpt=... format=onnx`` as the README gives it: the ONNX file is written and
     the command's own check (ONNX Runtime against eager on other inputs than the trace's) is within 1e-5."""
     pytest.importorskip("onnxruntime", reason="pip install -e '.[export]'")
-    net.save_pretrained(tmp_path / "gageo-tiny")
+    save_pretrained(net, tmp_path / "gageo-tiny")
     out = tmp_path / "gageo_point.onnx"
     run = subprocess.run([sys.executable, "-m", "gageo.export", f"ckpt={tmp_path / 'gageo-tiny'}", "format=onnx",
                           "prompt=point", f"out={out}"], capture_output=True, text=True, timeout=600)

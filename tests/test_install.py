@@ -21,6 +21,7 @@ import pytest
 import torch
 
 from gageo.models import build_gageo
+from gageo.pretrained import save_pretrained
 from helpers.tiny import tiny_dataset, tiny_overrides
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,7 +88,7 @@ def test_console_scripts_run_from_an_empty_folder(venv, tmp_path):
     assert (runs[0] / "results.md").is_file() and (runs[0] / "train.log").is_file()
 
     torch.manual_seed(0)
-    build_gageo(size="tiny", image_size=112).save_pretrained(work / "gageo-tiny")
+    save_pretrained(build_gageo(size="tiny", image_size=112), work / "gageo-tiny")
     rng = np.random.default_rng(0)
     cv2.imwrite(str(work / "q.jpg"), rng.integers(0, 256, (90, 120, 3), dtype=np.uint8))
     cv2.imwrite(str(work / "r.png"), rng.integers(0, 256, (150, 150, 3), dtype=np.uint8))

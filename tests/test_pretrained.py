@@ -1,4 +1,4 @@
-"""``GAGeo.from_pretrained`` / ``save_pretrained``: a saved folder reloads to the same weights; a gageo
+"""``gageo.from_pretrained`` / ``save_pretrained``: a saved folder reloads to the same weights; a gageo
 Lightning checkpoint, an official GAGeo checkpoint and an official π³ backbone file each become a network;
 a Hugging Face repo id resolves from an offline, pre-populated hub cache (the release's
 ``gageo/mp_rank_00_model_states.pt`` layout converted once, a repo holding a gageo folder read as it is),
@@ -13,7 +13,7 @@ import torch
 from safetensors.torch import save_file
 
 from gageo.models import GAGeo, build_gageo
-from gageo.pretrained import backbone_of_file
+from gageo.pretrained import backbone_of_file, from_pretrained, save_pretrained
 from gageo.weights import PI3_KEY_MAP
 
 COMMIT = "0123456789abcdef0123456789abcdef01234567"
@@ -37,12 +37,12 @@ def _same(a: torch.nn.Module, b: torch.nn.Module, prefix: str = "") -> None:
 
 
 def test_save_then_load_round_trips(net, tmp_path):
-    folder = net.save_pretrained(tmp_path / "gageo-tiny")
+    folder = save_pretrained(net, tmp_path / "gageo-tiny")
     assert {p.name for p in folder.iterdir()} == {"model.safetensors", "gageo_config.json", "README.md"}
     settings = json.loads((folder / "gageo_config.json").read_text())
     assert settings["format"] == "gageo" and settings["gageo_kwargs"]["backbone"] == "pi3"
-    assert "GAGeo.from_pretrained" in (folder / "README.md").read_text()
-    back = GAGeo.from_pretrained(folder)
+    assert "gageo.from_pretrained" in (folder / "README.md").read_text()
+    back = from_pretrained(folder)
     assert isinstance(back, GAGeo) and not back.training
     _same(net, back)
     assert back.init_kwargs == net.init_kwargs
@@ -56,12 +56,12 @@ def test_a_gageo_lightning_checkpoint(net, tmp_path):
     module = build_lit_module(cfg.model)
     module.net.load_state_dict(net.state_dict())
     torch.save({"state_dict": module.state_dict(), "gageo_config": resolved_config(cfg)}, tmp_path / "last.ckpt")
-    _same(net, GAGeo.from_pretrained(tmp_path / "last.ckpt"))
+    _same(net, from_pretrained(tmp_path / "last.ckpt"))
 
 
 def test_an_official_gageo_checkpoint(net, tmp_path):
     torch.save({"module": net.state_dict()}, tmp_path / "mp_rank_00_model_states.pt")
-    back = GAGeo.from_pretrained(tmp_path / "mp_rank_00_model_states.pt", net_overrides={"image_size": 112})
+    back = from_pretrained(tmp_path / "mp_rank_00_model_states.pt", net_overrides={"image_size": 112})
     _same(net, back)
 
 
@@ -78,7 +78,7 @@ def test_an_official_pi3_backbone_file(net, tmp_path):
     pi3["point_decoder.projects.weight"] = torch.ones(4, 8)  # a π³ head GAGeo does not build
     save_file(pi3, str(tmp_path / "model.safetensors"))
     assert backbone_of_file(tmp_path / "model.safetensors") == "pi3"
-    back = GAGeo.from_pretrained(tmp_path / "model.safetensors", size="tiny", image_size=112)
+    back = from_pretrained(tmp_path / "model.safetensors", size="tiny", image_size=112)
     _same(net, back, "backbone.encoder.")
     _same(net, back, "backbone.decoder.")
     _same(net, back, "camera_head.")
@@ -106,18 +106,18 @@ def test_hub_repo_ids_resolve_offline(net, tmp_path, monkeypatch):
         "gageo/mp_rank_00_model_states.pt": lambda p: torch.save({"module": net.state_dict()}, p),
         "README.md": lambda p: p.write_text("release"),
     })
-    back = GAGeo.from_pretrained("cipual/GAGeo", cache_dir=cache, net_overrides={"image_size": 112})
+    back = from_pretrained("cipual/GAGeo", cache_dir=cache, net_overrides={"image_size": 112})
     _same(net, back)
     converted = cache / "models--cipual--GAGeo" / "gageo-converted" / COMMIT
     assert (converted / "gageo_config.json").is_file()  # converted once ...
     stamp = (converted / "model.safetensors").stat().st_mtime_ns
-    _same(net, GAGeo.from_pretrained("cipual/GAGeo", cache_dir=cache, net_overrides={"image_size": 112}))
+    _same(net, from_pretrained("cipual/GAGeo", cache_dir=cache, net_overrides={"image_size": 112}))
     assert (converted / "model.safetensors").stat().st_mtime_ns == stamp  # ... and read from there afterwards
 
-    saved = net.save_pretrained(tmp_path / "saved")
+    saved = save_pretrained(net, tmp_path / "saved")
     _hub_repo(cache, "someone/gageo-tiny", {name: (lambda p, n=name: p.write_bytes((saved / n).read_bytes()))
                                             for name in ("model.safetensors", "gageo_config.json")})
-    _same(net, GAGeo.from_pretrained("someone/gageo-tiny", cache_dir=cache))
+    _same(net, from_pretrained("someone/gageo-tiny", cache_dir=cache))
 
 
 def test_unknown_sources_are_refused_clearly(tmp_path, monkeypatch):
@@ -125,6 +125,6 @@ def test_unknown_sources_are_refused_clearly(tmp_path, monkeypatch):
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(FileNotFoundError, match="neither a local file"):
-        GAGeo.from_pretrained(str(tmp_path / "absent" / "deeper" / "x.ckpt"))
+        from_pretrained(str(tmp_path / "absent" / "deeper" / "x.ckpt"))
     with pytest.raises(FileNotFoundError, match="owner/absent: not found in the local Hugging Face cache"):
-        GAGeo.from_pretrained("owner/absent", cache_dir=tmp_path / "hub")
+        from_pretrained("owner/absent", cache_dir=tmp_path / "hub")

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from gageo.models import build_gageo
+from gageo.pretrained import save_pretrained
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -25,7 +26,7 @@ def _snippet(section: str) -> str:
 
 def test_python_api_snippet_runs_as_printed(tmp_path, monkeypatch, capsys):
     torch.manual_seed(0)
-    build_gageo(size="tiny", image_size=112).save_pretrained(tmp_path / "gageo-tiny")
+    save_pretrained(build_gageo(size="tiny", image_size=112), tmp_path / "gageo-tiny")
     rng = np.random.default_rng(0)
     cv2.imwrite(str(tmp_path / "query.jpg"), rng.integers(0, 256, (96, 128, 3), dtype=np.uint8))
     cv2.imwrite(str(tmp_path / "tile.png"), rng.integers(0, 256, (160, 160, 3), dtype=np.uint8))

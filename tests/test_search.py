@@ -23,6 +23,7 @@ pytest.importorskip("shapely")
 from affine import Affine  # noqa: E402
 from shapely.geometry import Polygon, shape  # noqa: E402
 
+from gageo.pretrained import save_pretrained  # noqa: E402
 from gageo.search import (  # noqa: E402
     AreaSearcher,
     Prior,
@@ -323,7 +324,7 @@ def tiny_ckpt(tmp_path_factory) -> Path:
     from gageo.models import build_gageo
 
     torch.manual_seed(0)
-    return build_gageo("tiny", image_size=112).save_pretrained(tmp_path_factory.mktemp("tiny_net") / "net")
+    return save_pretrained(build_gageo("tiny", image_size=112), tmp_path_factory.mktemp("tiny_net") / "net")
 
 
 def test_cli_end_to_end_and_batch(synth_geo, tiny_ckpt, tmp_path):

@@ -567,8 +567,8 @@ def test_task_token_split_from_config_reads_the_official_keys(tmp_path, model_cf
 @pytest.mark.parametrize(("n_object", "n_position"), [(2, 2), (3, 1)], ids=["2+2", "3+1"])
 def test_official_run_config_beside_the_checkpoint_fixes_the_split(tmp_path, n_object, n_position):
     from gageo.inference.errors import CheckpointMismatchError
+    from gageo.inference.network import load_network
     from gageo.models.presets import preset_kwargs
-    from gageo.weights import load_network
 
     torch.manual_seed(0)
     net = tiny_gageo(n_object, n_position).eval()

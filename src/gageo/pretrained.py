@@ -1,4 +1,4 @@
-"""``GAGeo.from_pretrained`` / ``save_pretrained``: a trained network in and out of one folder, and every
+"""``gageo.from_pretrained`` / ``gageo.save_pretrained``: a trained network in and out of one folder, and every
 kind of weights a user may hold turned into a network in one call.
 
 A **gageo folder** is ``model.safetensors`` (the network's state dict, float32) + ``gageo_config.json``
@@ -30,13 +30,13 @@ from typing import Any
 import torch
 from torch import nn
 
+from gageo.inference.network import load_network
 from gageo.weights import (
     BACKBONE_FILE_MARKERS,
     CONVERTED_CONFIG_NAME,
     CONVERTED_WEIGHTS_NAME,
     convert_gageo_checkpoint,
     load_backbone_weights,
-    load_network,
     load_torch_file,
 )
 
@@ -57,8 +57,8 @@ the satellite tile, camera position and rotation), saved by gageo.
 - files: `model.safetensors` (weights, float32), `gageo_config.json` (constructor arguments)
 
 ```python
-from gageo.models import GAGeo
-net = GAGeo.from_pretrained("{where}")
+import gageo
+net = gageo.from_pretrained("{where}")
 ```
 
 {extra}

@@ -128,7 +128,7 @@ def load_model(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = 
                allow_pickle: bool = False, cache_size: int = 64, overlay_height: int = 384) -> DemoModel:
     """Load ``ckpt_path`` (a gageo ``.ckpt``, a run folder, a converted folder or an official checkpoint);
     every failure becomes a ``DemoError`` whose message says what is wrong and what to pass instead."""
-    from gageo.weights import load_network, resolve_device
+    from gageo.inference.network import load_network, resolve_device
 
     text = str(ckpt_path or "").strip().strip("'\"")
     if not text:

@@ -15,7 +15,7 @@ _EXPORTS = {
     "NonFiniteError": "gageo.engine.nonfinite",
     "train": "gageo.engine.run",
     "evaluate": "gageo.engine.run",
-    "load_model": "gageo.engine.run",
+    "load_model": "gageo.engine.loading",
     "ConfigError": "gageo.engine.validation",
     "validate_config": "gageo.engine.validation",
     "AtomicCheckpointIO": "gageo.engine.checkpoint_io",

@@ -36,6 +36,7 @@ from gageo.data.loaders import EvalLoader
 from gageo.data.prompts import draw_prompt_type
 from gageo.engine.baseline import mean_box_outputs, mean_target_box
 from gageo.engine.distributed import updated_on_any_rank
+from gageo.engine.loading import load_model
 from gageo.engine.moco_validation import ValidationMoCoSchedule
 from gageo.engine.nonfinite import NonFiniteGuard, gradients_finite, non_finite_inputs
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
@@ -429,8 +430,6 @@ class GAGeoLitModule(pl.LightningModule):
         if hparams_file is not None or kwargs or strict is False:
             raise TypeError("GAGeoLitModule.load_from_checkpoint rebuilds from the embedded run config; it takes "
                             "no hparams_file, overrides or strict=False (edit the config and train instead)")
-        from gageo.engine.run import load_model  # the engine builds modules from configs
-
         model = load_model(checkpoint_path, map_location=map_location,
                            allow_pickle=bool(allow_pickle or weights_only is False))
         if map_location not in (None, "cpu"):

@@ -3,13 +3,13 @@
 entry point is ``src/predict.py`` (``gageo.inference.cli.run_predict``)."""
 
 from gageo.inference.errors import CheckpointMismatchError, PredictError, PredictInputError
+from gageo.inference.network import LoadedNetwork, check_state_fits, load_network, resolve_device
 from gageo.inference.prediction import Prediction, encode_rle, heading_from_rotation
 from gageo.inference.predictor import Predictor
 from gageo.inference.requests import PairRequest, make_request, read_pair_list, validate_request
-from gageo.weights import LoadedNetwork, load_network
 
 __all__ = [
     "CheckpointMismatchError", "LoadedNetwork", "PairRequest", "PredictError", "PredictInputError", "Prediction",
-    "Predictor",
-    "encode_rle", "heading_from_rotation", "load_network", "make_request", "read_pair_list", "validate_request",
+    "Predictor", "check_state_fits", "encode_rle", "heading_from_rotation", "load_network", "make_request",
+    "read_pair_list", "resolve_device", "validate_request",
 ]

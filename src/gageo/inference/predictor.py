@@ -111,8 +111,8 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, ckpt_path: str | Path, net_overrides: dict | None = None, device: str = "cpu",
                         allow_pickle: bool = False, **kwargs: Any) -> Predictor:
-        """Load any supported checkpoint (see ``gageo.weights.network``) and wrap it."""
-        from gageo.weights import load_network, resolve_device
+        """Load any supported checkpoint (see ``gageo.inference.network``) and wrap it."""
+        from gageo.inference.network import load_network, resolve_device
 
         loaded = load_network(ckpt_path, net_overrides, device=device, allow_pickle=allow_pickle)
         predictor = cls(loaded.net, loaded.image_size, resolve_device(device), **kwargs)

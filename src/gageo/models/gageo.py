@@ -379,21 +379,6 @@ class GAGeo(nn.Module):
                                                             update=bool(update), ema_at=inputs.get("contrastive_ema_at"))
         return out
 
-    # ------------------------------------------------------------------ pretrained weights
-    @classmethod
-    def from_pretrained(cls, source: Any, **options: Any) -> GAGeo:
-        """A network from a gageo folder or checkpoint, an official GAGeo / π³ / VGGT / WorldMirror file, or a
-        Hugging Face repo id; see ``gageo.pretrained.from_pretrained`` for the options."""
-        from gageo.pretrained import from_pretrained
-
-        return from_pretrained(source, **options)
-
-    def save_pretrained(self, directory: Any, **options: Any) -> Any:
-        """Write ``model.safetensors`` + ``gageo_config.json`` + a model card (``gageo.pretrained``)."""
-        from gageo.pretrained import save_pretrained
-
-        return save_pretrained(self, directory, **options)
-
     # ------------------------------------------------------------------ optimisation
     def param_groups(self) -> dict[str, list[nn.Parameter]]:
         """The official three LR groups over trainable parameters: ``backbone`` (decoder, ``final_proj``, a

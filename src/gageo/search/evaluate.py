@@ -128,8 +128,8 @@ def run_search_eval(cfg: Any, searcher_factory: Any, out_dir: Path) -> dict[str,
     from gageo.search.output import write_result
     from gageo.search.raster import open_area
     from gageo.search.searcher import Prior, prepare_query
-    from gageo.synthcity.generate import read_manifest
     from gageo.synthcity.geotiff import ensure_orthophotos
+    from gageo.synthcity.manifest import read_manifest
 
     ev = cfg.search_eval
     root = Path(str(ev.data_root)).expanduser()

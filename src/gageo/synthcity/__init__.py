@@ -10,7 +10,8 @@ the official CMA-Loc layout and schema plus ground -> drone triplets, seeded and
 gageo.synthcity`` is the command line.
 """
 
-from gageo.synthcity.generate import SPLIT_FILES, ensure_dataset, generate, is_complete, read_manifest
+from gageo.synthcity.generate import ensure_dataset, generate, is_complete
+from gageo.synthcity.manifest import SPLIT_FILES, read_manifest
 from gageo.synthcity.settings import GENERATOR_VERSION, SynthCitySettings
 
 __all__ = ["GENERATOR_VERSION", "SPLIT_FILES", "SynthCitySettings", "ensure_dataset", "generate",

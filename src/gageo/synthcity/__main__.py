@@ -21,7 +21,8 @@ import sys
 import time
 from pathlib import Path
 
-from gageo.synthcity.generate import ensure_dataset, generate, read_manifest
+from gageo.synthcity.generate import ensure_dataset, generate
+from gageo.synthcity.manifest import read_manifest
 from gageo.synthcity.settings import SynthCitySettings
 
 _COMMANDS = ("generate", "preview", "stats", "cvogl", "geotiff")

@@ -28,7 +28,7 @@ import torch
 from gageo.synthcity.annotate import interior_point, tight_box
 from gageo.synthcity.camera import OrthoSatellite, PinholeCamera
 from gageo.synthcity.context import city_context, city_names
-from gageo.synthcity.generate import SPLIT_FILES, read_manifest
+from gageo.synthcity.manifest import SPLIT_FILES, read_manifest
 from gageo.synthcity.render import render_pinhole, render_satellite
 from gageo.synthcity.settings import SynthCitySettings
 

@@ -27,7 +27,6 @@ split). The rotation and image conventions are those of ``gageo.synthcity.camera
 from __future__ import annotations
 
 import fcntl
-import json
 import multiprocessing as mp
 import os
 import time
@@ -36,13 +35,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from gageo.synthcity.geotiff import write_geo_records
+from gageo.synthcity.manifest import MANIFEST, SPLIT_FILES, read_manifest, write_json
 from gageo.synthcity.owned_files import owned_file_list, remove_owned_files
 from gageo.synthcity.settings import GENERATOR_VERSION, SynthCitySettings
 from gageo.synthcity.units import SETUPS, run_unit
-
-SPLIT_FILES = {"train": "train_all.json", "val": "val_all.json", "test": "test_all.json",
-               "unseen_test": "unseen_test.json"}
-MANIFEST = "synthcity.json"
 
 
 # ------------------------------------------------------------------------------------------ driver
@@ -75,11 +72,6 @@ def _triplets(split_records: list[tuple[dict, dict]]) -> list[dict]:
     return out
 
 
-def _dump(path: Path, obj: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, separators=(", ", ": ")) + "\n")
-
-
 def _default_workers(settings: SynthCitySettings) -> int:
     return settings.workers if settings.workers > 0 else max(1, min(2, os.cpu_count() or 1))
 
@@ -95,7 +87,7 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
     manifest = {"generator": GENERATOR_VERSION, "fingerprint": settings.fingerprint(),
                 "settings": settings.recorded_dict(),  # bytes: no worker count, no default-valued later extras
                 "complete": False, "files": {}}  # an interrupted run lists nothing: its files are never removed
-    _dump(root / MANIFEST, manifest)
+    write_json(root / MANIFEST, manifest)
     units = [(settings.to_dict(), str(root), i, setup)
              for i in range(settings.cities + settings.unseen_cities) for setup in SETUPS]
     workers = min(_default_workers(settings), len(units))
@@ -117,10 +109,9 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
         for split, rec, extra in res["records"]:
             by_split[split].append((rec, extra))
     for split, fname in SPLIT_FILES.items():
-        _dump(root / "json" / fname, [r for r, _ in by_split[split]])
-        _dump(root / "meta" / fname, [e for _, e in by_split[split]])
+        write_json(root / "json" / fname, [r for r, _ in by_split[split]])
+        write_json(root / "meta" / fname, [e for _, e in by_split[split]])
     if settings.geotiff:
-        from gageo.synthcity.geotiff import write_geo_records
 
         write_geo_records(root, settings)
     n_triplets = {}
@@ -128,11 +119,11 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
         for name, split in (("seen", "test"), ("unseen", "unseen_test")):
             trip = _triplets(by_split[split])
             n_triplets[name] = len(trip)
-            _dump(root / "triplets" / f"{name}_triplets.json", trip)
+            write_json(root / "triplets" / f"{name}_triplets.json", trip)
     manifest["stats"] = dataset_stats(by_split, results, n_triplets)
     manifest["complete"] = True
     manifest["files"] = owned_file_list(root)  # last key: long; sizes and hashes are the same for the same bytes
-    _dump(root / MANIFEST, manifest)
+    write_json(root / MANIFEST, manifest)
     if progress:
         _print_summary(manifest["stats"], time.perf_counter() - t0)
     return root
@@ -200,16 +191,6 @@ def _clear_previous(root: Path) -> None:
         raise FileExistsError(f"{root} is not empty and holds no {MANIFEST}: refusing to overwrite it with "
                               f"SynthCity (choose an empty folder)")
     remove_owned_files(root, read_manifest(root), MANIFEST)
-
-
-def read_manifest(root: str | os.PathLike) -> dict | None:
-    path = Path(root) / MANIFEST
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None
 
 
 def is_complete(root: str | os.PathLike, settings: SynthCitySettings) -> bool:

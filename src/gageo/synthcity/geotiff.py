@@ -32,6 +32,10 @@ from typing import Any
 import numpy as np
 
 from gageo.extras import require
+from gageo.synthcity.context import city_context, city_names
+from gageo.synthcity.manifest import MANIFEST, SPLIT_FILES, read_manifest, write_json
+from gageo.synthcity.owned_files import adopt_new_files, present_files
+from gageo.synthcity.settings import SynthCitySettings
 
 GEO_DIR = "geo"
 GEO_CRS = "EPSG:32632"            # WGS 84 / UTM zone 32N (metres)
@@ -128,15 +132,12 @@ def geo_records(meta: Iterable[Mapping[str, Any]], records: Iterable[Mapping[str
 
 
 def _city_indices(settings: Any) -> dict[str, int]:
-    from gageo.synthcity.context import city_names
 
     return {name: i for i, (name, _, _) in enumerate(city_names(settings))}
 
 
 def write_geo_records(root: str | os.PathLike, settings: Any) -> None:
     """``geo/<split>.json`` for every split and ``geo/geo.json``, from ``json/`` and ``meta/`` of ``root``."""
-    from gageo.synthcity.context import city_names
-    from gageo.synthcity.generate import SPLIT_FILES
 
     root = Path(root)
     out = geo_dir(root)
@@ -157,7 +158,6 @@ def write_geo_records(root: str | os.PathLike, settings: Any) -> None:
 
 
 def orthophoto_paths(root: str | os.PathLike, settings: Any) -> list[Path]:
-    from gageo.synthcity.context import city_names
 
     return [geo_dir(root) / f"{name}.tif" for name, _, _ in city_names(settings)]
 
@@ -168,9 +168,6 @@ def ensure_orthophotos(root: str | os.PathLike, cities: Iterable[str] | None = N
     ``cities`` limits the rebuilt orthophotos to those names (e.g. the unseen ones); the records are always
     written for every split. A folder without a complete SynthCity manifest is refused with its name.
     """
-    from gageo.synthcity.context import city_context, city_names
-    from gageo.synthcity.generate import read_manifest
-    from gageo.synthcity.settings import SynthCitySettings
 
     root = Path(root)
     manifest = read_manifest(root)
@@ -180,8 +177,6 @@ def ensure_orthophotos(root: str | os.PathLike, cities: Iterable[str] | None = N
     if settings.fingerprint() != manifest.get("fingerprint"):
         raise ValueError(f"{root}/synthcity.json: its settings give fingerprint {settings.fingerprint()}, not the "
                          f"recorded {manifest.get('fingerprint')} (another generator version?); regenerate it")
-    from gageo.synthcity.owned_files import adopt_new_files, present_files
-
     before = present_files(root)
     wanted = set(cities) if cities is not None else None
     names = [n for n, _, _ in city_names(settings)]
@@ -192,10 +187,8 @@ def ensure_orthophotos(root: str | os.PathLike, cities: Iterable[str] | None = N
             write_city_geodata(root, settings, index, city_context(settings, index))
     if not all((geo_dir(root) / f).is_file() for f in ("geo.json", "unseen_test.json")):
         write_geo_records(root, settings)
-    from gageo.synthcity.generate import MANIFEST, _dump
-
     # listed as the generator's own, so that a regeneration may remove them (and only them)
-    adopt_new_files(root, before, manifest, lambda m: _dump(root / MANIFEST, m))
+    adopt_new_files(root, before, manifest, lambda m: write_json(root / MANIFEST, m))
     return geo_dir(root)
 
 

@@ -21,6 +21,7 @@ from gageo.synthcity.annotate import annotate_mask, shape_category, size_categor
 from gageo.synthcity.camera import PinholeCamera, query_c2w_from_angles
 from gageo.synthcity.city import TREE_ID_BASE
 from gageo.synthcity.context import CityContext, city_context, raw_tiles, split_of, tile_name
+from gageo.synthcity.geotiff import write_city_geodata
 from gageo.synthcity.render import ViewResult, render_pinhole
 from gageo.synthcity.settings import SynthCitySettings
 
@@ -179,7 +180,6 @@ def run_unit(args: tuple[dict, str, int, str]) -> dict:
                 _write_ids(cdir / "ids" / tile_name(col, row, "png"),
                            ctx.sat.instance[row:row + settings.raw_size, col:col + settings.raw_size])
     if setup == "ground" and settings.geotiff:   # once per city; draws nothing from any generator
-        from gageo.synthcity.geotiff import write_city_geodata
 
         write_city_geodata(root, settings, index, ctx)
     target = (settings.ground_pairs_per_city if setup == "ground" else settings.drone_pairs_per_city)

@@ -5,8 +5,9 @@ Layers, each on the one below: ``errors`` (``WeightsError``, the base of every w
 one opt-in), ``checked`` (the checked load: key maps, allow-lists, ``LoadReport``), ``official`` (the
 official GAGeo checkpoint), ``sources`` (π³, VGGT, WorldMirror, SAM2.1 and DINOv2 files as data, one loader
 for them all, ``load_pretrained`` for a config's ``model.weights.*``), ``conversion`` (settings read off the
-weights, ``convert_gageo_checkpoint``; ``python -m gageo.models.convert`` is its command line) and
-``network`` (``load_network``: the one way a network is rebuilt from any checkpoint). Nothing is downloaded.
+weights, ``convert_gageo_checkpoint``; ``python -m gageo.models.convert`` is its command line). Rebuilding a
+whole network from any checkpoint (``load_network``) sits above the network, in ``gageo.inference.network``.
+Nothing is downloaded.
 """
 
 from gageo.weights.checked import KeyMap, KeyRule, LoadReport, load_mapped_state_dict, map_keys
@@ -18,7 +19,6 @@ from gageo.weights.conversion import (
     task_token_split_from_config,
 )
 from gageo.weights.errors import CheckpointFileError, CheckpointReadError, UnsafeCheckpointError, WeightsError
-from gageo.weights.network import LoadedNetwork, check_state_fits, load_network, resolve_device
 from gageo.weights.official import (
     GAGEO_CHECKPOINT_NAMES,
     OFFICIAL_RUN_CONFIG_NAME,
@@ -78,6 +78,4 @@ __all__ = [
     # conversion
     "CONVERTED_CONFIG_NAME", "CONVERTED_WEIGHTS_NAME", "convert_gageo_checkpoint", "infer_gageo_settings",
     "task_token_split_from_config",
-    # rebuilding a network
-    "LoadedNetwork", "check_state_fits", "load_network", "resolve_device",
 ]

@@ -1,7 +1,8 @@
 """Rebuild a GAGeo network for inference from whatever checkpoint the user has: ``load_network``.
 
 The one way a trained network is rebuilt from a file (predict, the demo, export, ``gageo.pretrained`` and
-notebooks go through it). Three kinds are recognised, in this order:
+notebooks go through it). It sits above the network and the weight readers it combines (the model never
+imports its loader). Three kinds are recognised, in this order:
 
 * a **Lightning checkpoint** written by ``gageo.engine`` (``*.ckpt``): the network is instantiated from the
   resolved run config embedded under ``gageo_config`` (``model.net``) and its ``net.*`` weights are loaded
@@ -33,6 +34,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from gageo.inference.errors import CheckpointMismatchError
+from gageo.models.gageo import GAGeo
 from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
 from gageo.weights.errors import CheckpointFileError, WeightsError
 from gageo.weights.official import find_official_run_config, load_gageo_checkpoint, read_gageo_checkpoint
@@ -42,9 +45,6 @@ __all__ = ["LoadedNetwork", "check_state_fits", "load_network", "resolve_device"
 
 
 def _mismatch(message: str) -> Exception:
-    """inference's ``CheckpointMismatchError`` (imported at the call: ``gageo.inference`` imports this package)."""
-    from gageo.inference.errors import CheckpointMismatchError
-
     return CheckpointMismatchError(message)
 
 
@@ -133,7 +133,6 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
 
 def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
                    already_read: Mapping[str, Any] | None = None) -> LoadedNetwork:
-    from gageo.models.gageo import GAGeo
 
     config_file = (path if path.is_dir() else path.parent) / CONVERTED_CONFIG_NAME
     try:
