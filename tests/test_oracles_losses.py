@@ -474,8 +474,8 @@ def test_infonce_on_hand_set_encoders_and_queue():
     qk = (0.6 + 0.8) / math.sqrt(2)
     logits = [qk / 0.5, 0.8 / 0.5, (0.36 + 0.64) / 0.5]
     expected = -logits[0] + math.log(sum(math.exp(v) for v in logits))
-    assert float(loss) == pytest.approx(expected, rel=1e-6)
+    assert float(loss.detach()) == pytest.approx(expected, rel=1e-6)
     # update=True: the EMA step keeps encoder_k (equal weights), then k is enqueued at the pointer (0)
     loss_updated = head(ref, qry, ref_mask, qry_mask, update=True)
-    assert float(loss_updated) == pytest.approx(expected, rel=1e-6)
+    assert float(loss_updated.detach()) == pytest.approx(expected, rel=1e-6)
     assert head.queue[:, 0].tolist() == pytest.approx([1 / math.sqrt(2)] * 2) and int(head.queue_ptr) == 1
