@@ -177,6 +177,10 @@ def test_sanitize_by_hand_edges():
     ], np.float32)
     assert sanitize_xyxy(boxes, s).tolist() == [[3, 3, 4, 4], [15, 15, 15, 15], [14.5, 2, 15, 9],
                                              [13.5, 2, 14.5, 9], [4, 2, 10, 9]]
+    # the 1-px minimum is added in float64 and the result rounded to float32: 0.1f + 1 -> 1.1f
+    out = sanitize_xyxy(np.array([[0.1, 0.0, 0.1, 5.0]], np.float32), s)
+    assert out.dtype == np.float32
+    assert out[0, 2] == np.float32(float(np.float32(0.1)) + 1.0) and float(out[0, 2]) != float(np.float32(0.1)) + 1.0
 
 
 @FAST
