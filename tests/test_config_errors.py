@@ -23,6 +23,11 @@ def test_default_config_is_valid(tmp_path):
 
 @pytest.mark.parametrize(("overrides", "key"), [
     (["data.image_size=100"], r"data\.image_size=100 is not a multiple of the encoder patch size 14"),
+    (["data.image_size=-112"], r"data\.image_size=-112 must be a positive multiple of the encoder patch size 14"),
+    (["data.image_size=0"], r"data\.image_size=0 must be a positive multiple of the encoder patch size 14"),
+    (["data.image_size=112.5"], r"data\.image_size=112\.5 must be a whole number of pixels"),
+    (["data.image_size=abc"], r"data\.image_size='abc' must be a whole number of pixels"),
+    (["model.net.image_size=-14"], r"model\.net\.image_size=-14 must be a positive multiple"),
     (["model.net.supervision_layers=[1,2,4]"], r"model\.net\.supervision_layers=\[1, 2, 4\].*layer\(s\) \[4\] outside"),
     (["size=large", "model.net.supervision_layers=[4,11,18]"], r"model\.net\.supervision_layers.*\[18\] outside.*18 pair-layers"),
     (["model.net.supervision_layers=[3,1,2]"], r"model\.net\.supervision_layers=\[3, 1, 2\] must be strictly increasing"),

@@ -1,6 +1,6 @@
 """Start-up checks of a composed run config, before anything is built or any data is generated.
 
-Each problem raises ``ConfigError`` naming the offending key and the value, e.g. an image size that is
+Each problem raises ``ConfigError`` naming the offending key and the value, e.g. an image size that is not a positive whole number or
 not a multiple of the patch size, deep-supervision layers outside the backbone depth, zero task tokens,
 a training / evaluation prompt type the data cannot provide, a weight file that does not exist, bf16
 precision on a CPU without bf16 support, or a GPU accelerator on a machine without CUDA.
@@ -47,12 +47,11 @@ def _backbone_pair_layers(size: str, depth_override, backbone: str = "pi3") -> i
 def validate_config(cfg: DictConfig, stage: str = "fit") -> None:
     """Raise ``ConfigError`` on the first configuration problem found (see the module docstring)."""
     net = _select(cfg, "model.net", {})
-    image_size = _select(cfg, "model.net.image_size", _select(cfg, "data.image_size"))
     patch = int(_select(cfg, "model.net.patch_size", PATCH_SIZE))
-    if image_size is not None and int(image_size) % patch != 0:
-        raise ConfigError(f"data.image_size={image_size} is not a multiple of the encoder patch size {patch} "
-                          f"(e.g. use {max(patch, int(image_size) // patch * patch)} or "
-                          f"{(int(image_size) // patch + 1) * patch})")
+    # data.image_size first: model.net.image_size usually interpolates it, and the user set that one
+    for key in ("data.image_size", "model.net.image_size"):
+        _check_image_size(key, _select(cfg, key), patch)
+    image_size = _select(cfg, "model.net.image_size", _select(cfg, "data.image_size"))
     data_size = _select(cfg, "data.image_size")
     if data_size is not None and image_size is not None and int(data_size) != int(image_size):
         raise ConfigError(f"model.net.image_size={image_size} differs from data.image_size={data_size}")
@@ -106,6 +105,22 @@ def validate_config(cfg: DictConfig, stage: str = "fit") -> None:
     accum = _select(cfg, "trainer.accumulate_grad_batches", 1)
     if int(accum) < 1:
         raise ConfigError(f"trainer.accumulate_grad_batches={accum} must be at least 1")
+
+
+def _check_image_size(key: str, value, patch: int) -> None:
+    """An image side must be a whole, positive multiple of the encoder patch: ``int()`` would truncate
+    112.5 and a negative or zero side passes the modulo test, so both are refused by name here."""
+    if value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{key}={value!r} must be a whole number of pixels, a positive multiple of the "
+                          f"encoder patch size {patch} (e.g. {8 * patch} or {16 * patch})")
+    if value < patch:
+        raise ConfigError(f"{key}={value} must be a positive multiple of the encoder patch size {patch} "
+                          f"(at least {patch}; e.g. {8 * patch} or {16 * patch})")
+    if value % patch != 0:
+        raise ConfigError(f"{key}={value} is not a multiple of the encoder patch size {patch} "
+                          f"(e.g. use {value // patch * patch} or {(value // patch + 1) * patch})")
 
 
 def _check_constructor_keys(cfg: DictConfig, node: str) -> None:
