@@ -58,10 +58,24 @@ def test_task_name_outside_outputs_writes_nothing(tmp_path):
     run = subprocess.run([sys.executable, str(REPO / "src" / "train.py"), "task_name=../../escaped", "debug=fdr"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=300,
                          env={**os.environ, "PYTHONPATH": str(REPO / "src")})
-    assert run.returncode != 0
+    assert run.returncode == 2
     assert "task_name='../../escaped'" in run.stderr
+    # one line, not the refusal buried under Hydra's interpolation traceback
+    assert len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr, run.stderr
     assert not (tmp_path.parent / "escaped").exists()  # outputs/../../escaped, seen from tmp_path
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [["task_name=../x"], ["-m", "task_name=ok,../x"], ["task_name=choice(ok,/abs)", "-m"]])
+def test_a_bad_task_name_is_one_line_before_hydra(argv, capsys):
+    from gageo.cli import refuse_bad_command_line
+
+    with pytest.raises(SystemExit) as exit_:
+        refuse_bad_command_line(["debug=fdr", *argv], prog="gageo-train")
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gageo-train: task_name=") and len(err.strip().splitlines()) == 1
+    refuse_bad_command_line(["task_name=ablation_loss", "-m", "task_name=a,b", "seed=1,2"])  # fine names pass
 
 
 def test_predict_refuses_a_tiny_image(tmp_path):

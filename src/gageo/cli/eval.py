@@ -5,6 +5,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from gageo.cli import command_line
 from gageo.config import register_resolvers
 from gageo.engine.run import evaluate
 
@@ -18,4 +19,4 @@ def eval_task(cfg: DictConfig) -> dict[str, float]:
     return evaluate(cfg)
 
 
-main = hydra.main(version_base="1.3", config_path="../conf", config_name="eval")(eval_task)
+main = command_line("gageo-eval")(hydra.main(version_base="1.3", config_path="../conf", config_name="eval")(eval_task))

@@ -8,6 +8,7 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
+from gageo.cli import command_line
 from gageo.config import register_resolvers
 from gageo.inference.cli import run_predict
 from gageo.inference.errors import PredictError
@@ -15,6 +16,7 @@ from gageo.inference.errors import PredictError
 register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 
 
+@command_line("gageo-predict")
 @hydra.main(version_base="1.3", config_path="../conf", config_name="predict")
 def main(cfg: DictConfig) -> None:
     try:

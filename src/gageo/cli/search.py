@@ -8,12 +8,14 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
+from gageo.cli import command_line
 from gageo.config import register_resolvers
 from gageo.inference.errors import PredictError
 
 register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 
 
+@command_line("gageo-search")
 @hydra.main(version_base="1.3", config_path="../conf", config_name="search")
 def main(cfg: DictConfig) -> None:
     from gageo.search.cli import run_search

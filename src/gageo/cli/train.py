@@ -6,6 +6,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from gageo.cli import command_line
 from gageo.config import register_resolvers
 from gageo.engine.run import metric_value, train
 
@@ -21,4 +22,4 @@ def train_task(cfg: DictConfig) -> float | None:
     return metric_value(metrics, cfg.get("optimized_metric"))
 
 
-main = hydra.main(version_base="1.3", config_path="../conf", config_name="train")(train_task)
+main = command_line("gageo-train")(hydra.main(version_base="1.3", config_path="../conf", config_name="train")(train_task))
