@@ -42,13 +42,21 @@ def _task_names(argv: Sequence[str]) -> list[str]:
 
 
 def refuse_bad_command_line(argv: Sequence[str] | None = None, prog: str | None = None) -> None:
-    """Exit with one line (status 2) when a ``task_name=`` on the command line is not one folder name.
+    """Exit with one line (status 2) when a launcher variable of the environment is not an integer
+    (``NODE_RANK=abc``, ``gageo.utils.launch_env``) or a ``task_name=`` on the command line is not one
+    folder name.
 
     ``task_name`` names the run folder, so Hydra checks it (``gageo.config.run_name``) while it resolves
     ``hydra.run.dir``, inside OmegaConf's interpolation machinery: the refusal then comes under a page of
     traceback. Checking the command line first gives the same refusal as one line, before Hydra starts."""
     from gageo.config import run_name
+    from gageo.utils.launch_env import DistributedEnvError, check_distributed_env
 
+    try:
+        check_distributed_env()
+    except DistributedEnvError as err:
+        print(f"{prog or 'error'}: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     argv = list(sys.argv[1:] if argv is None else argv)
     for name in _task_names(argv):
         try:

@@ -49,7 +49,10 @@ def is_rank_zero() -> bool:
         return False
     if "RANK" in os.environ or "SLURM_PROCID" in os.environ:
         return True
-    return int(os.environ.get("NODE_RANK", os.environ.get("GROUP_RANK", "0"))) == 0
+    from gageo.utils.launch_env import env_int
+
+    node = env_int("NODE_RANK")  # a clear error naming a non-integer value, not a bare int() one
+    return (node if node is not None else env_int("GROUP_RANK") or 0) == 0
 
 
 def write_status(out_dir: Path, status: str, **extra: Any) -> None:
@@ -72,6 +75,9 @@ def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], d
     @functools.wraps(task)
     def wrapped(cfg: DictConfig) -> dict:
         register_resolvers()  # a job may run where no entry point ran (a Python caller, a launcher's worker)
+        from gageo.utils.launch_env import check_distributed_env
+
+        check_distributed_env()  # NODE_RANK=abc: an error naming it before anything runs
         out_dir = output_dir_of(cfg)
         overrides = job_overrides()
         if cfg.get("resume", False):

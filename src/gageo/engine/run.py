@@ -37,6 +37,7 @@ from gageo.engine.lit_module import GAGeoLitModule
 from gageo.engine.resumable import ExactResumeCallback
 from gageo.engine.validation import validate_config
 from gageo.utils.instantiate import instantiate_children
+from gageo.utils.launch_env import check_single_process_rank
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
 from gageo.weights import load_pretrained, load_torch_file, resolve_checkpoint, verify_checkpoint
@@ -123,8 +124,10 @@ def load_configured_weights(net: torch.nn.Module, weights: Mapping[str, Any] | N
 
 def build_trainer(cfg: DictConfig, callbacks: list | None = None, loggers: list | None = None) -> pl.Trainer:
     log.info(f"trainer <{cfg.trainer._target_}>")
-    return hydra.utils.instantiate(cfg.trainer, callbacks=callbacks or [], logger=loggers or False,
-                                   _convert_="partial")
+    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks or [], logger=loggers or False,
+                                      _convert_="partial")
+    check_single_process_rank(trainer.world_size)  # a stale RANK=1 would silently write no run files
+    return trainer
 
 
 # ---------------------------------------------------------------------------------------------- results

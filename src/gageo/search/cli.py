@@ -55,7 +55,11 @@ def _trainer(cfg: DictConfig):
 
     options = dict(_plain(cfg.get("trainer")) or {})
     options.setdefault("enable_progress_bar", bool(cfg.get("progress", True)))
-    return L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False, **options)
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False, **options)
+    from gageo.utils.launch_env import check_single_process_rank
+
+    check_single_process_rank(trainer.world_size)  # a stale RANK=1 would silently write no results
+    return trainer
 
 
 def run_search(cfg: DictConfig) -> Any:

@@ -1,0 +1,56 @@
+"""Input that used to pass silently, or fail with a message that named nothing, now fails loudly and
+names what is wrong (issue 32): the launcher's environment variables, the resume records of a run folder."""
+
+from __future__ import annotations
+
+import pytest
+from omegaconf import OmegaConf
+
+from gageo.config import compose_config
+from gageo.utils.launch_env import DistributedEnvError
+
+LAUNCHER_VARIABLES = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE",
+                      "SLURM_PROCID", "SLURM_LOCALID", "SLURM_NODEID", "SLURM_NTASKS")
+
+
+@pytest.fixture
+def clean_env(monkeypatch):
+    for name in LAUNCHER_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    return monkeypatch
+
+
+@pytest.mark.parametrize("env, named", [({"RANK": "1"}, "RANK=1"), ({"LOCAL_RANK": "1", "NODE_RANK": "0"}, "LOCAL_RANK=1"),
+                                        ({"RANK": "0", "WORLD_SIZE": "2"}, "WORLD_SIZE=2")])
+def test_a_single_process_run_refuses_an_environment_naming_another_rank(clean_env, tmp_path, env, named):
+    """Run files are written by global rank 0 only: with a stale RANK=1 a one-process run trained and then
+    wrote no status.json, metrics.json or results (Lightning's rank_zero_only took its rank from RANK)."""
+    from gageo.engine.run import build_trainer
+
+    cfg = compose_config("train", ["trainer.devices=1"], output_dir=tmp_path)
+    build_trainer(cfg)  # a clean environment: fine
+    for name, value in env.items():
+        clean_env.setenv(name, value)
+    with pytest.raises(DistributedEnvError, match=rf"one process \(world size 1, rank 0\).*{named}"):
+        build_trainer(cfg)
+
+
+def test_a_non_integer_launcher_variable_is_named(clean_env, tmp_path, capsys):
+    from gageo.cli import refuse_bad_command_line
+    from gageo.engine.jobs import is_rank_zero, task_wrapper
+
+    clean_env.setenv("NODE_RANK", "abc")
+    with pytest.raises(DistributedEnvError, match=r"NODE_RANK='abc' is not a non-negative integer"):
+        is_rank_zero()
+    job = task_wrapper(lambda cfg: {"x": 1.0})
+    with pytest.raises(DistributedEnvError, match=r"NODE_RANK='abc'"):
+        job(OmegaConf.create({"paths": {"output_dir": str(tmp_path)}}))
+    assert not (tmp_path / "status.json").exists()
+    with pytest.raises(SystemExit) as exit_:  # the command line: one line, status 2
+        refuse_bad_command_line([], prog="gageo-train")
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gageo-train: environment variable NODE_RANK='abc'") and len(err.strip().splitlines()) == 1
+    clean_env.setenv("NODE_RANK", "-1")
+    with pytest.raises(DistributedEnvError, match=r"NODE_RANK='-1'"):
+        is_rank_zero()
