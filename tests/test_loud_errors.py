@@ -54,3 +54,23 @@ def test_a_non_integer_launcher_variable_is_named(clean_env, tmp_path, capsys):
     clean_env.setenv("NODE_RANK", "-1")
     with pytest.raises(DistributedEnvError, match=r"NODE_RANK='-1'"):
         is_rank_zero()
+
+
+@pytest.mark.parametrize("status, metrics, message", [
+    ('{"status": "finished", "overr', None, r"status\.json is not valid JSON"),
+    ('["finished"]', None, r"status\.json: expected a JSON object, got list"),
+    ('{"status": "finished", "overrides": "loss=full"}', None, r"status\.json: 'overrides' is 'loss=full'"),
+    ('{"status": "finished", "overrides": ["loss=full"]}', '{"val/loss": 1.5, "val/acc', r"metrics\.json is not valid JSON"),
+    ('{"status": "finished", "overrides": ["loss=full"]}', '{"val/loss": "1.5"}', r"metrics\.json: values that are not numbers"),
+])
+def test_a_truncated_run_record_is_refused_by_resume_naming_the_file(tmp_path, status, metrics, message):
+    """A torn status.json used to pass for "not finished" (the job then resumed from a last.ckpt that may
+    be another job's) and a torn metrics.json raised a bare JSONDecodeError naming no file."""
+    from gageo.engine.jobs import finished_attempt
+    from gageo.engine.validation import ConfigError
+
+    (tmp_path / "status.json").write_text(status)
+    if metrics is not None:
+        (tmp_path / "metrics.json").write_text(metrics)
+    with pytest.raises(ConfigError, match=rf"resume=true: {tmp_path}/{message}.*move the folder aside"):
+        finished_attempt(tmp_path, ["loss=full", "resume=true"])

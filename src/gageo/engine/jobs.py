@@ -118,25 +118,52 @@ def _comparable(overrides: list[str]) -> list[str]:
 def finished_attempt(out_dir: Path, overrides: list[str]) -> dict[str, float] | None:
     """The metrics of an earlier attempt of this job in ``out_dir`` if it finished; None if there is none or
     it did not finish. Raises ``ConfigError`` when the folder holds a different job (the rerun's sweep values
-    or their order differ from the first run's), so a resumed sweep never mixes two sweeps."""
+    or their order differ from the first run's), so a resumed sweep never mixes two sweeps, and when its
+    ``status.json`` or ``metrics.json`` is truncated or not what gageo writes (the error names the file)."""
+    from gageo.engine.validation import ConfigError
+
     path = out_dir / STATUS_FILE
     if not path.is_file():
         return None
-    try:
-        status = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn write of a killed run: not finished
+    status = _read_record(path, "a JSON object", dict)
     previous = status.get("overrides")
+    if previous is not None and not (isinstance(previous, list) and all(isinstance(o, str) for o in previous)):
+        raise ConfigError(f"resume=true: {path}: 'overrides' is {previous!r}, not a list of strings; "
+                          f"{_UNREADABLE_ADVICE}")
     if previous is not None and _comparable(list(previous)) != _comparable(overrides):
-        from gageo.engine.validation import ConfigError
-
         raise ConfigError(f"resume=true: {out_dir} holds a job with overrides {_comparable(list(previous))}, but this "
                           f"job has {_comparable(overrides)}; rerun the first command unchanged (same sweep values "
                           "in the same order) with hydra.sweep.dir=<its sweep folder> resume=true")
     metrics = out_dir / METRICS_FILE
     if status.get("status") != "finished" or not metrics.is_file():
         return None
-    return {k: float(v) for k, v in json.loads(metrics.read_text()).items() if isinstance(v, (int, float))}
+    values = _read_record(metrics, "a JSON object of metric values", dict)
+    bad = {k: v for k, v in values.items() if isinstance(v, bool) or not isinstance(v, (int, float))}
+    if bad:
+        raise ConfigError(f"resume=true: {metrics}: values that are not numbers: {dict(list(bad.items())[:5])}; "
+                          f"{_UNREADABLE_ADVICE}")
+    return {k: float(v) for k, v in values.items()}
+
+
+_UNREADABLE_ADVICE = ("cannot tell which job this folder holds or what it recorded; move the folder aside (or "
+                      "delete its status.json) to run the job again")
+
+
+def _read_record(path: Path, expected: str, kind: type) -> Any:
+    """A run record (``status.json`` / ``metrics.json``) as ``kind``, or a ``ConfigError`` naming the file.
+
+    Both are written whole (``status.json`` atomically), so a torn or foreign file is not a state of a
+    job that gageo wrote: resuming past it could mix this job with another one, so it is refused."""
+    from gageo.engine.validation import ConfigError
+
+    try:
+        value = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"resume=true: {path} is not valid JSON ({err}); {_UNREADABLE_ADVICE}") from err
+    if not isinstance(value, kind):
+        raise ConfigError(f"resume=true: {path}: expected {expected}, got {type(value).__name__}; "
+                          f"{_UNREADABLE_ADVICE}")
+    return value
 
 
 def resume_point(cfg: DictConfig, out_dir: Path) -> str | None:
