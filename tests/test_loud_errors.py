@@ -74,3 +74,33 @@ def test_a_truncated_run_record_is_refused_by_resume_naming_the_file(tmp_path, s
         (tmp_path / "metrics.json").write_text(metrics)
     with pytest.raises(ConfigError, match=rf"resume=true: {tmp_path}/{message}.*move the folder aside"):
         finished_attempt(tmp_path, ["loss=full", "resume=true"])
+
+
+def test_a_job_resumed_after_its_last_epoch_keeps_its_validation_metrics(tmp_path):
+    """Killed in its test phase, a job resumes from a last.ckpt with nothing left to fit: its metrics (and
+    metrics.json, and what resume=true returns once it is finished) used to lack every val/* and train/* value."""
+    import json
+    import math
+
+    from gageo.engine.run import train
+    from helpers.tiny import tiny_dataset, tiny_overrides
+
+    root = tiny_dataset(tmp_path / "data")
+    run = tmp_path / "run"
+    overrides = [*tiny_overrides(root), "debug=limit", "trainer.max_epochs=1", "model.test_prompts=[point]",
+                 "resume=true"]
+    first = train(compose_config("train", overrides, output_dir=run))
+    fit = {k: v for k, v in first.items() if k.startswith(("val/", "train/")) and k != "train/nonfinite_steps"}
+    assert any(k.startswith("val/") for k in fit)
+    status = json.loads((run / "status.json").read_text())
+    (run / "status.json").write_text(json.dumps({**status, "status": "running"}))  # as if killed in test
+
+    def same(metrics):
+        return all(math.isclose(metrics[k], v, rel_tol=1e-6) or (math.isnan(v) and math.isnan(metrics[k]))
+                   for k, v in fit.items())
+
+    resumed = train(compose_config("train", overrides, output_dir=run))
+    assert set(fit) <= set(resumed) and same(resumed)
+    assert same(json.loads((run / "metrics.json").read_text()))
+    skipped = train(compose_config("train", overrides, output_dir=run))  # finished: the recorded metrics
+    assert set(fit) <= set(skipped) and same(skipped)
