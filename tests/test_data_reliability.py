@@ -299,3 +299,31 @@ def test_data_checker_command_lists_unknown_fields_and_bad_records(tmp_path, cap
     assert status == 1
     assert "unknown field 'relative_r,,oll' in 1 records" in out and "relative_roll" in out
     assert "record 1" in out and "sate_bbox" in out
+
+
+# ---------------------------------------------------------------------- 4. records listed twice, paths outside the root
+def test_a_record_listed_twice_is_an_error_naming_both_positions(folder):
+    """It used to be read twice, so its sample was counted twice in the metrics."""
+    records = _records(folder, "val_all.json")
+    _write(folder, "val_all.json", [*records, dict(records[1])])
+    with pytest.raises(DataValidationError, match=rf"val_all\.json: record {len(records)}: field '<record>': "
+                                                  r"repeats record 1 field for field"):
+        CMALocDataset(folder, split="val", image_size=56)
+    skipped = CMALocDataset(folder, split="val", image_size=56, on_bad_record="skip")  # counted once, reported
+    assert len(skipped) == len(records) and [p.reason for p in skipped.skipped] == ["duplicate record"]
+
+
+@pytest.mark.parametrize("field, value", [("city", "../../outside"), ("city", "/abs/city"),
+                                          ("mono_filename", "../../../outside/mono/q.png"),
+                                          ("sat_filename", "..\\..\\x.png")])
+def test_a_record_path_that_leaves_the_data_root_is_refused_naming_the_record(folder, field, value):
+    records = _records(folder, "val_all.json")
+    if field == "city":  # a complete city, outside the root: it used to be read as if it were inside
+        city = records[2]["city"]
+        shutil.copytree(folder / "urban" / city, folder / "urban" / value if not value.startswith("/") else
+                        folder / "unused", dirs_exist_ok=True)
+    records[2][field] = value
+    _write(folder, "val_all.json", records)
+    with pytest.raises(DataValidationError, match=rf"val_all\.json: record 2: field '{field}': .*(absolute path|"
+                                                  r"'\.\.' part); record paths are relative to the data root"):
+        CMALocDataset(folder, split="val", image_size=56)

@@ -74,6 +74,7 @@ from gageo.data.transforms import (
 from gageo.data.validation import (
     ImageInfoCache,
     RecordProblem,
+    duplicate_records,
     open_store,
     resolve_bad_records,
     unknown_field_report,
@@ -192,6 +193,7 @@ class CMALocDataset(CMALocRecordParser, CMALocGeometry, Dataset):
             problems.extend(record_problems)
             if entry is not None and not record_problems:
                 parsed.append(entry)
+        problems.extend(duplicate_records(raw, str(self.json_file)))  # a record listed twice counts twice
         bad = resolve_bad_records(problems, len(raw), on_bad_record, str(self.json_file))
         self.skipped: list[RecordProblem] = problems  # empty unless on_bad_record="skip"
         self.num_records_in_file = len(raw)

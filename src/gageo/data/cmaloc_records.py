@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from gageo.data.transforms import DataError
-from gageo.data.validation import ImageInfoCache, RecordChecker, RecordProblem, open_store
+from gageo.data.validation import ImageInfoCache, RecordChecker, RecordProblem, open_store, path_escape
 
 SPLIT_FILES: dict[str, str] = {
     "train": "train_all.json",
@@ -104,9 +104,11 @@ def referenced_images(records: list, reference_folder: str) -> list[str]:
         city = record["city"]
         mono = record.get("mono_filename")
         sat = record["sat_filename"] if "sat_filename" in record else record.get("sate_filename")
-        if isinstance(mono, str) and mono:
+        if path_escape(city):
+            continue  # never opened: the record check refuses it, naming the record
+        if isinstance(mono, str) and mono and not path_escape(mono):
             paths[f"{city}/mono/{mono}"] = None
-        if isinstance(sat, str) and sat:
+        if isinstance(sat, str) and sat and not path_escape(sat):
             paths[f"{city}/{reference_folder}/{sat}"] = None
     return list(paths)
 
@@ -180,9 +182,10 @@ class CMALocRecordParser:
         check = RecordChecker(str(self.json_file), index, record)
         if check.problems:
             return None, check.problems
-        city = check.string("city")
-        mono_name = check.string("mono_filename")
-        sat_name = check.string("sat_filename", "sate_filename")
+        # path parts joined below the data root: an absolute one or a '..' would read outside it
+        city = check.path("city")
+        mono_name = check.path("mono_filename")
+        sat_name = check.path("sat_filename", "sate_filename")
         query_size = reference_size = None
         query_file = reference_file = ""
         if city and mono_name:

@@ -323,8 +323,8 @@ class CVOGLDataset(Dataset):
                       f"{len(item) if hasattr(item, '__len__') else '?'}")
             return None, check.problems
         check.record = {name: _plain(v) for name, v in zip(fields, item)}
-        query_name = check.string("query_name")
-        sat_name = check.string("sat_name")
+        query_name = check.path("query_name")  # joined below the subset folder: no '..', not absolute
+        sat_name = check.path("sat_name")
         query_size = None
         if query_name:
             query_size = check.image("query_name", self.folder / "query" / query_name, cache)

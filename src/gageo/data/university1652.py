@@ -116,8 +116,8 @@ class TripletDataset(Dataset):
         self.records = [r for r in self.records if r["index"] not in bad]
 
     def _parse(self, check: RecordChecker, cache: ImageInfoCache, tolerance: float) -> dict | None:
-        ground = check.string("ground_image")
-        drone = check.string("drone_image")
+        ground = check.path("ground_image")  # joined below the root: no '..', not absolute
+        drone = check.path("drone_image")
         ground_path = resolve_triplet_path(self.root, ground) if ground else None
         drone_path = resolve_triplet_path(self.root, drone) if drone else None
         ground_size = check.image("ground_image", ground_path, cache) if ground_path else None

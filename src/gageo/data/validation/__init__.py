@@ -19,7 +19,7 @@ from gageo.data.validation.problems import (
     RecordProblem,
     process_rank,
 )
-from gageo.data.validation.records import RecordChecker, rle_problem
+from gageo.data.validation.records import RecordChecker, duplicate_records, path_escape, rle_problem
 from gageo.data.validation.reports import resolve_bad_records, skip_counts, unknown_field_report
 from gageo.data.validation.store import ImageCheckError, ImageCheckStore, open_store, user_cache_home
 
@@ -38,6 +38,8 @@ __all__ = [
     "open_store",
     "probe_image",
     "process_rank",
+    "duplicate_records",
+    "path_escape",
     "resolve_bad_records",
     "rle_problem",
     "skip_counts",

@@ -36,6 +36,41 @@ def _finite(value: int | float) -> bool:
     return math.isfinite(number) and abs(number) <= FLOAT32_MAX
 
 
+def path_escape(value: str) -> str | None:
+    """Why ``value`` (a record's relative path or path part) would leave the folder it is joined to, or None:
+    absolute (``/x``, ``C:\\x``, ``\\\\host``) or holding a ``..`` part (either slash counts: the file may
+    come from Windows)."""
+    parts = value.replace("\\", "/").split("/")
+    if value.startswith(("/", "\\")) or (len(value) > 1 and value[1] == ":" and value[0].isalpha()):
+        return "is an absolute path"
+    if ".." in parts:
+        return "holds a '..' part"
+    return None
+
+
+def duplicate_records(records: list, file: str) -> list[RecordProblem]:
+    """A problem for every record that repeats an earlier one field for field (a record listed twice would
+    be counted twice in the metrics); the message names both positions."""
+    import json
+
+    first: dict[str, int] = {}
+    problems = []
+    for index, record in enumerate(records):
+        if not isinstance(record, dict):
+            continue  # the field checks report it
+        try:
+            key = json.dumps(record, sort_keys=True)
+        except (TypeError, ValueError):
+            continue
+        if key in first:
+            problems.append(RecordProblem(file, index, "<record>", "duplicate record",
+                                          f"repeats record {first[key]} field for field (listed twice, it "
+                                          "would be counted twice in the metrics)"))
+        else:
+            first[key] = index
+    return problems
+
+
 def _short(value: object, limit: int = 80) -> str:
     """``repr(value)``, cut to ``limit`` characters (a record can hold arbitrarily large junk)."""
     text = repr(value)
@@ -126,6 +161,20 @@ class RecordChecker:
         if required:
             self.add(names[0], "missing field", "required field is missing")
         return None
+
+    def path(self, *names: str, required: bool = True) -> str | None:
+        """A string naming a file or folder below the data root (``string`` plus the containment rule): an
+        absolute path or a ``..`` part would read outside the root, so it is a problem, not a path."""
+        value = self.string(*names, required=required)
+        if value is None:
+            return None
+        name = next(n for n in names if n in self.record)
+        problem = path_escape(value)
+        if problem:
+            self.add(name, "path outside root", f"{value!r} {problem}; record paths are relative to the data "
+                     "root and stay below it")
+            return None
+        return value
 
     def number(self, name: str, required: bool = False) -> float | None:
         if name not in self.record:
