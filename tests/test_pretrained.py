@@ -128,3 +128,41 @@ def test_unknown_sources_are_refused_clearly(tmp_path, monkeypatch):
         GAGeo.from_pretrained(str(tmp_path / "absent" / "deeper" / "x.ckpt"))
     with pytest.raises(FileNotFoundError, match="owner/absent: not found in the local Hugging Face cache"):
         GAGeo.from_pretrained("owner/absent", cache_dir=tmp_path / "hub")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "garbage"])
+def test_a_corrupt_safetensors_file_is_a_weights_error_naming_it(net, tmp_path, damage):
+    """from_pretrained(file) used to raise safetensors' own SafetensorError, naming no file."""
+    from gageo.weights import CheckpointReadError, read_weights_file
+
+    folder = net.save_pretrained(tmp_path / "gageo-tiny")
+    file = folder / "model.safetensors"
+    file.write_bytes(file.read_bytes()[:100] if damage == "truncated" else b"\x00" * 30)
+    for read in (GAGeo.from_pretrained, read_weights_file):
+        with pytest.raises(CheckpointReadError, match=rf"{file}: not a readable safetensors file"):
+            read(file)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda text, cfg: text[:30], r"not valid JSON"),
+    (lambda text, cfg: "[1]", r"expected a JSON object with 'gageo_kwargs', got list"),
+    (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": "x"}), r"'gageo_kwargs' must be an object"),
+    (lambda text, cfg: json.dumps({k: v for k, v in cfg.items() if k != "gageo_kwargs"}), r"no 'gageo_kwargs'"),
+    (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": {**cfg["gageo_kwargs"], "depth": "four"}}),
+     r"'gageo_kwargs\.depth' is 'four' \(str\); expected an integer"),
+    (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": {**cfg["gageo_kwargs"], "depthh": 4}}),
+     r"'gageo_kwargs\.depthh' is not an argument of GAGeo"),
+    (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": {**cfg["gageo_kwargs"], "supervision_layers": [1, "2"]}}),
+     r"'gageo_kwargs\.supervision_layers' is \[1, '2'\] \(list\); expected a list of integers"),
+])
+def test_a_bad_gageo_config_json_names_the_file_and_the_key(net, tmp_path, edit, message):
+    """Malformed JSON raised a bare JSONDecodeError, a list an AttributeError, a string depth a TypeError
+    about string formatting from deep inside the network's construction."""
+    from gageo.weights import WeightsError
+
+    folder = net.save_pretrained(tmp_path / "gageo-tiny")
+    config = folder / "gageo_config.json"
+    text = config.read_text()
+    config.write_text(edit(text, json.loads(text)))
+    with pytest.raises(WeightsError, match=rf"{config}: {message}"):
+        GAGeo.from_pretrained(folder)

@@ -39,6 +39,7 @@ from gageo.weights import (
     load_network,
     load_torch_file,
 )
+from gageo.weights.reader import safetensors_keys
 
 __all__ = ["from_pretrained", "save_pretrained", "backbone_of_file"]
 
@@ -98,10 +99,7 @@ def backbone_of_file(path: str | Path) -> str | None:
     """``pi3`` / ``vggt`` / ``worldmirror`` when ``path`` is an official backbone file (by its keys), else None."""
     path = Path(path)
     if path.suffix == ".safetensors":
-        from safetensors import safe_open
-
-        with safe_open(str(path), "pt") as fh:
-            keys = list(fh.keys())
+        keys = safetensors_keys(path)  # a corrupt file: CheckpointReadError naming it
     else:
         raw = load_torch_file(path, mmap=True)
         raw = raw.get("model", raw) if isinstance(raw, dict) else raw

@@ -24,7 +24,6 @@ checkpoint says; weights that then do not fit raise inference's ``CheckpointMism
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from gageo.weights.config_file import read_converted_config
 from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
 from gageo.weights.errors import CheckpointFileError, WeightsError
 from gageo.weights.official import find_official_run_config, load_gageo_checkpoint, read_gageo_checkpoint
@@ -137,7 +137,7 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     except WeightsError as err:
         raise _mismatch(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
     if config_file.is_file():
-        kind, settings = "converted", json.loads(config_file.read_text())
+        kind, settings = "converted", read_converted_config(config_file)  # names the file and the key
         described = str(config_file)
     else:
         kind, described = "official", "the settings inferred from its weights"

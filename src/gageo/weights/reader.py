@@ -179,12 +179,25 @@ def read_weights_file(path: str | Path, *, allow_pickle: bool = False) -> Any:
         try:
             return load_file(str(path), device="cpu")
         except Exception as err:  # safetensors raises its own error types
-            raise WeightsError(f"{path}: not a readable safetensors file ({err})") from err
+            raise CheckpointReadError(f"{path}: not a readable safetensors file ({err})") from err
     try:
         return load_torch_file(path, allow_pickle=allow_pickle)
     except UnsafeCheckpointError as err:
         raise UnsafeCheckpointError(f"{err} Or convert it once with `python -m gageo.models.convert SRC DST "
                                     "--allow-pickle` and use DST.") from err
+
+
+def safetensors_keys(path: str | Path) -> list[str]:
+    """The tensor names of a ``.safetensors`` file (its header only); a truncated or foreign file raises
+    ``CheckpointReadError`` naming it instead of safetensors' own ``SafetensorError``."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), "pt") as handle:
+            return list(handle.keys())
+    except Exception as err:  # noqa: BLE001 - SafetensorError, OSError, ...: a read failure of this file
+        raise CheckpointReadError(f"{path}: not a readable safetensors file ({_first_line(err)}); it may be "
+                                  "truncated (an interrupted download or copy)") from err
 
 
 def tensor_dict(obj: Any, path: str | Path, where: str = "") -> dict[str, Tensor]:

@@ -1,0 +1,89 @@
+"""``gageo_config.json``, the settings file of a gageo folder (``save_pretrained``, ``gageo.models.convert``),
+read with every problem named: the file, the key and what is wrong.
+
+``read_converted_config(path)`` returns the parsed object after checking that it is JSON, that it is an
+object, that ``gageo_kwargs`` (the ``GAGeo`` constructor arguments) is an object whose keys are arguments
+of ``GAGeo`` (in today's form, after ``gageo.config.upgrade_net_settings``), and that each value has the
+type the constructor declares (``depth: "four"`` used to end deep inside the network's construction in a
+``TypeError`` about string formatting). Types are read from the constructor's annotations, so a new
+argument needs no change here.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+from pathlib import Path
+from typing import Any
+
+from gageo.weights.errors import CheckpointReadError
+
+__all__ = ["ConfigFileError", "read_converted_config"]
+
+
+class ConfigFileError(CheckpointReadError):
+    """``gageo_config.json`` is not valid JSON, or a key of it is missing, unknown or of the wrong type."""
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+# annotation (as written in GAGeo.__init__) -> (test, description); unknown annotations are not checked
+_SCALARS = {
+    "int": (_is_int, "an integer"),
+    "float": (lambda v: _is_int(v) or isinstance(v, float), "a number"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "dict": (lambda v: isinstance(v, dict), "an object"),
+    "Sequence[int]": (lambda v: isinstance(v, list) and all(_is_int(x) for x in v), "a list of integers"),
+}
+
+
+def _expected(annotation: str) -> tuple[Any, str] | None:
+    """(test, description) for an annotation such as ``int | None``; None when it is not one we know."""
+    parts = [p.strip() for p in str(annotation).split("|")]
+    optional = "None" in parts
+    known = [_SCALARS[p] for p in parts if p != "None" and p in _SCALARS]
+    if not known or len(known) != len([p for p in parts if p != "None"]):
+        return None
+    description = " or ".join(d for _, d in known) + (" or null" if optional else "")
+    return (lambda v: (optional and v is None) or any(test(v) for test, _ in known)), description
+
+
+def _check_kwargs(path: Path, kwargs: Any) -> None:
+    from gageo.config import upgrade_net_settings
+    from gageo.models.gageo import GAGeo
+
+    if not isinstance(kwargs, dict):
+        raise ConfigFileError(f"{path}: 'gageo_kwargs' must be an object of GAGeo constructor arguments, got "
+                              f"{type(kwargs).__name__}")
+    params = {n: p for n, p in inspect.signature(GAGeo.__init__).parameters.items() if n != "self"}
+    for key, value in upgrade_net_settings(kwargs).items():
+        if key not in params:
+            raise ConfigFileError(f"{path}: 'gageo_kwargs.{key}' is not an argument of GAGeo (known: "
+                                  f"{', '.join(sorted(params))})")
+        expected = _expected(params[key].annotation)
+        if expected is not None and not expected[0](value):
+            raise ConfigFileError(f"{path}: 'gageo_kwargs.{key}' is {value!r} ({type(value).__name__}); "
+                                  f"expected {expected[1]}")
+
+
+def read_converted_config(path: str | Path) -> dict[str, Any]:
+    """The parsed ``gageo_config.json`` at ``path``, checked (module docstring); ``ConfigFileError`` naming
+    the file and the key otherwise."""
+    path = Path(path)
+    try:
+        settings = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigFileError(f"{path}: not valid JSON ({err}); it is the settings file of a gageo folder "
+                              "(rewrite it with save_pretrained / python -m gageo.models.convert)") from err
+    if not isinstance(settings, dict):
+        raise ConfigFileError(f"{path}: expected a JSON object with 'gageo_kwargs', got {type(settings).__name__}")
+    if "gageo_kwargs" not in settings:
+        raise ConfigFileError(f"{path}: no 'gageo_kwargs' (the GAGeo constructor arguments)")
+    _check_kwargs(path, settings["gageo_kwargs"])
+    image_size = settings.get("image_size")
+    if image_size is not None and not (_is_int(image_size) and image_size > 0):
+        raise ConfigFileError(f"{path}: 'image_size' is {image_size!r}; expected a positive integer")
+    return settings
