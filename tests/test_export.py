@@ -5,6 +5,7 @@ bitwise the eager one; the command line exports a trained run folder and reports
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 
@@ -89,3 +90,26 @@ def test_export_command_line_help_and_errors():
     run = subprocess.run([sys.executable, "-m", "gageo.export", "ckpt=/nonexistent.ckpt"], capture_output=True,
                          text=True, timeout=120)
     assert run.returncode == 2 and "/nonexistent.ckpt" in run.stderr
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["prompt=scribble"], r"prompt must be one of point, box, mask, got 'scribble'"),
+    (["batch=abc"], r"batch='abc': expected a whole number >= 1"),
+    (["batch=0"], r"batch='0': expected a whole number >= 1"),
+    (["opset=x"], r"opset='x': expected a whole number >= 1"),
+    (["allow_pickle=maybe"], r"allow_pickle must be true or false, got 'maybe'"),
+    (["out=/nonexistent/dir/net.onnx"], r"out='/nonexistent/dir/net.onnx': expected a file path in an existing folder"),
+    (["batch=1", "batch=2"], r"batch= is given twice"),
+])
+def test_export_arguments_are_checked_before_the_checkpoint_is_read(tmp_path, capsys, argv, message):
+    """A bad batch= / opset= used to end in a bare int() ValueError after the checkpoint load, a bad prompt=
+    in a ValueError from the export wrapper, allow_pickle=maybe silently meant false."""
+    from gageo.export.__main__ import parse
+
+    ckpt = tmp_path / "model.ckpt"
+    ckpt.write_bytes(b"not read: the arguments are refused first")
+    with pytest.raises(SystemExit) as exit_:
+        parse([f"ckpt={ckpt}", *argv])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert re.search(message, err) and "usage:" in err, err

@@ -16,20 +16,57 @@ KEYS = {"ckpt": None, "format": "onnx", "prompt": "point", "out": None, "batch":
         "allow_pickle": "false"}
 
 
+PROMPTS = ("point", "box", "mask")
+BOOLEANS = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
+
+
+def _refuse(message: str) -> None:
+    """A bad command line: the message and the usage on stderr, status 2 (as argparse does)."""
+    print(f"error: {message}\nusage: {USAGE}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def _positive_int(args: dict[str, str], key: str) -> None:
+    try:
+        ok = int(args[key]) >= 1
+    except ValueError:
+        ok = False
+    if not ok:
+        _refuse(f"{key}={args[key]!r}: expected a whole number >= 1")
+
+
 def parse(argv: list[str]) -> dict[str, str]:
+    """The ``key=value`` arguments, every one checked before the (slow) checkpoint load: a bad value ends
+    with one line naming the key, what it got and what it accepts, and the usage."""
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)
         raise SystemExit(0)
     args = dict(KEYS)
+    seen: set[str] = set()
     for token in argv:
         key, sep, value = token.partition("=")
         if not sep or key not in KEYS:
-            raise SystemExit(f"error: expected key=value with key in {sorted(KEYS)}, got {token!r}\nusage: {USAGE}")
+            _refuse(f"expected key=value with key in {sorted(KEYS)}, got {token!r}")
+        if key in seen:
+            _refuse(f"{key}= is given twice ({token!r}); give each key once")
+        seen.add(key)
         args[key] = value
     if not args["ckpt"]:
-        raise SystemExit(f"error: ckpt=... is required\nusage: {USAGE}")
+        _refuse("ckpt=... is required")
+    if not Path(args["ckpt"]).expanduser().exists():
+        _refuse(f"ckpt={args['ckpt']!r}: no such file or folder")
     if args["format"] not in ("onnx", "torch_export"):
-        raise SystemExit(f"error: format must be onnx or torch_export, got {args['format']!r}")
+        _refuse(f"format must be onnx or torch_export, got {args['format']!r}")
+    if args["prompt"] not in PROMPTS:
+        _refuse(f"prompt must be one of {', '.join(PROMPTS)}, got {args['prompt']!r}")
+    _positive_int(args, "batch")
+    _positive_int(args, "opset")
+    if args["allow_pickle"].lower() not in BOOLEANS:
+        _refuse(f"allow_pickle must be true or false, got {args['allow_pickle']!r}")
+    if args["out"] is not None:
+        out = Path(args["out"]).expanduser()
+        if not args["out"] or out.is_dir() or not out.parent.is_dir():
+            _refuse(f"out={args['out']!r}: expected a file path in an existing folder")
     return args
 
 
@@ -39,11 +76,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from gageo.export import OUTPUT_NAMES, ExportedGAGeo, export_onnx, export_torch, run_onnx
     from gageo.inference import PredictError, load_network
+    from gageo.weights import WeightsError
 
     args = parse(list(sys.argv[1:] if argv is None else argv))
     try:
-        loaded = load_network(args["ckpt"], allow_pickle=args["allow_pickle"].lower() in ("1", "true", "yes"))
-    except PredictError as err:
+        loaded = load_network(args["ckpt"], allow_pickle=BOOLEANS[args["allow_pickle"].lower()])
+    except (PredictError, WeightsError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     suffix = ".onnx" if args["format"] == "onnx" else ".pt2"
