@@ -387,3 +387,46 @@ def test_search_eval_experiment_runs_both_precisions(synth_geo, tiny_ckpt, tmp_p
     table = (tmp_path / "search_eval.md").read_text()
     assert all(f"| {p} | all |" in table for p in precisions)
     assert list((tmp_path / "overviews").glob("*_overview.png"))
+
+
+@pytest.mark.parametrize("key, value, expected", [
+    ("batch_size", -1, r"search\.batch_size=-1: expected a whole number >= 1"),
+    ("batch_size", 0, r"search\.batch_size=0: expected a whole number >= 1"),
+    ("batch_size", 2.5, r"search\.batch_size=2\.5: expected a whole number"),
+    ("top_k", 0, r"search\.top_k=0: expected a whole number >= 1"),
+    ("overlap", 1.0, r"search\.overlap=1\.0: expected a number in \[0, 1\)"),
+    ("overlap", -0.1, r"search\.overlap=-0\.1"),
+    ("nms_iou", 1.5, r"search\.nms_iou=1\.5: expected a number in \[0, 1\]"),
+    ("window_m", -5.0, r"search\.window_m=-5\.0: expected null or a number > 0"),
+    ("model_gsd_m", 0.0, r"search\.model_gsd_m=0\.0: expected a number > 0"),
+    ("resampling", "bicubic", r"search\.resampling='bicubic': expected one of .*bilinear"),
+    ("mask_threshold", float("nan"), r"search\.mask_threshold=nan: expected a finite number"),
+    ("cache_windows", -1, r"search\.cache_windows=-1: expected a whole number >= 0"),
+    ("precision", "fp16", r"search\.precision='fp16': expected fp32 or bf16"),
+])
+def test_every_search_setting_is_checked_naming_its_key(key, value, expected):
+    """batch_size=-1 used to run no window and answer with an empty result; the others searched oddly or
+    failed deep inside the search."""
+    from gageo.inference.errors import PredictInputError
+
+    with pytest.raises(PredictInputError, match=expected):
+        SearchSettings(**{"model_gsd_m": GSD, key: value})
+    with pytest.raises(PredictInputError, match=expected):  # AreaSearcher's keyword overrides too
+        AreaSearcher(RedStub(), SearchSettings(model_gsd_m=GSD), **{key: value})
+
+
+def test_search_config_errors_name_the_key_before_the_checkpoint_load(area_tif, query_png, tmp_path):
+    from gageo.config import compose_config
+    from gageo.inference.errors import PredictInputError
+    from gageo.search.cli import run_search
+
+    base = [f"query={query_png}", f"area={area_tif}", "prompt.point=[5,5]", f"ckpt_path={tmp_path / 'never_read.ckpt'}",
+            f"output_dir={tmp_path / 'out'}"]
+    for extra, expected in ((["search.batch_size=-1"], r"search\.batch_size=-1"),
+                            (["+search.stride=3"], r"search\.stride: not a search setting"),
+                            (["prior.x=400100", "prior.y=5300200", "prior.radius_m=-5"], r"prior\.radius_m=-5"),
+                            (["overview_max_side=0"], r"overview_max_side=0")):
+        with pytest.raises(PredictInputError, match=expected):
+            run_search(compose_config("search", [*base, *extra]))
+    with pytest.raises(PredictInputError, match=r"prior\.radius_m=0"):
+        Prior(1.0, 2.0, 0.0)

@@ -43,26 +43,29 @@ prior:
   y: null
   lon: null
   lat: null
-  radius_m: null
+  radius_m: null   # > 0
 
+# every search.* value is checked before the checkpoint is loaded; a bad one is refused naming its key
+# and the valid range (gageo.search.searcher.SearchSettings); an unknown key is refused too
 search:
   # ground resolution the model was trained at, metres per pixel of its input (null = SynthCity's
   # satellite GSD, tile_extent_m / raw_size = 0.75 m; CMA-Loc-trained weights: set it to their tiles' GSD)
   model_gsd_m: null
   # ground side of a window in metres (null = model input side x model_gsd_m, the training tile footprint)
   window_m: null
-  # least overlap of neighbouring windows, as a fraction of a window
+  # least overlap of neighbouring windows, as a fraction of a window: [0, 1)
   overlap: 0.5
+  # candidates returned (>= 1)
   top_k: 5
-  # footprint IoU at which a window's answer is a duplicate of a better one (NMS)
+  # footprint IoU at which a window's answer is a duplicate of a better one (NMS): [0, 1]
   nms_iou: 0.3
-  # windows per forward
+  # windows per forward (>= 1)
   batch_size: 16
   # rasterio resampling from raster pixels to the model's (bilinear | average | nearest | cubic ...)
   resampling: bilinear
   # mask logit threshold (0 = probability 0.5)
   mask_threshold: 0.0
-  # window encoder features kept across queries (LRU)
+  # window encoder features kept across queries (LRU; >= 0)
   cache_windows: 4096
 
 # batch mode and the evaluation: Lightning's predict loop (devices: N with strategy: ddp where available)

@@ -25,13 +25,19 @@ def _plain(value: Any) -> Any:
 
 
 def settings_from_config(cfg: DictConfig, precision: str | None = None):
+    from dataclasses import fields
+
     from gageo.search.searcher import SearchSettings
 
     s = dict(_plain(cfg.search))
+    known = [f.name for f in fields(SearchSettings) if f.name != "precision"]
+    unknown = sorted(set(s) - set(known))
+    if unknown:
+        raise PredictInputError(f"search.{unknown[0]}: not a search setting (known: {', '.join(known)})")
     s["precision"] = precision or str(cfg.precision)
     if s.get("model_gsd_m") is None:
         s.pop("model_gsd_m")
-    return SearchSettings(**s)
+    return SearchSettings(**s)  # checks every value, naming the key (SearchSettings.__post_init__)
 
 
 def _prior(cfg: DictConfig, area: Any):
@@ -89,12 +95,19 @@ def run_search(cfg: DictConfig) -> Any:
     if OmegaConf.is_missing(cfg, "ckpt_path") or not cfg.ckpt_path:
         raise PredictInputError("ckpt_path=... is required: a gageo .ckpt or run folder, a converted folder, or an "
                                 "official GAGeo checkpoint")
+    # every setting checked before the (slow) checkpoint load, each error naming its key
+    settings_from_config(cfg)
+    max_side = cfg.get("overview_max_side", 1600)
+    if isinstance(max_side, bool) or not isinstance(max_side, int) or max_side < 1:
+        raise PredictInputError(f"overview_max_side={max_side!r}: expected a whole number of pixels >= 1")
+    if area is not None:
+        _prior(cfg, area)
     predictor = Predictor.from_checkpoint(cfg.ckpt_path, dict(_plain(cfg.get("net")) or {}),
                                           device=str(cfg.get("device", "cpu")),
                                           allow_pickle=bool(cfg.get("allow_pickle", False)))
     out_dir = Path(str(cfg.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
-    overview = dict(overview=bool(cfg.get("overview", True)), overview_max_side=int(cfg.get("overview_max_side", 1600)))
+    overview = dict(overview=bool(cfg.get("overview", True)), overview_max_side=max_side)
 
     if mode == "eval":
         from gageo.search.evaluate import run_search_eval

@@ -82,6 +82,42 @@ class SearchSettings:
     mask_threshold: float = 0.0
     cache_windows: int = 4096
 
+    def __post_init__(self) -> None:
+        # checked at construction, so a bad value names its key instead of giving an empty or odd result
+        # (batch_size=-1 used to run no window at all and answer with no candidate)
+        _check_setting("model_gsd_m", self.model_gsd_m, "a number > 0 (metres per model input pixel)", _positive)
+        if self.window_m is not None:
+            _check_setting("window_m", self.window_m, "null or a number > 0 (metres)", _positive)
+        _check_setting("overlap", self.overlap, "a number in [0, 1)", lambda v: _number(v) and 0 <= v < 1)
+        _check_setting("top_k", self.top_k, "a whole number >= 1", lambda v: _whole(v) and v >= 1)
+        _check_setting("nms_iou", self.nms_iou, "a number in [0, 1]", lambda v: _number(v) and 0 <= v <= 1)
+        _check_setting("batch_size", self.batch_size, "a whole number >= 1", lambda v: _whole(v) and v >= 1)
+        _check_setting("precision", self.precision, "fp32 or bf16", lambda v: v in ("fp32", "bf16"))
+        from rasterio.enums import Resampling
+
+        names = sorted(r.name for r in Resampling)
+        _check_setting("resampling", self.resampling, f"one of {', '.join(names)}", lambda v: v in names)
+        _check_setting("mask_threshold", self.mask_threshold, "a finite number (a mask logit)",
+                       lambda v: _number(v) and math.isfinite(v))
+        _check_setting("cache_windows", self.cache_windows, "a whole number >= 0", lambda v: _whole(v) and v >= 0)
+
+
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _whole(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _positive(value: Any) -> bool:
+    return _number(value) and math.isfinite(value) and value > 0
+
+
+def _check_setting(key: str, value: Any, expected: str, ok: Any) -> None:
+    if not ok(value):
+        raise PredictInputError(f"search.{key}={value!r}: expected {expected} (conf/search.yaml)")
+
 
 @dataclass(frozen=True)
 class Prior:
@@ -90,6 +126,12 @@ class Prior:
     x: float
     y: float
     radius_m: float
+
+    def __post_init__(self) -> None:
+        if not _positive(self.radius_m):
+            raise PredictInputError(f"prior.radius_m={self.radius_m!r}: expected a number > 0 (metres)")
+        if not all(_number(v) and math.isfinite(v) for v in (self.x, self.y)):
+            raise PredictInputError(f"prior: the centre ({self.x!r}, {self.y!r}) must be finite map coordinates")
 
     @classmethod
     def from_lonlat(cls, lon: float, lat: float, radius_m: float, crs: Any) -> Prior:
