@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -272,3 +273,42 @@ def test_evaluations_follow_the_training_sweeps_order_not_the_shells(tmp_path):
     seeds = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[3]
              for line in written["zeroshot_seeds.md"].read_text().splitlines() if "trained:" in line}
     assert seeds["trained:+loss_ablation=contrastive"] == "21.00 ± 1.00"  # jobs 6, 7, 8
+
+
+@pytest.mark.parametrize("damage, error", [
+    (lambda job: (job / "status.json").write_text("[1, 2]"), r"status\.json: expected a JSON object, got list"),
+    (lambda job: (job / "status.json").write_bytes(b"\xff\xfe{"), r"status\.json: not valid JSON"),
+    (lambda job: (job / ".hydra" / "overrides.yaml").write_text("a: [\n"), r"\.hydra/overrides\.yaml: not valid YAML"),
+    (lambda job: (job / "results.json").write_text("[1]"), r"results\.json: expected a JSON object, got list"),
+    (lambda job: (job / "results.json").write_text(json.dumps({"rows": [{"model": "GAGeo"}]})),
+     r"results\.json: row 0 has no string 'split', 'setup', 'prompt'"),
+    (lambda job: (job / "results.json").write_text(json.dumps({"rows": [
+        {"model": "GAGeo", "split": "seen", "setup": "d2s", "prompt": "point", "metrics": {"acc50": "x"}}]})),
+     r"results\.json: row 0 \(GAGeo seen d2s\): metrics that are not numbers: \{'acc50': 'x'\}"),
+])
+def test_a_malformed_job_file_marks_its_run_instead_of_crashing_the_report(tmp_path, damage, error):
+    """Each of these used to stop the whole report (AttributeError, UnicodeDecodeError, yaml ParserError,
+    KeyError, ValueError), naming no file."""
+    sweep = tmp_path / "multirun"
+    damage(_job(sweep, 0, ["loss=grounding"], "finished", acc50=0.25))
+    _job(sweep, 1, ["loss=full"], "finished", acc50=0.75)
+    runs = find_runs(sweep)
+    assert runs[0].status == "unreadable" and re.search(error, runs[0].error), runs[0].error
+    written = write_report(sweep)
+    assert "**UNREADABLE**" in written["ablation.md"].read_text()
+
+
+def test_a_nan_seed_is_marked_not_averaged_and_does_not_crash_the_figure(tmp_path):
+    """A seed whose metric is NaN (null in results.json) crashed the ablation figure (100 * None) and
+    would have been left out of its point's mean silently."""
+    sweep = tmp_path / "multirun"
+    for num, (loss, seed, acc50) in enumerate([("grounding", 0, 0.20), ("grounding", 1, float("nan")),
+                                               ("grounding", 2, 0.40), ("full", 0, 0.50), ("full", 1, 0.70)]):
+        _job(sweep, num, ["+experiment=ablation_loss", f"loss={loss}", f"seed={seed}"], "finished", acc50=acc50)
+    written = write_report(sweep)
+    assert written["ablation.png"].stat().st_size > 1000
+    seeds = (sweep / "report" / "ablation_seeds.md").read_text()
+    grounding = next(line for line in seeds.splitlines() if line.startswith("| loss=grounding"))
+    assert "30.00 ± 14.14 (1 NaN)" in grounding  # the mean of 20 and 40, and the NaN seed said
+    steps = (sweep / "report" / "ablation_steps.md").read_text()
+    assert "(1 NaN)" in steps

@@ -24,13 +24,12 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from gageo.metrics.results import (
     LAYOUTS,
-    RESULTS_FILE,
     SETUP_TITLES,
     STATUS_FILE,
     Column,
@@ -42,6 +41,7 @@ from gageo.metrics.results import (
     setup_header,
     spread_setups,
 )
+from gageo.metrics.run_files import RunRecord, read_run
 
 # (metric key, column title, percent, decimals): every report cell has 2 decimals
 ABLATION_COLUMNS: tuple[Column, ...] = (("macc", "mAcc", True, 2), ("acc50", "Acc@50", True, 2),
@@ -55,81 +55,6 @@ TRAINED_PREFIX = "trained:"
 
 class NoFinishedRuns(RuntimeError):
     """The folder holds no finished run."""
-
-
-@dataclass
-class RunRecord:
-    """One run folder: where it is, its status, its overrides and (when finished) its results rows."""
-
-    path: Path
-    status: str
-    overrides: list[str] = field(default_factory=list)
-    error: str | None = None
-    rows: list[dict[str, Any]] = field(default_factory=list)
-    label: str = ""
-    # an evaluation of a checkpoint that a gageo training run wrote: that run's folder and overrides
-    trained_run: Path | None = None
-    trained_overrides: list[str] | None = None
-
-    @property
-    def finished(self) -> bool:
-        return self.status == "finished" and bool(self.rows)
-
-
-def _read_overrides(run: Path, status: dict) -> list[str]:
-    path = run / ".hydra" / "overrides.yaml"
-    if path.is_file():
-        from omegaconf import OmegaConf
-
-        return [str(x) for x in OmegaConf.load(path)]
-    return [str(x) for x in status.get("overrides", [])]
-
-
-def _trained_run(overrides: Sequence[str]) -> Path | None:
-    """The folder of the gageo training run whose checkpoint ``ckpt_path=`` names (it holds
-    ``checkpoints/<file>``; a relative path is taken from the current folder, as the CLI took it); None
-    when there is no such override or the checkpoint's folder is not a run folder."""
-    value = next((o.split("=", 1)[1] for o in overrides if o.lstrip("+~").startswith("ckpt_path=")), None)
-    if not value:
-        return None
-    ckpt = Path(value.strip("'\""))
-    run = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt.parent
-    return run if (run / ".hydra" / "overrides.yaml").is_file() or (run / STATUS_FILE).is_file() else None
-
-
-def _read_status(run: Path) -> dict[str, Any]:
-    """The run's ``status.json`` ({} when absent; status "unreadable" with the error when broken)."""
-    if not (run / STATUS_FILE).is_file():
-        return {}
-    try:
-        return json.loads((run / STATUS_FILE).read_text())
-    except json.JSONDecodeError as err:
-        return {"status": "unreadable", "error": f"status.json: {err}"}
-
-
-def _run_overrides(run: Path) -> list[str]:
-    return _read_overrides(run, _read_status(run))
-
-
-def read_run(run: Path) -> RunRecord:
-    """Read one run folder (status, overrides, results); never raises on a broken run."""
-    status = _read_status(run)
-    state = status.get("status", "unfinished")
-    if state == "running":
-        state = "unfinished"  # killed, or still running
-    overrides = _read_overrides(run, status)
-    trained = _trained_run(overrides)
-    record = RunRecord(path=run, status=state, overrides=overrides, error=status.get("error"), trained_run=trained,
-                       trained_overrides=_run_overrides(trained) if trained is not None else None)
-    results = run / RESULTS_FILE
-    if results.is_file():
-        try:
-            record.rows = json.loads(results.read_text()).get("rows", [])
-        except json.JSONDecodeError as err:
-            record.status, record.error = "unreadable", f"results.json: {err}"
-    elif state == "finished":
-        record.status, record.error = "no results", "finished without results.json (test: false?)"
-    return record
 
 
 def find_runs(folder: str | Path) -> list[RunRecord]:
@@ -254,13 +179,26 @@ def _zeroshot_metrics(runs: Sequence[RunRecord]) -> list[_Metric]:
             for split, setup, prompt in cases for key, title, percent, _ in ZEROSHOT_COLUMNS]
 
 
-def _values(members: Sequence[RunRecord], metric: _Metric, model: str = "GAGeo") -> list[float]:
-    """One metric of one sweep point, a value per finished run: its ``model`` row of the metric's split
-    and setup (and prompt: baselines take none, so any)."""
-    return [float(row["metrics"][metric.key]) * (100 if metric.percent else 1) for r in members if r.finished
+def _raw_values(members: Sequence[RunRecord], metric: _Metric, model: str = "GAGeo") -> list[float]:
+    """One metric of one sweep point, a value per finished run (NaN where the run recorded NaN / null): its
+    ``model`` row of the metric's split and setup (and prompt: baselines take none, so any)."""
+    return [math.nan if row["metrics"].get(metric.key) is None else float(row["metrics"][metric.key])
+            * (100 if metric.percent else 1) for r in members if r.finished
             for row in r.rows if row["model"] == model and row["split"] == metric.split
             and row["setup"] == metric.setup and (model != "GAGeo" or row["prompt"] == metric.prompt)
-            and row["metrics"].get(metric.key) is not None]
+            and metric.key in row["metrics"]]
+
+
+def _values(members: Sequence[RunRecord], metric: _Metric, model: str = "GAGeo") -> list[float]:
+    """The finite values of ``_raw_values`` (a NaN seed is counted by ``_nan_note``, not averaged)."""
+    return [v for v in _raw_values(members, metric, model) if math.isfinite(v)]
+
+
+def _nan_note(members: Sequence[RunRecord], metric: _Metric, model: str = "GAGeo") -> str:
+    """`` (k NaN)`` when k finished runs recorded no finite value of the metric, so a mean over fewer
+    seeds than the seeds column says is marked, not silent."""
+    missing = sum(not math.isfinite(v) for v in _raw_values(members, metric, model))
+    return f" ({missing} NaN)" if missing else ""
 
 
 def _mean_std(values: Sequence[float]) -> str:
@@ -289,13 +227,14 @@ def seed_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str = "po
         return None
     header = ["run", "seeds"] + [m.title for m in metrics]
     lines = [[label, f"{sum(r.finished for r in members)} of {len(members)}"]
-             + [_mean_std(_values(members, m)) for m in metrics] for label, members in groups.items()]
+             + [_mean_std(_values(members, m)) + _nan_note(members, m) for m in metrics]
+             for label, members in groups.items()]
     if baselines:
         models = dict.fromkeys(row["model"] for r in runs if r.finished for row in r.rows if row["model"] != "GAGeo")
         for model in models:
             counted = [r for r in runs if r.finished and any(row["model"] == model for row in r.rows)]
             lines.append([f"{model} baseline", f"{len(counted)} runs"]
-                         + [_mean_std(_values(counted, m, model)) for m in metrics])
+                         + [_mean_std(_values(counted, m, model)) + _nan_note(counted, m, model) for m in metrics])
     return header, lines
 
 
@@ -324,18 +263,19 @@ def seed_step_table(runs: Sequence[RunRecord], split: str = "seen", prompt: str 
         line = [f"{after} vs {before}", f"{sum(r.finished for r in new)} vs {sum(r.finished for r in old)}"]
         for metric in metrics:
             a, b = _values(new, metric), _values(old, metric)
+            note = _nan_note(new, metric) + _nan_note(old, metric)
             if len(a) < 2 or len(b) < 2:
-                line.append("–")
+                line.append("–" + note)
                 continue
             compared = True
             delta = statistics.fmean(a) - statistics.fmean(b)
             if _constant(a) and _constant(b):
                 # every seed the same on both sides (a count metric on few samples can be): Welch's t
                 # would be infinite and p 0, which says nothing about the seed-to-seed spread
-                line.append(f"{delta:+.2f}")
+                line.append(f"{delta:+.2f}{note}")
                 continue
             pvalue = float(ttest_ind(a, b, equal_var=False).pvalue)
-            line.append(f"{delta:+.2f}" if math.isnan(pvalue) else f"{delta:+.2f} (p {pvalue:.3f})")
+            line.append((f"{delta:+.2f}" if math.isnan(pvalue) else f"{delta:+.2f} (p {pvalue:.3f})") + note)
         lines.append(line)
     return (header, lines) if compared else None
 
@@ -424,7 +364,8 @@ def ablation_figure(runs: Sequence[RunRecord], path: Path, split: str = "seen", 
             for run in runs:
                 match = [row for row in run.rows if row["model"] == "GAGeo" and row["split"] == split
                          and row["setup"] == setup and row["prompt"] == prompt]
-                values.append(100 * match[0]["metrics"].get(key, 0.0) if match else 0.0)
+                value = match[0]["metrics"].get(key) if match else 0.0
+                values.append(math.nan if value is None else 100 * value)  # NaN (null): no bar, not a crash
             xs = [i + (j - (len(setups) - 1) / 2) * width for i in range(len(runs))]
             ax.bar(xs, values, width=width, label=SETUP_TITLES.get(setup, setup))
         ax.set_xticks(range(len(runs)))
