@@ -430,3 +430,50 @@ def test_search_config_errors_name_the_key_before_the_checkpoint_load(area_tif, 
             run_search(compose_config("search", [*base, *extra]))
     with pytest.raises(PredictInputError, match=r"prior\.radius_m=0"):
         Prior(1.0, 2.0, 0.0)
+
+
+def _write_values(path: Path, bands: np.ndarray, nodata=None) -> Path:
+    """A georeferenced raster of ``bands`` [3,H,W] in their own dtype (float, 16-bit ...)."""
+    with rasterio.open(path, "w", driver="GTiff", width=bands.shape[2], height=bands.shape[1], count=3,
+                       dtype=str(bands.dtype), crs=CRS, transform=Affine(GSD, 0, ORIGIN[0], 0, -GSD, ORIGIN[1]),
+                       nodata=nodata) as dst:
+        dst.write(bands)
+    return path
+
+
+def _read_all(area) -> np.ndarray:
+    from gageo.search.raster import read_window
+
+    with rasterio.open(area.path) as ds:  # the whole raster at its own size: no resampling in the way
+        return read_window(ds, area, 0, 0, area.width, area.height, area.width, "nearest")
+
+
+def test_raster_values_are_scaled_by_their_range_and_nodata_is_never_image_data(tmp_path):
+    """Floats were always taken as [0, 1] (a 0..255 float orthophoto came out white), 16-bit by 65535
+    (12-bit imagery came out black), and nodata pixels were scaled like image values."""
+    rng = np.random.default_rng(1)
+    grey = rng.integers(10, 250, size=(3, 48, 48)).astype(np.float32)  # square: read_window reads squares
+    expected = np.moveaxis(grey, 0, -1).astype(np.uint8)
+    unit = open_area(_write_values(tmp_path / "unit.tif", grey / 255.0))
+    assert unit.value_range == (0.0, 1.0) and np.abs(_read_all(unit).astype(int) - expected).max() <= 1
+    byte_float = open_area(_write_values(tmp_path / "f255.tif", grey))
+    assert byte_float.value_range == (0.0, 255.0) and np.array_equal(_read_all(byte_float), expected)
+
+    with_nodata = grey.copy()
+    with_nodata[:, :10, :10] = -9999.0
+    area = open_area(_write_values(tmp_path / "nodata.tif", with_nodata, nodata=-9999.0))
+    rgb = _read_all(area)
+    assert area.nodata == -9999.0 and area.value_range == (0.0, 255.0)
+    assert (rgb[:10, :10] == 0).all() and np.array_equal(rgb[10:, 10:], expected[10:, 10:])
+
+    twelve_bit = (grey * 16).astype(np.uint16)  # values up to ~4000 of a 12-bit sensor
+    twelve_bit[:, :5, :5] = 65535
+    path = _write_values(tmp_path / "u12.tif", twelve_bit, nodata=65535)
+    with pytest.raises(RasterError, match=r"u12\.tif: uint16 values span \[\d+, \d+\], neither \[0, 1\] nor "
+                                          r"\[0, 255\].*area_value_range=\[low,high\]"):
+        open_area(path)
+    scaled = open_area(path, value_range=[0, 4080])
+    rgb = _read_all(scaled)
+    assert (rgb[:5, :5] == 0).all() and np.abs(rgb[5:, 5:].astype(int) - expected[5:, 5:]).max() <= 1
+    with pytest.raises(RasterError, match=r"area_value_range=\[5, 5\]: expected finite low < high"):
+        open_area(path, value_range=[5, 5])

@@ -31,6 +31,9 @@ num_threads: null
 
 query: null
 area: null
+# [low, high] raster values that map to 0..255 (null: uint8 as is; other types only when their values
+# lie in [0, 1] or [0, 255], else refused: e.g. [0,4095] for 12-bit imagery). Nodata pixels read as black.
+area_value_range: null
 id: null
 prompt:
   point: null

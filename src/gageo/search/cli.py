@@ -91,7 +91,7 @@ def run_search(cfg: DictConfig) -> Any:
                                     "prompt.box / prompt.mask), or queries=LIST.json|csv area=RASTER.tif")
         if not cfg.get("area"):
             raise PredictInputError("area=RASTER.tif is required: a georeferenced orthophoto (projected CRS)")
-        area = open_area(cfg.area)  # raster errors before the checkpoint load
+        area = open_area(cfg.area, _plain(cfg.get("area_value_range")))  # raster errors before the checkpoint load
     if OmegaConf.is_missing(cfg, "ckpt_path") or not cfg.ckpt_path:
         raise PredictInputError("ckpt_path=... is required: a gageo .ckpt or run folder, a converted folder, or an "
                                 "official GAGeo checkpoint")
