@@ -388,3 +388,93 @@ def test_search_eval_experiment_runs_both_precisions(synth_geo, tiny_ckpt, tmp_p
     table = (tmp_path / "search_eval.md").read_text()
     assert all(f"| {p} | all |" in table for p in precisions)
     assert list((tmp_path / "overviews").glob("*_overview.png"))
+
+
+@pytest.mark.parametrize("key, value, expected", [
+    ("batch_size", -1, r"search\.batch_size=-1: expected a whole number >= 1"),
+    ("batch_size", 0, r"search\.batch_size=0: expected a whole number >= 1"),
+    ("batch_size", 2.5, r"search\.batch_size=2\.5: expected a whole number"),
+    ("top_k", 0, r"search\.top_k=0: expected a whole number >= 1"),
+    ("overlap", 1.0, r"search\.overlap=1\.0: expected a number in \[0, 1\)"),
+    ("overlap", -0.1, r"search\.overlap=-0\.1"),
+    ("nms_iou", 1.5, r"search\.nms_iou=1\.5: expected a number in \[0, 1\]"),
+    ("window_m", -5.0, r"search\.window_m=-5\.0: expected null or a number > 0"),
+    ("model_gsd_m", 0.0, r"search\.model_gsd_m=0\.0: expected a number > 0"),
+    ("resampling", "bicubic", r"search\.resampling='bicubic': expected one of .*bilinear"),
+    ("mask_threshold", float("nan"), r"search\.mask_threshold=nan: expected a finite number"),
+    ("cache_windows", -1, r"search\.cache_windows=-1: expected a whole number >= 0"),
+    ("precision", "fp16", r"search\.precision='fp16': expected fp32 or bf16"),
+])
+def test_every_search_setting_is_checked_naming_its_key(key, value, expected):
+    """batch_size=-1 used to run no window and answer with an empty result; the others searched oddly or
+    failed deep inside the search."""
+    from gageo.inference.errors import PredictInputError
+
+    with pytest.raises(PredictInputError, match=expected):
+        SearchSettings(**{"model_gsd_m": GSD, key: value})
+    with pytest.raises(PredictInputError, match=expected):  # AreaSearcher's keyword overrides too
+        AreaSearcher(RedStub(), SearchSettings(model_gsd_m=GSD), **{key: value})
+
+
+def test_search_config_errors_name_the_key_before_the_checkpoint_load(area_tif, query_png, tmp_path):
+    from gageo.config import compose_config
+    from gageo.inference.errors import PredictInputError
+    from gageo.search.cli import run_search
+
+    base = [f"query={query_png}", f"area={area_tif}", "prompt.point=[5,5]", f"ckpt_path={tmp_path / 'never_read.ckpt'}",
+            f"output_dir={tmp_path / 'out'}"]
+    for extra, expected in ((["search.batch_size=-1"], r"search\.batch_size=-1"),
+                            (["+search.stride=3"], r"search\.stride: not a search setting"),
+                            (["prior.x=400100", "prior.y=5300200", "prior.radius_m=-5"], r"prior\.radius_m=-5"),
+                            (["overview_max_side=0"], r"overview_max_side=0")):
+        with pytest.raises(PredictInputError, match=expected):
+            run_search(compose_config("search", [*base, *extra]))
+    with pytest.raises(PredictInputError, match=r"prior\.radius_m=0"):
+        Prior(1.0, 2.0, 0.0)
+
+
+def _write_values(path: Path, bands: np.ndarray, nodata=None) -> Path:
+    """A georeferenced raster of ``bands`` [3,H,W] in their own dtype (float, 16-bit ...)."""
+    with rasterio.open(path, "w", driver="GTiff", width=bands.shape[2], height=bands.shape[1], count=3,
+                       dtype=str(bands.dtype), crs=CRS, transform=Affine(GSD, 0, ORIGIN[0], 0, -GSD, ORIGIN[1]),
+                       nodata=nodata) as dst:
+        dst.write(bands)
+    return path
+
+
+def _read_all(area) -> np.ndarray:
+    from gageo.search.raster import read_window
+
+    with rasterio.open(area.path) as ds:  # the whole raster at its own size: no resampling in the way
+        return read_window(ds, area, 0, 0, area.width, area.height, area.width, "nearest")
+
+
+def test_raster_values_are_scaled_by_their_range_and_nodata_is_never_image_data(tmp_path):
+    """Floats were always taken as [0, 1] (a 0..255 float orthophoto came out white), 16-bit by 65535
+    (12-bit imagery came out black), and nodata pixels were scaled like image values."""
+    rng = np.random.default_rng(1)
+    grey = rng.integers(10, 250, size=(3, 48, 48)).astype(np.float32)  # square: read_window reads squares
+    expected = np.moveaxis(grey, 0, -1).astype(np.uint8)
+    unit = open_area(_write_values(tmp_path / "unit.tif", grey / 255.0))
+    assert unit.value_range == (0.0, 1.0) and np.abs(_read_all(unit).astype(int) - expected).max() <= 1
+    byte_float = open_area(_write_values(tmp_path / "f255.tif", grey))
+    assert byte_float.value_range == (0.0, 255.0) and np.array_equal(_read_all(byte_float), expected)
+
+    with_nodata = grey.copy()
+    with_nodata[:, :10, :10] = -9999.0
+    area = open_area(_write_values(tmp_path / "nodata.tif", with_nodata, nodata=-9999.0))
+    rgb = _read_all(area)
+    assert area.nodata == -9999.0 and area.value_range == (0.0, 255.0)
+    assert (rgb[:10, :10] == 0).all() and np.array_equal(rgb[10:, 10:], expected[10:, 10:])
+
+    twelve_bit = (grey * 16).astype(np.uint16)  # values up to ~4000 of a 12-bit sensor
+    twelve_bit[:, :5, :5] = 65535
+    path = _write_values(tmp_path / "u12.tif", twelve_bit, nodata=65535)
+    with pytest.raises(RasterError, match=r"u12\.tif: uint16 values span \[\d+, \d+\], neither \[0, 1\] nor "
+                                          r"\[0, 255\].*area_value_range=\[low,high\]"):
+        open_area(path)
+    scaled = open_area(path, value_range=[0, 4080])
+    rgb = _read_all(scaled)
+    assert (rgb[:5, :5] == 0).all() and np.abs(rgb[5:, 5:].astype(int) - expected[5:, 5:]).max() <= 1
+    with pytest.raises(RasterError, match=r"area_value_range=\[5, 5\]: expected finite low < high"):
+        open_area(path, value_range=[5, 5])

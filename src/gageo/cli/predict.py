@@ -8,11 +8,13 @@ import sys
 import hydra
 from omegaconf import DictConfig
 
+from gageo.cli import command_line
 from gageo.config import register_resolvers
 
 register_resolvers()  # before Hydra resolves the run folder (conf/hydra/default.yaml)
 
 
+@command_line("gageo-predict")
 @hydra.main(version_base="1.3", config_path="../conf", config_name="predict")
 def main(cfg: DictConfig) -> None:
     # the network code (torch, Lightning) is imported when a job runs, so --help and --cfg answer at once

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig
 
+from gageo.cli import command_line
 from gageo.config import register_resolvers
 
 # explicit, before Hydra resolves the run folder (conf/hydra/default.yaml); a launcher's worker (submitit)
@@ -23,4 +24,4 @@ def train_task(cfg: DictConfig) -> float | None:
     return metric_value(metrics, cfg.get("optimized_metric"))
 
 
-main = hydra.main(version_base="1.3", config_path="../conf", config_name="train")(train_task)
+main = command_line("gageo-train")(hydra.main(version_base="1.3", config_path="../conf", config_name="train")(train_task))

@@ -49,7 +49,10 @@ def is_rank_zero() -> bool:
         return False
     if "RANK" in os.environ or "SLURM_PROCID" in os.environ:
         return True
-    return int(os.environ.get("NODE_RANK", os.environ.get("GROUP_RANK", "0"))) == 0
+    from gageo.utils.launch_env import env_int
+
+    node = env_int("NODE_RANK")  # a clear error naming a non-integer value, not a bare int() one
+    return (node if node is not None else env_int("GROUP_RANK") or 0) == 0
 
 
 def write_status(out_dir: Path, status: str, **extra: Any) -> None:
@@ -72,6 +75,9 @@ def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], d
     @functools.wraps(task)
     def wrapped(cfg: DictConfig) -> dict:
         register_resolvers()  # a job may run where no entry point ran (a Python caller, a launcher's worker)
+        from gageo.utils.launch_env import check_distributed_env
+
+        check_distributed_env()  # NODE_RANK=abc: an error naming it before anything runs
         out_dir = output_dir_of(cfg)
         overrides = job_overrides()
         if cfg.get("resume", False):
@@ -112,25 +118,52 @@ def _comparable(overrides: list[str]) -> list[str]:
 def finished_attempt(out_dir: Path, overrides: list[str]) -> dict[str, float] | None:
     """The metrics of an earlier attempt of this job in ``out_dir`` if it finished; None if there is none or
     it did not finish. Raises ``ConfigError`` when the folder holds a different job (the rerun's sweep values
-    or their order differ from the first run's), so a resumed sweep never mixes two sweeps."""
+    or their order differ from the first run's), so a resumed sweep never mixes two sweeps, and when its
+    ``status.json`` or ``metrics.json`` is truncated or not what gageo writes (the error names the file)."""
+    from gageo.engine.validation import ConfigError
+
     path = out_dir / STATUS_FILE
     if not path.is_file():
         return None
-    try:
-        status = json.loads(path.read_text())
-    except json.JSONDecodeError:
-        return None  # a torn write of a killed run: not finished
+    status = _read_record(path, "a JSON object", dict)
     previous = status.get("overrides")
+    if previous is not None and not (isinstance(previous, list) and all(isinstance(o, str) for o in previous)):
+        raise ConfigError(f"resume=true: {path}: 'overrides' is {previous!r}, not a list of strings; "
+                          f"{_UNREADABLE_ADVICE}")
     if previous is not None and _comparable(list(previous)) != _comparable(overrides):
-        from gageo.engine.validation import ConfigError
-
         raise ConfigError(f"resume=true: {out_dir} holds a job with overrides {_comparable(list(previous))}, but this "
                           f"job has {_comparable(overrides)}; rerun the first command unchanged (same sweep values "
                           "in the same order) with hydra.sweep.dir=<its sweep folder> resume=true")
     metrics = out_dir / METRICS_FILE
     if status.get("status") != "finished" or not metrics.is_file():
         return None
-    return {k: float(v) for k, v in json.loads(metrics.read_text()).items() if isinstance(v, (int, float))}
+    values = _read_record(metrics, "a JSON object of metric values", dict)
+    bad = {k: v for k, v in values.items() if isinstance(v, bool) or not isinstance(v, (int, float))}
+    if bad:
+        raise ConfigError(f"resume=true: {metrics}: values that are not numbers: {dict(list(bad.items())[:5])}; "
+                          f"{_UNREADABLE_ADVICE}")
+    return {k: float(v) for k, v in values.items()}
+
+
+_UNREADABLE_ADVICE = ("cannot tell which job this folder holds or what it recorded; move the folder aside (or "
+                      "delete its status.json) to run the job again")
+
+
+def _read_record(path: Path, expected: str, kind: type) -> Any:
+    """A run record (``status.json`` / ``metrics.json``) as ``kind``, or a ``ConfigError`` naming the file.
+
+    Both are written whole (``status.json`` atomically), so a torn or foreign file is not a state of a
+    job that gageo wrote: resuming past it could mix this job with another one, so it is refused."""
+    from gageo.engine.validation import ConfigError
+
+    try:
+        value = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"resume=true: {path} is not valid JSON ({err}); {_UNREADABLE_ADVICE}") from err
+    if not isinstance(value, kind):
+        raise ConfigError(f"resume=true: {path}: expected {expected}, got {type(value).__name__}; "
+                          f"{_UNREADABLE_ADVICE}")
+    return value
 
 
 def resume_point(cfg: DictConfig, out_dir: Path) -> str | None:

@@ -36,6 +36,7 @@ from gageo.engine.loading import build_lit_module, load_model, merge_checkpoint_
 from gageo.engine.resumable import ExactResumeCallback
 from gageo.engine.validation import check_training_weights, validate_config
 from gageo.utils.instantiate import instantiate_children
+from gageo.utils.launch_env import check_single_process_rank
 from gageo.utils.logging import get_logger
 from gageo.utils.rich_utils import print_config_tree
 from gageo.weights import load_torch_file, resolve_checkpoint, verify_checkpoint
@@ -88,8 +89,10 @@ def build_datamodule(cfg: DictConfig) -> pl.LightningDataModule:
 
 def build_trainer(cfg: DictConfig, callbacks: list | None = None, loggers: list | None = None) -> pl.Trainer:
     log.info(f"trainer <{cfg.trainer._target_}>")
-    return hydra.utils.instantiate(cfg.trainer, callbacks=callbacks or [], logger=loggers or False,
-                                   _convert_="partial")
+    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks or [], logger=loggers or False,
+                                      _convert_="partial")
+    check_single_process_rank(trainer.world_size)  # a stale RANK=1 would silently write no run files
+    return trainer
 
 
 # ---------------------------------------------------------------------------------------------- results

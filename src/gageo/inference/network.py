@@ -25,7 +25,6 @@ checkpoint says; weights that then do not fit raise inference's ``CheckpointMism
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,6 +35,8 @@ from torch import nn
 
 from gageo.inference.errors import CheckpointMismatchError
 from gageo.models.gageo import GAGeo
+from gageo.stored_config import StoredConfigError, check_stored_config
+from gageo.weights.config_file import read_converted_config
 from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
 from gageo.weights.errors import CheckpointFileError, WeightsError
 from gageo.weights.official import find_official_run_config, load_gageo_checkpoint, read_gageo_checkpoint
@@ -141,9 +142,7 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     except WeightsError as err:
         raise _mismatch(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
     if config_file.is_file():
-        from gageo.stored_config import StoredConfigError, check_stored_config
-
-        kind, settings = "converted", json.loads(config_file.read_text())
+        kind, settings = "converted", read_converted_config(config_file)  # names the file and the key
         described = str(config_file)
         try:  # not instantiated today, but a stored config is checked the same way wherever it comes from
             check_stored_config(settings, config_file)

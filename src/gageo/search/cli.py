@@ -25,13 +25,19 @@ def _plain(value: Any) -> Any:
 
 
 def settings_from_config(cfg: DictConfig, precision: str | None = None):
+    from dataclasses import fields
+
     from gageo.search.searcher import SearchSettings
 
     s = dict(_plain(cfg.search))
+    known = [f.name for f in fields(SearchSettings) if f.name != "precision"]
+    unknown = sorted(set(s) - set(known))
+    if unknown:
+        raise PredictInputError(f"search.{unknown[0]}: not a search setting (known: {', '.join(known)})")
     s["precision"] = precision or str(cfg.precision)
     if s.get("model_gsd_m") is None:
         s.pop("model_gsd_m")
-    return SearchSettings(**s)
+    return SearchSettings(**s)  # checks every value, naming the key (SearchSettings.__post_init__)
 
 
 def _prior(cfg: DictConfig, area: Any):
@@ -55,7 +61,11 @@ def _trainer(cfg: DictConfig):
 
     options = dict(_plain(cfg.get("trainer")) or {})
     options.setdefault("enable_progress_bar", bool(cfg.get("progress", True)))
-    return L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False, **options)
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_model_summary=False, **options)
+    from gageo.utils.launch_env import check_single_process_rank
+
+    check_single_process_rank(trainer.world_size)  # a stale RANK=1 would silently write no results
+    return trainer
 
 
 def run_search(cfg: DictConfig) -> Any:
@@ -81,16 +91,23 @@ def run_search(cfg: DictConfig) -> Any:
                                     "prompt.box / prompt.mask), or queries=LIST.json|csv area=RASTER.tif")
         if not cfg.get("area"):
             raise PredictInputError("area=RASTER.tif is required: a georeferenced orthophoto (projected CRS)")
-        area = open_area(cfg.area)  # raster errors before the checkpoint load
+        area = open_area(cfg.area, _plain(cfg.get("area_value_range")))  # raster errors before the checkpoint load
     if OmegaConf.is_missing(cfg, "ckpt_path") or not cfg.ckpt_path:
         raise PredictInputError("ckpt_path=... is required: a gageo .ckpt or run folder, a converted folder, or an "
                                 "official GAGeo checkpoint")
+    # every setting checked before the (slow) checkpoint load, each error naming its key
+    settings_from_config(cfg)
+    max_side = cfg.get("overview_max_side", 1600)
+    if isinstance(max_side, bool) or not isinstance(max_side, int) or max_side < 1:
+        raise PredictInputError(f"overview_max_side={max_side!r}: expected a whole number of pixels >= 1")
+    if area is not None:
+        _prior(cfg, area)
     predictor = Predictor.from_checkpoint(cfg.ckpt_path, dict(_plain(cfg.get("net")) or {}),
                                           device=str(cfg.get("device", "cpu")),
                                           allow_pickle=bool(cfg.get("allow_pickle", False)))
     out_dir = Path(str(cfg.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
-    overview = dict(overview=bool(cfg.get("overview", True)), overview_max_side=int(cfg.get("overview_max_side", 1600)))
+    overview = dict(overview=bool(cfg.get("overview", True)), overview_max_side=max_side)
 
     if mode == "eval":
         from gageo.search.evaluate import run_search_eval
