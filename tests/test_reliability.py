@@ -18,7 +18,7 @@ import torch
 
 from gageo.config import run_name
 from gageo.engine.checkpoint_io import AtomicCheckpointIO
-from gageo.engine.run import load_configured_weights
+from gageo.engine.loading import load_configured_weights
 from gageo.inference import PredictInputError, make_request
 from gageo.inference.requests import MIN_IMAGE_SIDE, validate_request
 from gageo.weights import resolve_checkpoint

@@ -37,6 +37,7 @@ from gageo.search import (  # noqa: E402
     prepare_query,
     window_grid,
 )
+from gageo.search.batch import search_batch  # noqa: E402
 from gageo.search.output import write_result  # noqa: E402
 from gageo.search.raster import apply  # noqa: E402
 from gageo.synthcity.camera import relative_rotation  # noqa: E402
@@ -295,7 +296,7 @@ def test_batch_mode_through_trainer_predict(searcher, area_tif, query_png):
 
     trainer = L.Trainer(accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, callbacks=[Count()])
-    results = searcher.search_batch(queries, area_tif, priors=priors, trainer=trainer)
+    results = search_batch(searcher, queries, area_tif, priors=priors, trainer=trainer)
     assert trainer.state.fn == "predict"
     assert Count.batches == math.ceil(35 / 8) + math.ceil(results[1].windows_searched / 8)  # chunks per query
     single = searcher.search(queries[0], area_tif)

@@ -33,10 +33,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from gageo.inference.config_file import read_converted_config
 from gageo.inference.errors import CheckpointMismatchError
 from gageo.models.gageo import GAGeo
 from gageo.stored_config import StoredConfigError, check_stored_config
-from gageo.weights.config_file import read_converted_config
 from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
 from gageo.weights.errors import CheckpointFileError, WeightsError
 from gageo.weights.official import find_official_run_config, load_gageo_checkpoint, read_gageo_checkpoint
@@ -112,7 +112,7 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
             "(not written by gageo's train job?); convert it or pass an official GAGeo checkpoint"
         )
     from gageo.config import upgrade_net_settings
-    from gageo.stored_config import StoredConfigError, check_stored_config
+    from gageo.stored_config import StoredConfigError
 
     try:  # the whole stored config, before any of it becomes an OmegaConf node or an object
         check_stored_config(embedded, f"checkpoint {path} (gageo_config)")
@@ -142,12 +142,11 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     except WeightsError as err:
         raise _mismatch(f"cannot read {path} as a GAGeo checkpoint: {err}") from err
     if config_file.is_file():
-        kind, settings = "converted", read_converted_config(config_file)  # names the file and the key
-        described = str(config_file)
-        try:  # not instantiated today, but a stored config is checked the same way wherever it comes from
-            check_stored_config(settings, config_file)
+        try:  # names the file and the key; a foreign _target_ is refused as in any stored config
+            kind, settings = "converted", read_converted_config(config_file)
         except StoredConfigError as err:
             raise _mismatch(str(err)) from err
+        described = str(config_file)
     else:
         kind, described = "official", "the settings inferred from its weights"
         # the task-token split is not in the weights: the overrides, else the official run's config.yaml

@@ -12,18 +12,23 @@ holds all of them; merging into candidates is the same function as for one query
 
 from __future__ import annotations
 
+import csv
 import os
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import lightning as L
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from gageo.inference.errors import PredictInputError
+from gageo.inference.requests import read_json_records, refuse_duplicate_id
 from gageo.search.raster import AreaRaster, open_area
+from gageo.search.searcher import AreaSearcher, PreparedQuery, Prior, prepare_query
 
-__all__ = ["AreaSearchModule", "WindowChunks", "read_query_list", "search_with_trainer"]
+__all__ = ["AreaSearchModule", "WindowChunks", "read_query_list", "search_batch"]
 
 
 class WindowChunks(Dataset):
@@ -90,9 +95,14 @@ def default_trainer(progress: bool) -> L.Trainer:
                      enable_progress_bar=progress, enable_model_summary=False)
 
 
-def search_with_trainer(searcher: Any, queries: list, area: Any, *, priors: Sequence[Any] | None = None,
-                        trainer: L.Trainer | None = None, progress: bool = True, top_k: int | None = None) -> list:
-    """``SearchResult`` per query (in order), computed by ``trainer.predict`` (default: one CPU process)."""
+def search_batch(searcher: AreaSearcher, queries: Sequence[PreparedQuery], area: Any, *,
+                 priors: Sequence[Prior | None] | None = None, trainer: L.Trainer | None = None, progress: bool = True,
+                 top_k: int | None = None) -> list:
+    """Many prepared queries against one area: a ``SearchResult`` per query (in order), computed by
+    ``trainer.predict`` (default: one CPU process)."""
+    if not queries:
+        raise PredictInputError("search_batch: no queries given")
+    queries = list(queries)
     raster = area if isinstance(area, AreaRaster) else open_area(area)
     priors = list(priors) if priors is not None else [None] * len(queries)
     if len(priors) != len(queries):
@@ -127,13 +137,6 @@ def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, lis
     {"x", "y", "radius_m"}}`` (prior in the raster's map CRS). CSV columns: ``query`` and ``point_x, point_y``
     or ``box_x, box_y, box_w, box_h`` or ``mask``, optional ``id``, ``prior_x, prior_y, prior_radius_m``.
     Relative paths are relative to the list's folder; every record is checked before any compute."""
-    import csv
-    from pathlib import Path
-
-    from gageo.inference.errors import PredictInputError
-    from gageo.inference.requests import read_json_records, refuse_duplicate_id
-    from gageo.search.searcher import Prior, prepare_query
-
     p = Path(str(path)).expanduser()
     if not p.is_file():
         raise PredictInputError(f"queries: list file not found: {p}")

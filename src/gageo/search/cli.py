@@ -116,13 +116,13 @@ def run_search(cfg: DictConfig) -> Any:
                                out_dir)
     searcher = AreaSearcher(predictor, settings_from_config(cfg))
     if cfg.get("queries"):
-        from gageo.search.batch import read_query_list
+        from gageo.search.batch import read_query_list, search_batch
 
         queries, priors = read_query_list(cfg.queries, searcher.image_size)
         default_prior = _prior(cfg, area)
         priors = [p if p is not None else default_prior for p in priors]
         trainer = _trainer(cfg)
-        results = searcher.search_batch(queries, area, priors=priors, trainer=trainer,
+        results = search_batch(searcher, queries, area, priors=priors, trainer=trainer,
                                         progress=bool(cfg.get("progress", True)))
         if not trainer.is_global_zero:  # under DDP every rank holds all answers; one writes them
             return results

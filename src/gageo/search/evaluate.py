@@ -124,7 +124,7 @@ def run_search_eval(cfg: Any, searcher_factory: Any, out_dir: Path) -> dict[str,
     ``AreaSearcher`` (the CLI's, so that the checkpoint is loaded once)."""
     from shapely.geometry import Polygon
 
-    from gageo.search.batch import default_trainer
+    from gageo.search.batch import default_trainer, search_batch
     from gageo.search.output import write_result
     from gageo.search.raster import open_area
     from gageo.search.searcher import Prior, prepare_query
@@ -177,7 +177,7 @@ def run_search_eval(cfg: Any, searcher_factory: Any, out_dir: Path) -> dict[str,
                     priors.append(None)
                 targets.append((Polygon(truth["footprint_map"]), truth))
             t = time.perf_counter()
-            results = searcher.search_batch(queries, area, priors=priors, trainer=default_trainer(False), progress=False)
+            results = search_batch(searcher, queries, area, priors=priors, trainer=default_trainer(False), progress=False)
             wall += time.perf_counter() - t
             km2 += sum(area.area_km2 * r.windows_searched / r.windows_total for r in results)
             for res, (target, truth), i in zip(results, targets, idx, strict=True):

@@ -18,8 +18,9 @@ of its batch on its own and ``GAGeo.encode`` returns per-view ``reference*`` / `
 runs for every (query, window). ``precision="bf16"`` runs encoder and network under
 ``gageo.utils.precision.inference_autocast``; outputs are cast to float32 before any mapping.
 
-``search_batch`` answers many queries against one raster through Lightning's predict loop (``gageo.search.
-batch``), so ``Trainer(devices=N, strategy="ddp")`` spreads the work; a single CPU process is the default.
+``gageo.search.batch.search_batch(searcher, queries, area)`` answers many queries against one raster through
+Lightning's predict loop, so ``Trainer(devices=N, strategy="ddp")`` spreads the work; one CPU process is the
+default.
 """
 
 from __future__ import annotations
@@ -397,14 +398,3 @@ class AreaSearcher:
                 part = chosen[start : start + self.settings.batch_size]
                 raw += self.forward_windows(prepared, raster, part, self.read_windows(ds, raster, part))
         return self.finish(prepared, raster, windows, chosen, raw, prior, time.perf_counter() - t0, top_k)
-
-    def search_batch(self, queries: Sequence[PreparedQuery], area: str | os.PathLike | AreaRaster, *,
-                     priors: Sequence[Prior | None] | None = None, trainer: Any = None, progress: bool = True,
-                     top_k: int | None = None) -> list[SearchResult]:
-        """Many prepared queries against one area through ``Trainer.predict`` (``gageo.search.batch``)."""
-        from gageo.search.batch import search_with_trainer
-
-        if not queries:
-            raise PredictInputError("search_batch: no queries given")
-        return search_with_trainer(self, list(queries), area, priors=priors, trainer=trainer, progress=progress,
-                                   top_k=top_k)

@@ -16,6 +16,9 @@ import json
 from pathlib import Path
 from typing import Any
 
+from gageo.config import upgrade_net_settings
+from gageo.models.gageo import GAGeo
+from gageo.stored_config import check_stored_config
 from gageo.weights.errors import CheckpointReadError
 
 __all__ = ["ConfigFileError", "read_converted_config"]
@@ -52,9 +55,6 @@ def _expected(annotation: str) -> tuple[Any, str] | None:
 
 
 def _check_kwargs(path: Path, kwargs: Any) -> None:
-    from gageo.config import upgrade_net_settings
-    from gageo.models.gageo import GAGeo
-
     if not isinstance(kwargs, dict):
         raise ConfigFileError(f"{path}: 'gageo_kwargs' must be an object of GAGeo constructor arguments, got "
                               f"{type(kwargs).__name__}")
@@ -82,6 +82,8 @@ def read_converted_config(path: str | Path) -> dict[str, Any]:
         raise ConfigFileError(f"{path}: expected a JSON object with 'gageo_kwargs', got {type(settings).__name__}")
     if "gageo_kwargs" not in settings:
         raise ConfigFileError(f"{path}: no 'gageo_kwargs' (the GAGeo constructor arguments)")
+    # a foreign _target_ is refused first, by the check every stored config passes (names key and target)
+    check_stored_config(settings, path)
     _check_kwargs(path, settings["gageo_kwargs"])
     image_size = settings.get("image_size")
     if image_size is not None and not (_is_int(image_size) and image_size > 0):
