@@ -46,6 +46,8 @@ from gageo.data.transforms import (
     xyxy_to_cxcywh_normalised,
 )
 from gageo.data.validation import ImageInfoCache, RecordChecker, RecordProblem, resolve_bad_records
+from gageo.weights.errors import WeightsError
+from gageo.weights.reader import load_torch_file
 
 SUBSETS = {"CVOGL_DroneAerial": "d2s", "CVOGL_SVI": "g2s"}
 PANORAMA_HEADINGS_DEG = (-135.0, -45.0, 45.0, 135.0)
@@ -294,9 +296,10 @@ class CVOGLDataset(Dataset):
         if not self.records_file.is_file():
             raise DataError(f"CVOGL record file not found: {self.records_file}")
         try:
-            # plain Python containers only unless the user opts in: unpickling can run arbitrary code
-            records = torch.load(self.records_file, weights_only=not self.trust_pickle)
-        except Exception as exc:
+            # through the project's one torch reader: plain Python containers only unless the user opts in
+            # (unpickling can run arbitrary code)
+            records = load_torch_file(self.records_file, allow_pickle=self.trust_pickle)
+        except WeightsError as exc:
             hint = "" if self.trust_pickle else " (if the file is trusted and holds other objects, pass trust_pickle=True)"
             raise DataError(f"cannot read CVOGL record file {self.records_file}: {exc}{hint}") from exc
         if not isinstance(records, (list, tuple)):
