@@ -1,26 +1,18 @@
 """GAGeoLitModule: the Lightning wrapper that trains, validates and tests a built GAGeo network.
 
-It receives a built network (``gageo.models.GAGeo``), a built criterion (``gageo.losses.GAGeoCriterion``)
-and a metrics factory (a callable returning a fresh ``gageo.metrics.GeoLocMetrics``); nothing is built
-from config here. It owns the training loop details of the paper: AdamW and the warm-up + cosine schedule
-(``gageo.engine.schedule``), one training prompt type per micro-batch drawn from (seed, global step) so that
-every DDP rank uses the same type at each step (the official ``random`` draw after ``set_seed(42)`` in every
-process), the MoCo masks passed only when the criterion uses the contrastive term, the non-finite guard
-(``gageo.engine.nonfinite``), deterministic per-step RNG seeding (so a resumed run draws the same dropout
-masks), validation per setup with one prompt type (``val/d2s/acc50``) and testing on each evaluation loader
-the data module announces (``eval_loaders``) and each prompt type, with the encoder features computed once
-per batch, beside the mean-box baseline (``gageo.engine.baseline``).
+It receives a built network, criterion and metrics factory (nothing is built from config here) and owns
+the paper's loop: AdamW with the warm-up + cosine schedule (``engine.schedule``), one training prompt type
+per micro-batch drawn from (seed, step) so every DDP rank uses the same one (the official seeded
+``random`` draw), the MoCo masks only when the contrastive term is on, the non-finite guard
+(``engine.nonfinite``), per-step RNG seeding (a resumed run draws the same numbers), validation per setup
+with one prompt type, and tests on each evaluation loader and prompt type beside the mean-box baseline.
 
-Validation follows the official ``train.py``: the forward runs under the trainer's precision (autocast,
-as ``accelerator.autocast()``), returns the deep-supervision outputs and receives the contrastive masks,
-so ``val/loss`` is the full criterion (final + weighted intermediate + contrastive terms), and the MoCo
-head updates its key encoder and queue on validation batches (the network's
-``official_contrastive_eval_update`` quirk), one EMA step per official validation batch
-(``val_moco_updates``, ``gageo.engine.moco_validation``). The test phase follows ``evaluate_cmaloc.py``: float32
-weights and no autocast (``test_precision="32-true"``) whatever the training precision;
-``test_precision="trainer"`` evaluates under the trainer's precision instead.
+Validation follows the official ``train.py``: the forward runs under the trainer's precision, returns the
+deep-supervision outputs and gets the contrastive masks, so ``val/loss`` is the full criterion, and the MoCo
+head updates on validation batches, one EMA step per official validation batch (``val_moco_updates``,
+``engine.moco_validation``). The test phase follows ``evaluate_cmaloc.py``: float32 weights, no autocast
+(``test_precision="32-true"``); ``test_precision="trainer"`` evaluates under the trainer's precision.
 """
-
 from __future__ import annotations
 
 import random
@@ -37,8 +29,9 @@ from gageo.data.prompts import draw_prompt_type
 from gageo.engine.baseline import mean_box_outputs, mean_target_box
 from gageo.engine.distributed import updated_on_any_rank
 from gageo.engine.loading import load_model
+from gageo.engine.moco_state import MOCO_PER_RANK_KEY, gather_rank_queues, restore_rank_queue
 from gageo.engine.moco_validation import ValidationMoCoSchedule
-from gageo.engine.nonfinite import NonFiniteGuard, gradients_finite, non_finite_inputs
+from gageo.engine.nonfinite import NonFiniteGuard, drop_nonfinite_gradients, non_finite_inputs
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
 from gageo.engine.validation import ConfigError
 from gageo.models.io import PROMPT_TYPES, NetInputs, batch_net_inputs
@@ -47,7 +40,6 @@ from gageo.utils.logging import get_logger
 log = get_logger(__name__)
 
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
-MOCO_PER_RANK_KEY = "gageo_moco_per_rank"
 # criterion metric entries worth logging during training (no gradient; official names)
 TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
 MODEL_ROW = "GAGeo"
@@ -281,13 +273,7 @@ class GAGeoLitModule(pl.LightningModule):
         # keeps the gradients in its own partitions, not in p.grad: checked on DeepSpeed 0.20.3), and
         # DeepSpeed itself skips a step with a non-finite gradient (bf16.check_grad_overflow).
         deepspeed = self._trainer is not None and isinstance(self.trainer.strategy, pl.strategies.DeepSpeedStrategy)
-        finite = True
-        if not deepspeed:
-            finite = gradients_finite([p for group in optimizer.param_groups for p in group["params"]])
-        if not finite:
-            for group in optimizer.param_groups:
-                for p in group["params"]:
-                    p.grad = None  # AdamW skips parameters without gradient: the step is a no-op
+        if not deepspeed and drop_nonfinite_gradients(optimizer):
             if self._step_loss_finite:
                 self._record_nonfinite("gradient", float("nan"))
         elif self._step_loss_finite:
@@ -440,13 +426,9 @@ class GAGeoLitModule(pl.LightningModule):
         if self.run_config is not None:
             checkpoint["gageo_config"] = self.run_config
         checkpoint["gageo_nonfinite"] = self.nonfinite.state_dict()
-        # Under DDP each rank keeps its own MoCo queue (broadcast_buffers=False, official); the state dict
-        # holds rank 0's only, so every rank's queue and pointer are saved beside it (this hook runs on all
-        # ranks before rank 0 writes) and each rank gets its own back on resume.
         head = getattr(self.net, "contrastive_head", None)
         if head is not None and self._trainer is not None and self.trainer.world_size > 1:
-            gathered = self.all_gather({"queue": head.queue, "queue_ptr": head.queue_ptr})
-            checkpoint[MOCO_PER_RANK_KEY] = {k: v.detach().cpu() for k, v in gathered.items()}
+            checkpoint[MOCO_PER_RANK_KEY] = gather_rank_queues(self, head)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self.nonfinite.load_state_dict(checkpoint.get("gageo_nonfinite", {}))
@@ -460,12 +442,4 @@ class GAGeoLitModule(pl.LightningModule):
 
     def restore_rank_moco_state(self, per_rank: Mapping[str, Tensor], rank: int, world_size: int) -> None:
         """Put rank ``rank``'s saved MoCo queue and pointer back into the contrastive head."""
-        head = getattr(self.net, "contrastive_head", None)
-        if head is None:
-            return
-        saved = int(per_rank["queue"].shape[0])
-        if saved != world_size:
-            log.warning(f"the checkpoint holds the MoCo queues of {saved} ranks, this run has {world_size}: "
-                        "every rank resumes with rank 0's queue")
-            return
-        head.load_rank_queue(per_rank, rank)
+        restore_rank_queue(getattr(self.net, "contrastive_head", None), per_rank, rank, world_size)

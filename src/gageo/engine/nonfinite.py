@@ -38,6 +38,17 @@ def gradients_finite(params: Sequence[Tensor]) -> bool:
     return all(bool(torch.isfinite(g.coalesce().values() if g.is_sparse else g).all()) for g in grads)
 
 
+def drop_nonfinite_gradients(optimizer: torch.optim.Optimizer) -> bool:
+    """True (and every gradient dropped, so AdamW skips every parameter: the step is a no-op) when any
+    gradient of ``optimizer``'s parameters is not finite; False otherwise."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if gradients_finite(params):
+        return False
+    for p in params:
+        p.grad = None
+    return True
+
+
 def non_finite_inputs(batch: Mapping[str, Any]) -> list[str]:
     """Names of the batch's floating tensors that hold a NaN or an infinity (e.g. a corrupt image)."""
     return [k for k, v in batch.items()
