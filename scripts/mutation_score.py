@@ -50,8 +50,9 @@ TARGETS: dict[str, tuple[str, tuple[str, ...] | None, tuple[str, ...]]] = {
                    ("tests/test_step_oracles.py",)),
     "prediction": ("gageo/inference/prediction.py", ("encode_rle", "heading_from_rotation"),
                    ("tests/test_predictor_postprocess.py",)),
-    "predictor": ("gageo/inference/predictor.py", ("Predictor._features", "Predictor._decode"),
-                  ("tests/test_predictor_postprocess.py",)),
+    "pipeline": ("gageo/inference/pipeline.py", ("FeatureCache.features", "decode_answer"),
+                 ("tests/test_predictor_postprocess.py",)),
+    "predictor": ("gageo/inference/predictor.py", ("Predictor._decode",), ("tests/test_predictor_postprocess.py",)),
 }
 
 # the planted bugs of issue 21: (name, file, exact original text, replacement, test files that must fail)

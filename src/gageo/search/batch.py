@@ -68,11 +68,11 @@ class AreaSearchModule(L.LightningModule):
     def __init__(self, searcher: Any, queries: list, raster: AreaRaster, windows: list) -> None:
         super().__init__()
         self.searcher, self.queries, self.raster, self.windows = searcher, queries, raster, windows
-        self.net = searcher.net  # a submodule, so that Lightning moves it to the rank's device
+        self.net = searcher.pipeline.net  # a submodule, so that Lightning moves it to the rank's device
         self.answers: list[tuple[int, int, list]] = []
 
     def on_predict_start(self) -> None:
-        self.searcher.device = self.device  # the device Lightning placed the network on
+        self.searcher.pipeline.device = self.device  # the device Lightning placed the network on
         self.answers = []
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> tuple[int, int, list]:

@@ -1,22 +1,22 @@
 """Area search: run GAGeo over the windows of a georeferenced raster and answer in map coordinates.
 
 ``AreaSearcher(model)`` wraps a network the way ``gageo.inference.Predictor`` does (it takes a Predictor, a
-GAGeo ``nn.Module`` or any checkpoint ``Predictor.from_checkpoint`` reads, so loading is the predictor's).
-``search(query, area, point=...)`` validates the query and prompt (``gageo.inference.requests``; prompts in
-original query pixels, scaled to the model side S as the predictor does), lays the window grid over the
-raster (``gageo.search.grid``), keeps the windows that meet the optional prior disc, reads each window
-resampled to S x S (never the whole raster), and runs the network on (query, window) batches. Per window
-the best object query is ``gageo.postprocess.select_best``'s (the rule of the predictor and the
-metrics); its score ranks the window, and its box, mask, camera position and rotation are mapped to the
-map (``gageo.search.geometry``). Overlapping windows' duplicates are merged by footprint IoU and the top-k
-candidates returned in a ``SearchResult``.
+GAGeo ``nn.Module`` or any checkpoint ``Predictor.from_checkpoint`` reads, so loading is the predictor's) and
+runs it through the inference pipeline (``gageo.inference.pipeline``) with each raster window as the
+reference. ``search(query, area, point=...)`` prepares the query and its prompt as the pipeline prepares a
+pair's (prompts in original query pixels, scaled to the model side S), lays the window grid over the raster
+(``gageo.search.grid``), keeps the windows that meet the optional prior disc, reads each window resampled to
+S x S (never the whole raster), and runs the network on (query, window) batches. Per window the pipeline's
+answer (its best object query, the rule of the predictor and the metrics) is mapped to the map
+(``gageo.search.geometry``): its score ranks the window, its box, mask, camera position and rotation become
+map geometry. Overlapping windows' duplicates are merged by footprint IoU and the top-k candidates returned
+in a ``SearchResult``.
 
 Encoder work is done once: the query's features once per query, each window's once per (raster file,
-window, precision) and kept in an LRU cache across queries, because the DINOv2 encoder treats each image
-of its batch on its own and ``GAGeo.encode`` returns per-view ``reference*`` / ``query*`` tensors
-(contracts §2; the predictor's cache relies on the same). The backbone itself mixes the two views, so it
-runs for every (query, window). ``precision="bf16"`` runs encoder and network under
-``gageo.utils.precision.inference_autocast``; outputs are cast to float32 before any mapping.
+window, resampling, precision), both kept in the pipeline's LRU caches across queries (the predictor's cache
+rests on the same contract, contracts §2). The backbone itself mixes the two views, so it runs for every
+(query, window). ``precision="bf16"`` runs encoder and network under
+``gageo.utils.precision.inference_autocast``; outputs are float32 before any mapping.
 
 ``gageo.search.batch.search_batch(searcher, queries, area)`` answers many queries against one raster through
 Lightning's predict loop, so ``Trainer(devices=N, strategy="ddp")`` spreads the work; one CPU process is the
@@ -25,27 +25,28 @@ default.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gageo.data.transforms import image_to_tensor, resize_rgb
+from gageo.data.transforms import image_to_tensor
 from gageo.inference.errors import PredictInputError
-from gageo.inference.requests import describe, make_request, read_image, read_mask, validate_request
-from gageo.models.io import net_inputs
-from gageo.postprocess import select_best
+from gageo.inference.pipeline import (
+    FeatureCache,
+    InferencePipeline,
+    prepare_image,
+    prepare_prompt,
+    stack_views,
+)
+from gageo.inference.requests import describe, make_request, validate_request
+from gageo.models.io import NetOutputs
 from gageo.search.geometry import (
     Candidate,
     box_to_map,
@@ -55,7 +56,9 @@ from gageo.search.geometry import (
 )
 from gageo.search.grid import SearchWindow, window_grid, window_side_px, windows_near
 from gageo.search.raster import AreaRaster, RasterError, apply, open_area, read_window
-from gageo.utils.precision import check_inference_precision, inference_autocast
+from gageo.utils.precision import check_inference_precision
+
+QUERY_CACHE_SIZE = 64  # query images whose encoder features are kept across searches
 
 __all__ = ["AreaSearcher", "PreparedQuery", "Prior", "SearchResult", "SearchSettings", "default_model_gsd_m",
            "prepare_query"]
@@ -156,41 +159,20 @@ class PreparedQuery:
     query_size: tuple[int, int]
 
 
-def _image_key(source: Any) -> tuple:
-    if isinstance(source, np.ndarray):
-        return ("array", source.shape, hashlib.blake2b(source.tobytes(), digest_size=16).hexdigest())
-    p = Path(source).resolve()
-    st = p.stat()
-    return (str(p), st.st_size, st.st_mtime_ns)
-
-
 def prepare_query(query: Any, image_size: int, *, point: Any = None, box: Any = None, mask: Any = None,
                   id: str | None = None, where: str = "request", base_dir: Path | None = None) -> PreparedQuery:
     """Validate one query and its prompt (original query pixels) and scale both to the model side S.
 
     The pair checks of ``gageo.inference.requests`` are reused with the query standing in for the
-    reference: an area search has no reference image, only the raster."""
+    reference: an area search has no reference image, only the raster. Image and prompt are prepared by the
+    inference pipeline, as a predicted pair's."""
     req = validate_request(make_request(query, query, point=point, box=box, mask=mask, id=id, where=where,
                                         base_dir=base_dir))
-    rgb = read_image(req.query, where, "query")
-    h, w = rgb.shape[:2]
-    s = image_size
-    sx, sy = s / w, s / h
-    if req.prompt_type == "point":
-        x, y = req.point  # type: ignore[misc]
-        prompt = torch.tensor([x * sx, y * sy], dtype=torch.float32)
-        original: Any = list(req.point)  # type: ignore[arg-type]
-    elif req.prompt_type == "box":
-        x, y, bw, bh = req.box  # type: ignore[misc]
-        prompt = torch.tensor([x * sx, y * sy, bw * sx, bh * sy], dtype=torch.float32)
-        original = list(req.box)  # type: ignore[arg-type]
-    else:
-        full = read_mask(req.mask, (w, h), where)  # type: ignore[arg-type]
-        small = cv2.resize(full.astype(np.uint8), (s, s), interpolation=cv2.INTER_NEAREST)
-        prompt = torch.from_numpy(small.astype(np.float32))[None]
-        original = describe(req.mask)
-    return PreparedQuery(req.id, describe(req.query), req.prompt_type, original, prompt,
-                         image_to_tensor(resize_rgb(rgb, s, "cv2")), _image_key(req.query), (w, h))
+    image = prepare_image(req.query, image_size, where, "query")
+    prompt = prepare_prompt(req, image.size, image_size)
+    original = describe(req.mask) if req.prompt_type == "mask" else list(prompt.original)
+    return PreparedQuery(req.id, describe(req.query), req.prompt_type, original, prompt.tensor, image.tensor,
+                         image.key, image.size)
 
 
 @dataclass
@@ -221,25 +203,6 @@ class SearchResult:
         return result_geojson(self)
 
 
-def encode_images(net: nn.Module, images: Tensor) -> list[dict[str, Tensor]]:
-    """Per-image encoder features (suffix -> tensor) of ``images`` [N,3,S,S], through ``net.encode`` with
-    the images split over its two view slots (the encoder treats each image on its own)."""
-    n = images.shape[0]
-    half = (n + 1) // 2
-    ref, qry = images[:half], images[half:]
-    if qry.shape[0] < half:  # odd count: the query slot gets one image twice
-        qry = torch.cat([qry, images[:1]])
-    feats = net.encode(qry, ref)
-    ref_keys = sorted(k.removeprefix("reference") for k in feats if k.startswith("reference"))
-    qry_keys = sorted(k.removeprefix("query") for k in feats if k.startswith("query"))
-    if not ref_keys or ref_keys != qry_keys or 2 * len(ref_keys) != len(feats):
-        raise TypeError(f"{type(net).__name__}.encode() must return per-view 'reference*' / 'query*' tensors "
-                        f"(contracts §2) for area search to cache window features; got {sorted(feats)}")
-    out = [{s: feats["reference" + s][i].clone() for s in ref_keys} for i in range(half)]
-    out += [{s: feats["query" + s][j].clone() for s in ref_keys} for j in range(n - half)]
-    return out
-
-
 class AreaSearcher:
     """Find a prompted building of a query photo in a georeferenced raster (module docstring).
 
@@ -265,14 +228,26 @@ class AreaSearcher:
                                                   allow_pickle=allow_pickle)
         self.settings = replace(settings or SearchSettings(), **overrides)
         check_inference_precision(self.settings.precision, predictor.device.type)
-        self.net = predictor.net.eval()
-        self.image_size = predictor.image_size
-        self.device = predictor.device
+        # the predictor's network and side, run at the search's own precision and mask threshold; the
+        # pipeline's cache holds the windows' features, a second one the queries'
+        self.pipeline = InferencePipeline(predictor.net.eval(), predictor.image_size, predictor.device,
+                                          self.settings.precision, self.settings.mask_threshold,
+                                          self.settings.cache_windows)
+        self.query_cache = FeatureCache(QUERY_CACHE_SIZE)
         self.checkpoint = predictor.checkpoint
-        self._window_cache: OrderedDict[tuple, dict[str, Tensor]] = OrderedDict()
-        self._query_cache: OrderedDict[tuple, dict[str, Tensor]] = OrderedDict()
-        self.encoded_windows = 0   # windows that went through the encoder (cache misses); for tests / logs
-        self.encoded_queries = 0
+
+    @property
+    def image_size(self) -> int:
+        return self.pipeline.image_size
+
+    @property
+    def encoded_windows(self) -> int:
+        """Windows that went through the encoder (cache misses); for tests / logs."""
+        return self.pipeline.cache.encoded  # type: ignore[union-attr]
+
+    @property
+    def encoded_queries(self) -> int:
+        return self.query_cache.encoded
 
     # ------------------------------------------------------------------ planning
     def plan(self, area: str | os.PathLike | AreaRaster, prior: Prior | None = None
@@ -294,79 +269,45 @@ class AreaSearcher:
             * raster.pixel_size_m
 
     # ------------------------------------------------------------------ features
-    def _autocast(self):
-        return inference_autocast(self.settings.precision, self.device.type)
-
     def query_features(self, query: PreparedQuery) -> dict[str, Tensor]:
+        """The query's encoder features, once per (image, precision) across searches."""
         key = (query.cache_key, self.settings.precision)
-        if key not in self._query_cache:
-            with torch.inference_mode(), self._autocast():
-                self._query_cache[key] = encode_images(self.net, query.image[None].to(self.device))[0]
-            self.encoded_queries += 1
-            while len(self._query_cache) > 64:
-                self._query_cache.popitem(last=False)
-        self._query_cache.move_to_end(key)
-        return self._query_cache[key]
+        return self.pipeline.encode([key], query.image[None], self.query_cache)[0]
 
     def window_features(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
                         ) -> list[dict[str, Tensor]]:
         """Encoder features of the windows (``images`` [N,3,S,S]), from the cache where they were seen."""
         keys = [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
                  self.settings.precision) for w in windows]
-        missing = [i for i, k in enumerate(keys) if k not in self._window_cache]
-        if missing:
-            with torch.inference_mode(), self._autocast():
-                feats = encode_images(self.net, images[missing].to(self.device))
-            for i, f in zip(missing, feats, strict=True):
-                self._window_cache[keys[i]] = f
-            self.encoded_windows += len(missing)
-        for k in keys:
-            self._window_cache.move_to_end(k)
-        out = [self._window_cache[k] for k in keys]
-        while len(self._window_cache) > max(self.settings.cache_windows, len(keys)):
-            self._window_cache.popitem(last=False)
-        return out
+        return self.pipeline.encode(keys, images, self.pipeline.cache)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ forward + decoding
     def forward_windows(self, query: PreparedQuery, raster: AreaRaster, windows: Sequence[SearchWindow],
                         images: Tensor) -> list[Candidate]:
-        """One forward of ``query`` against ``windows`` (their S x S images [N,3,S,S] in [0,1]); one
-        undeduplicated candidate per window."""
+        """One forward of ``query`` against ``windows`` (their S x S images [N,3,S,S] in [0,1], the pipeline's
+        references); one undeduplicated candidate per window."""
         n = len(windows)
-        qf = self.query_features(query)
-        wf = self.window_features(raster, windows, images)
-        suffixes = list(qf)
-        features = {**{"reference" + s: torch.stack([f[s] for f in wf]) for s in suffixes},
-                    **{"query" + s: qf[s][None].expand(n, *qf[s].shape) for s in suffixes}}
-        inputs = net_inputs(query.image[None].expand(n, -1, -1, -1).to(self.device), images.to(self.device),
-                            query.prompt_type, query.prompt[None].expand(n, *query.prompt.shape).to(self.device),
-                            encoder_features=features)
-        with torch.inference_mode(), self._autocast():
-            out = self.net(inputs, return_aux=False)
+        features = stack_views(self.window_features(raster, windows, images), self.query_features(query))
+        out = self.pipeline.forward(query.image[None].expand(n, -1, -1, -1), images, query.prompt_type,
+                                    query.prompt[None].expand(n, *query.prompt.shape), features)
         return [self.decode(out, i, w) for i, w in enumerate(windows)]
 
-    def decode(self, out: dict[str, Tensor], i: int, window: SearchWindow) -> Candidate:
+    def decode(self, out: NetOutputs, i: int, window: SearchWindow) -> Candidate:
+        """The pipeline's answer for window ``i`` (its S x S image as the reference) in map coordinates."""
         from shapely.geometry import box as shapely_box
 
         s = self.image_size
         t = window.model_transform
-        best = select_best({key: out[key][i : i + 1] for key in ("pred_boxes", "bbox_scores", "mask_logits")})
-        k = int(best.index[0])
-        box = box_to_map(best.box_cxcywh[0].float().tolist(), s, t)
-        logits = best.mask_logits[0].float()
-        if logits.shape[-1] != s:
-            logits = F.interpolate(logits[None, None], size=(s, s), mode="bilinear", align_corners=False)[0, 0]
-        footprint, parts, area_m2 = mask_footprint((logits > self.settings.mask_threshold).cpu().numpy(), t)
+        answer = self.pipeline.decode(out, i, (s, s))
+        box = box_to_map(answer.box_cxcywh, s, t)
+        footprint, parts, area_m2 = mask_footprint(answer.mask, t)
         if footprint is None:  # an empty mask: the box stands for the footprint (mask_parts = 0 says so)
             footprint = shapely_box(*box)
-        px, py = (float(v) * s for v in out["position"][i].float())
-        rotation = out["rotation_matrix"][i].float().cpu().numpy()
         return Candidate(
-            score=float(best.score[0].float()), footprint=footprint, box=box, camera_xy=apply(t, px, py),
-            heading_deg=heading_from_rotation_deg(rotation), window=window.index, window_box=window.map_box(),
-            mask_parts=parts, mask_area_m2=area_m2, yaw_deg=math.degrees(float(out["yaw"][i])),
-            pitch_deg=math.degrees(float(out["pitch"][i])), roll_deg=math.degrees(float(out["roll"][i])),
-            object_query=k)
+            score=answer.score, footprint=footprint, box=box, camera_xy=apply(t, *answer.camera_position),
+            heading_deg=heading_from_rotation_deg(answer.rotation_matrix), window=window.index,
+            window_box=window.map_box(), mask_parts=parts, mask_area_m2=area_m2, yaw_deg=answer.yaw_deg,
+            pitch_deg=answer.pitch_deg, roll_deg=answer.roll_deg, object_query=answer.object_query)
 
     def read_windows(self, ds: Any, raster: AreaRaster, windows: Sequence[SearchWindow]) -> Tensor:
         return torch.stack([image_to_tensor(read_window(ds, raster, w.col_off, w.row_off, w.size_px, w.size_px,
