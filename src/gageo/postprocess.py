@@ -2,9 +2,10 @@
 
 With several object queries (``num_object_tokens`` > 1) the answer is the query with the highest
 ``bbox_scores`` (``class_logits`` when the scores are absent), the official evaluator's rule. The
-evaluator (``gageo.metrics.geoloc``), the qualitative grids (``gageo.viz.grid``), the predictor
-(``gageo.inference``) and the area search (``gageo.search``) all pick it here, so what a user sees is what
-was measured. Pixel boxes in an image of any size come from :func:`box_to_image_xyxy`.
+evaluator (``gageo.metrics.geoloc``), the qualitative grids (``gageo.viz.grid``) and the inference pipeline
+(``gageo.inference.pipeline``, behind the predictor, the demo, area search and the export check) all pick it
+here with :func:`select_best`, so what a user sees is what was measured. Pixel boxes in an image of any size
+come from :func:`box_to_image_xyxy`.
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ from gageo.metrics.functional import (
     GROUP_PREFIX,
     per_sample_metrics,
 )
-from gageo.postprocess import best_query_index
+from gageo.postprocess import select_best
 
 # Accumulated per-sample quantities (columns of the `sums` state).
 SUM_FIELDS: tuple[str, ...] = (
@@ -146,9 +146,8 @@ class GeoLocMetrics(Metric):
             raise ValueError(f"pred_boxes must be [B,Q,4] and mask_logits [B,Q,H,W]; got "
                              f"{tuple(pred_boxes.shape)} and {tuple(mask_logits.shape)}")
         num = pred_boxes.shape[0]
-        rows = torch.arange(num, device=pred_boxes.device)
-        best = best_query_index(outputs)  # official: the most confident query
-        prob = torch.sigmoid(mask_logits[rows, best].float())
+        best = select_best(outputs)  # official: the most confident query (the inference pipeline's choice too)
+        prob = torch.sigmoid(best.mask_logits.float())
         target_mask = batch["target_mask"]
         target_mask = target_mask[:, 0] if target_mask.dim() == 4 else target_mask
         size = (self.image_size, self.image_size)
@@ -169,7 +168,7 @@ class GeoLocMetrics(Metric):
             pose["has_pose"] = _numpy(batch.get("has_pose", np.ones(num, bool))).astype(bool)
         meta = batch.get("meta") or {}
         groups = {k: meta[k] for k in self.group_keys if k in meta}
-        self._accumulate(_numpy(pred_boxes[rows, best]), gt_xyxy, _numpy(prob), _numpy(target_mask),
+        self._accumulate(_numpy(best.box_cxcywh), gt_xyxy, _numpy(prob), _numpy(target_mask),
                          groups=groups, **pose)
 
     def update_samples(
