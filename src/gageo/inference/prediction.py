@@ -26,12 +26,13 @@ def heading_from_rotation(rotation: np.ndarray) -> np.ndarray:
     return np.asarray(rotation, dtype=np.float64)[:2, 2]
 
 
-@dataclass
+@dataclass(repr=False)
 class Prediction:
     """One answer of ``Predictor.predict_pair``, in original reference pixels (x right, y down).
 
     ``record`` is the same JSON-ready dict that ``Predictor.predict`` returns (and ``src/predict.py``
-    writes); ``to_json()`` gives it. ``overlay`` is the drawn panel when asked for."""
+    writes); ``to_json()`` gives it. ``overlay`` is the drawn panel when asked for. Its ``repr`` is one line:
+    id, box, score, camera position and heading (the query camera's axis on the reference), no arrays."""
 
     box_xyxy: tuple[float, float, float, float]
     score: float
@@ -54,3 +55,10 @@ class Prediction:
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.record)
+
+    def __repr__(self) -> str:
+        box = ", ".join(f"{v:.1f}" for v in self.box_xyxy)
+        camera = ", ".join(f"{v:.1f}" for v in self.camera_position)
+        heading = ", ".join(f"{float(v):.3g}" for v in self.heading_xy)
+        return (f"Prediction(id={self.record.get('id')!r}, box_xyxy=({box}), score={self.score:.3f}, "
+                f"camera_position=({camera}), heading_xy=({heading}))")
