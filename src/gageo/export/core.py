@@ -17,6 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from gageo.extras import require
+from gageo.models.io import net_inputs
 
 PROMPT_INPUTS = {"point": "prompt_point", "box": "prompt_box", "mask": "prompt_mask"}
 OUTPUT_NAMES = ("pred_boxes", "bbox_scores", "mask_logits", "position", "rotation_matrix", "heatmap")
@@ -66,8 +67,7 @@ class ExportedGAGeo(nn.Module):
         return m.float()  # what flows on is unused: rotation_raw replaces the rotation outputs
 
     def forward(self, query_image: Tensor, reference_image: Tensor, prompt: Tensor) -> tuple[Tensor, ...]:
-        inputs = {"query_image": query_image, "reference_image": reference_image,
-                  "prompt_type": self.prompt_type, PROMPT_INPUTS[self.prompt_type]: prompt}
+        inputs = net_inputs(query_image, reference_image, self.prompt_type, prompt)
         if not self.raw_rotation:
             out = self.net(inputs, return_aux=False)
             return tuple(out[name] for name in OUTPUT_NAMES)
