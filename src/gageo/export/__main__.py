@@ -2,13 +2,20 @@
 
 Loads any checkpoint ``predict.py`` takes (a gageo run folder or ``.ckpt``, a converted or official GAGeo
 checkpoint), exports it for one prompt type at its own image size, then runs the exported file on random
-inputs beside eager PyTorch and prints the largest difference of each output (ONNX through ONNX Runtime).
+inputs beside the inference pipeline's PyTorch forward and prints the largest difference of each output
+(ONNX through ONNX Runtime; ``gageo.export.check``). A progress bar on stderr follows the three steps (load,
+export, check). The file goes to ``out=`` when given, else into a run folder of its own,
+``outputs/export/runs/<timestamp>/gageo_<prompt>_<size>.onnx`` (``.pt2``), made as the other commands make
+theirs (``gageo.config.new_dir``: atomically, ``<timestamp>_1`` when another export took the name).
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from datetime import datetime
 from pathlib import Path
 
 USAGE = __doc__.splitlines()[0].strip("`. ")
@@ -70,42 +77,68 @@ def parse(argv: list[str]) -> dict[str, str]:
     return args
 
 
-def main(argv: list[str] | None = None) -> int:
-    import numpy as np
-    import torch
+STEPS = ("load", "export", "check")
 
-    from gageo.export import OUTPUT_NAMES, ExportedGAGeo, export_onnx, export_torch, run_onnx
+
+def output_path(args: dict[str, str], image_size: int) -> Path:
+    """``out=`` when given, else ``gageo_<prompt>_<size><suffix>`` in a new ``outputs/export/runs/<timestamp>``."""
+    if args["out"]:
+        return Path(args["out"]).expanduser()
+    from gageo.config import new_dir
+
+    run = Path(new_dir(f"outputs/export/runs/{datetime.now().strftime('%Y-%m-%d_%H-%M-%S')}"))
+    suffix = ".onnx" if args["format"] == "onnx" else ".pt2"
+    return run / f"gageo_{args['prompt']}_{image_size}{suffix}"
+
+
+@contextmanager
+def step_progress(steps: tuple[str, ...] = STEPS) -> Iterator[Callable[[str], None]]:
+    """A rich progress bar over ``steps`` on stderr; the context gives ``start(step)``, which counts the steps
+    before it as done. The bar ends full when the block does, where it got to when the block fails."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(TextColumn("[bold]export[/] {task.description:6s}"), BarColumn(), MofNCompleteColumn(),
+                   TimeElapsedColumn(), console=Console(stderr=True), redirect_stdout=False, redirect_stderr=False)
+    task = bar.add_task(steps[0], total=len(steps))
+
+    def start(step: str) -> None:
+        bar.update(task, completed=steps.index(step), description=step)
+
+    with bar:
+        yield start
+        bar.update(task, completed=len(steps), description="done")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from gageo.export import export_onnx, export_torch
+    from gageo.export.check import export_differences
     from gageo.inference import PredictError, load_network
     from gageo.weights import WeightsError
 
     args = parse(list(sys.argv[1:] if argv is None else argv))
+    batch = int(args["batch"])
     try:
-        loaded = load_network(args["ckpt"], allow_pickle=BOOLEANS[args["allow_pickle"].lower()])
-    except (PredictError, WeightsError) as err:
+        with step_progress() as start:
+            start("load")
+            loaded = load_network(args["ckpt"], allow_pickle=BOOLEANS[args["allow_pickle"].lower()])
+            start("export")
+            out = output_path(args, loaded.image_size)
+            started = time.time()
+            if args["format"] == "onnx":
+                export_onnx(loaded.net, out, args["prompt"], batch=batch, opset=int(args["opset"]))
+            else:
+                export_torch(loaded.net, out, args["prompt"], batch=batch)
+            seconds = time.time() - started
+            start("check")
+            deltas = export_differences(loaded.net, out, args["format"], args["prompt"], batch)
+    except (PredictError, WeightsError) as err:  # a checkpoint that cannot be used: the message, status 2
         print(f"error: {err}", file=sys.stderr)
         return 2
-    suffix = ".onnx" if args["format"] == "onnx" else ".pt2"
-    out = Path(args["out"] or f"gageo_{args['prompt']}_{loaded.image_size}{suffix}")
-    batch = int(args["batch"])
-    started = time.time()
-    if args["format"] == "onnx":
-        export_onnx(loaded.net, out, args["prompt"], batch=batch, opset=int(args["opset"]))
-    else:
-        export_torch(loaded.net, out, args["prompt"], batch=batch)
-    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {time.time() - started:.1f} s: prompt "
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) in {seconds:.1f} s: prompt "
           f"{args['prompt']}, image size {loaded.image_size}, batch {batch}")
-    wrapper = ExportedGAGeo(loaded.net, args["prompt"])
-    inputs = wrapper.example_inputs(batch, seed=1)
-    with torch.no_grad():
-        eager = dict(zip(OUTPUT_NAMES, (t.numpy() for t in wrapper(*inputs)), strict=True))
-    if args["format"] == "onnx":
-        exported = run_onnx(out, *inputs)
-    else:
-        with torch.no_grad():
-            exported = dict(zip(OUTPUT_NAMES, (t.numpy() for t in torch.export.load(str(out)).module()(*inputs)),
-                                strict=True))
-    for name in OUTPUT_NAMES:
-        print(f"  {name:16s} max |exported - eager| = {float(np.abs(exported[name] - eager[name]).max()):.2e}")
+    for name, value in deltas.items():
+        print(f"  {name:16s} max |exported - eager| = {value:.2e}")
     return 0
 
 
