@@ -26,14 +26,6 @@ from gageo.inference.prediction import encode_rle
 CPU = torch.device("cpu")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def net() -> nn.Module:
     torch.manual_seed(0)
@@ -93,35 +85,40 @@ GSD = 0.75
 
 class RowStub(nn.Module):
     """The GAGeo output contract from per-row rules (max / min and elementwise only, so a row's outputs do not
-    depend on the other rows of its batch): two object queries scored by the reference's brightest red, a
-    mask from the reference pixels, box, camera and rotation from the reference's extremes."""
+    depend on the other rows of its batch). Its "encoder" keeps each image's red and green planes; two object
+    queries are scored by the reference's brightest red, the mask comes from the reference's planes, box,
+    camera and rotation from their extremes."""
 
     image_size = S
 
     def __init__(self) -> None:
         super().__init__()
-        self.anchor = nn.Parameter(torch.zeros(1))
+        self.gain = nn.Parameter(torch.tensor(8.0))
+
+    @staticmethod
+    def _planes(images):
+        return images[:, :2] * 1.0
 
     def encode(self, query_image, reference_image):
-        return {"reference_pixels": reference_image.clone(), "query_pixels": query_image.clone()}
+        return {"reference_planes": self._planes(reference_image), "query_planes": self._planes(query_image)}
 
     def forward(self, inputs, return_aux=None):
         feats = inputs.get("encoder_features") or self.encode(inputs["query_image"], inputs["reference_image"])
-        ref, qry = feats["reference_pixels"], feats["query_pixels"]
-        b = ref.shape[0]
-        red = ref[:, 0].amax(dim=(1, 2))
-        dark = ref[:, 2].amin(dim=(1, 2))
-        scores = torch.stack([torch.full_like(red, 0.3), red], 1)
-        boxes = torch.stack([torch.stack([red, dark, red / 2, red / 3], 1) * 0.9 + 0.05, torch.stack(
-            [dark + 0.3, red * 0.6, 0.5 * red, 0.4 + dark], 1)], 1)
-        masks = torch.stack([ref[:, 1] - 0.5, ref[:, 0] - qry[:, 0].amin(dim=(1, 2))[:, None, None] - 0.7], 1) * 8
-        angle = red * 3.0
+        red, green = feats["reference_planes"].unbind(1)
+        query_red = feats["query_planes"][:, 0]
+        b = red.shape[0]
+        brightest, darkest = red.amax(dim=(1, 2)), green.amin(dim=(1, 2))
+        scores = torch.stack([torch.full_like(brightest, 0.3), brightest], 1)
+        boxes = torch.stack([torch.stack([brightest, darkest, brightest / 2, brightest / 3], 1) * 0.9 + 0.05,
+                             torch.stack([darkest + 0.3, brightest * 0.6, 0.5 * brightest, 0.4 + darkest], 1)], 1)
+        masks = torch.stack([green - 0.5, red - query_red.amin(dim=(1, 2))[:, None, None] - 0.7], 1) * self.gain
+        angle = brightest * 3.0
         rot = torch.zeros(b, 3, 3)
         rot[:, 0, 0], rot[:, 0, 2], rot[:, 1, 1] = torch.cos(angle), torch.sin(angle), 1.0
         rot[:, 2, 0], rot[:, 2, 2] = -torch.sin(angle), torch.cos(angle)
         return {"pred_boxes": boxes, "bbox_scores": scores, "mask_logits": masks,
-                "position": torch.stack([red, 1 - dark], 1), "rotation_matrix": rot, "heatmap": ref[:, 1] * 0.5,
-                "yaw": angle, "pitch": -dark, "roll": red - dark}
+                "position": torch.stack([brightest, 1 - darkest], 1), "rotation_matrix": rot, "heatmap": green * 0.5,
+                "yaw": angle, "pitch": -darkest, "roll": brightest - darkest}
 
 
 def test_each_window_candidate_is_the_pipeline_answer_on_that_window(tmp_path, pair_files):
