@@ -70,7 +70,8 @@ def test_predict_pair_is_the_pipeline_answer(net, pair_files, prompt, images):
     query, reference = pair_files["query"], pair_files["reference"]
     if images == "arrays":
         query, reference = (cv2.imread(str(p))[..., ::-1].copy() for p in (query, reference))
-    given = {"point": {"point": (50, 30)}, "box": {"box": (10, 5, 80, 60)}, "mask": {"mask": pair_files["mask"]}}[prompt]
+    given = {"point": {"point": (50, 30)}, "box": {"box": (10, 5, 80, 60)},
+             "mask": {"mask": pair_files["mask"]}}[prompt]
     prediction = Predictor(net).predict_pair(query, reference, **given)
     pipeline = InferencePipeline(net, net.image_size, CPU)
     answer = pipeline.answer(prepare_pair(make_request(query, reference, **given), net.image_size))

@@ -243,15 +243,16 @@ def decode_answer(outputs: NetOutputs, i: int, image_size: int, reference_size: 
     px, py = (float(v) for v in outputs["position"][i].float())
     rotation = outputs["rotation_matrix"][i].float().cpu().numpy()
     iou, heatmap = outputs.get("iou_pred"), outputs.get("heatmap")
+    yaw, pitch, roll = (math.degrees(float(outputs[name][i])) for name in ("yaw", "pitch", "roll"))  # type: ignore
     return PairAnswer(
-        object_query=k, score=float(best.score[0].float()), iou_pred=None if iou is None else float(iou[i, k]),  # type: ignore[index]
-        box_cxcywh=box, box_model_xyxy=box_to_image_xyxy(box, s, s),  # type: ignore[arg-type]
-        box_xyxy=box_to_image_xyxy(box, wr, hr), mask=(logits > mask_threshold).cpu().numpy(),
-        camera_position=(px * wr, py * hr), camera_position_normalized=(px, py), rotation_matrix=rotation,
+        object_query=k, score=float(best.score[0].float()),  # type: ignore[index]
+        iou_pred=None if iou is None else float(iou[i, k]), box_cxcywh=box,  # type: ignore[arg-type]
+        box_model_xyxy=box_to_image_xyxy(box, s, s), box_xyxy=box_to_image_xyxy(box, wr, hr),
+        mask=(logits > mask_threshold).cpu().numpy(), camera_position=(px * wr, py * hr),
+        camera_position_normalized=(px, py), rotation_matrix=rotation,
         heading_xy=heading_from_rotation(rotation) * np.array([wr / s, hr / s]),  # model -> reference pixels
-        yaw_deg=math.degrees(float(outputs["yaw"][i])), pitch_deg=math.degrees(float(outputs["pitch"][i])),
-        roll_deg=math.degrees(float(outputs["roll"][i])), heatmap=None if heatmap is None else heatmap[i].float().cpu().numpy(),
-        reference_size=(int(wr), int(hr)))
+        yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
+        heatmap=None if heatmap is None else heatmap[i].float().cpu().numpy(), reference_size=(int(wr), int(hr)))
 
 
 # ---------------------------------------------------------------------------------------------- the pipeline
