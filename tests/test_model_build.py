@@ -313,3 +313,50 @@ def test_activation_checkpointing_gives_the_same_loss_and_gradients():
     assert grads[0][1].keys() == grads[1][1].keys()
     for name in grads[0][1]:
         torch.testing.assert_close(grads[0][1][name], grads[1][1][name], rtol=1e-5, atol=1e-7, msg=name)
+
+
+def test_gageo_is_built_from_parts_with_few_arguments():
+    import inspect
+
+    params = inspect.signature(GAGeo).parameters
+    assert len(params) <= 12, list(params)
+    assert list(params)[:6] == ["backbone", "prompt_encoder", "box_head", "mask_head", "heatmap_head", "camera_head"]
+
+
+def _parts(**changes):
+    """The parts of a small network (``build_gageo``'s, on the meta device), with some replaced."""
+    with torch.device("meta"):
+        net = build_gageo("tiny", image_size=S_TINY)
+    from gageo.models.heads import IntermediateHeads
+
+    parts = dict(backbone=net.backbone, prompt_encoder=net.prompt_encoder, box_head=net.bbox_head,
+                 mask_head=net.mask_head, heatmap_head=net.heatmap_head, camera_head=net.camera_head,
+                 contrastive_head=net.contrastive_head,
+                 intermediate_heads=IntermediateHeads(net.supervision_layers, 2 * net.embed_dim))
+    parts.update(changes)
+    return parts, net
+
+
+def test_gageo_reads_its_sizes_from_the_parts_and_checks_they_fit():
+    from gageo.models.heads import BoxHead, IntermediateHeads
+    from gageo.models.prompt_encoder import PromptEncoder
+
+    parts, built = _parts()
+    with torch.device("meta"):
+        net = GAGeo(**parts)
+        assert (net.image_size, net.grid, net.embed_dim, net.supervision_layers, net.num_object_tokens) == \
+            (S_TINY, S_TINY // 14, 96, [1, 2, 3], 1)
+        assert net.settings is None and built.settings["size"] == "tiny"
+        with pytest.raises(ValueError, match=r"width 2 x embed_dim = 192.*'box_head': 64"):
+            GAGeo(**_parts(box_head=BoxHead(64))[0])
+        with pytest.raises(ValueError, match="prompt_encoder.embed_dim 64 differs"):
+            GAGeo(**_parts(prompt_encoder=PromptEncoder.for_image(64, S_TINY, 14))[0])
+        with pytest.raises(ValueError, match=r"layers \[1, 2\] but the backbone supervises .*\[1, 2, 3\]"):
+            GAGeo(**_parts(intermediate_heads=IntermediateHeads([1, 2], 192))[0])
+        with pytest.raises(ValueError, match="settings disagree with the parts: embed_dim=128"):
+            GAGeo(**parts, settings={**built.settings, "embed_dim": 128})
+
+
+def test_build_gageo_refuses_unknown_settings():
+    with pytest.raises(TypeError, match=r"unknown setting\(s\) \['depthh'\]"):
+        build_gageo("tiny", depthh=4)

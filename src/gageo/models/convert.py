@@ -30,11 +30,11 @@ def build_network_for_settings(settings: dict[str, Any]) -> nn.Module:
     """A meta-device GAGeo network (no memory, no compute) built from converted ``settings``."""
     import torch
 
-    from gageo.config import upgrade_net_settings
-    from gageo.models.gageo import GAGeo
+    from gageo.models.build import build_gageo
+    from gageo.models.presets import upgrade_settings
 
     with torch.device("meta"):
-        return GAGeo(**upgrade_net_settings(settings["gageo_kwargs"]))
+        return build_gageo(**upgrade_settings(settings["gageo_kwargs"]))
 
 
 def main(argv: list[str] | None = None) -> int:

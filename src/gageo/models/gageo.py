@@ -7,26 +7,26 @@ State-dict names mirror the official ``CrossViewLocalizer`` checkpoint (manifest
 ``prompt_encoder.*``, ``bbox_head``, ``mask_head``, ``heatmap_head``, ``camera_head``, ``contrastive_head``,
 ``inter_bbox_heads.{l}``, ``inter_mask_heads.{l}``.
 
-Official quirks: each is one constructor option whose default reproduces the official checkpoint's behaviour
-and whose alternative is the corrected one (the single place they are documented is ``QUIRKS`` below).
+Official quirks: each is one option whose default reproduces the official checkpoint's behaviour and whose
+alternative is the corrected one (the single place they are documented is ``QUIRKS`` below); two are the
+forward's own constructor flags, the others options of the part they change (``build_gageo`` and the configs
+take all four by these names).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from gageo.models.backbones import get_backbone_class
 from gageo.models.backbones.base import GeoBackbone
-from gageo.models.heads import BoxHead, ContrastiveHead, HeatmapHead, MaskHead, Pi3CameraHead
+from gageo.models.heads import BoxHead, ContrastiveHead, HeatmapHead, IntermediateHeads, MaskHead, Pi3CameraHead
 from gageo.models.io import PROMPT_TYPES, AuxOutputs, NetInputs, NetOutputs, canonical_prompt_type
-from gageo.models.presets import preset_kwargs
 from gageo.models.prompt_encoder import PromptEncoder
 
-__all__ = ["GAGeo", "QUIRKS", "build_gageo", "prompt_coords", "prompt_rope_positions"]
+__all__ = ["GAGeo", "QUIRKS", "prompt_coords", "prompt_rope_positions"]
 
 
 QUIRKS: dict[str, str] = {
@@ -110,24 +110,62 @@ def _checkable(t: Tensor) -> bool:
     traces the forward, where a data-dependent branch cannot be expressed)."""
     return not t.is_meta and not torch.compiler.is_compiling()
 
-class GAGeo(nn.Module):
-    """GAGeo network (pure ``nn.Module``; knows nothing of configs).
 
-    Constructor (plain arguments; ``gageo.models.build_gageo`` fills them from a size preset):
-    ``backbone`` (``pi3`` | ``vggt`` | ``worldmirror``), ``image_size`` S (multiple of ``patch_size``),
-    encoder ``encoder_dim`` / ``encoder_depth`` / ``encoder_heads`` / ``pos_embed_grid``, decoder ``embed_dim``
-    C / ``depth`` (blocks, 2 per pair-layer) / ``num_heads``, ``head_dim`` (hidden width of box / mask MLPs,
-    default 2C), task tokens ``num_object_tokens`` Qb / ``num_position_tokens`` Qh, deep supervision
-    ``supervision_layers`` (pair-layer indices; empty = no deep supervision, no intermediate heads), camera head
-    ``camera_out_dim`` / ``camera_depth`` / ``camera_heads`` (default C // 64), prompt encoder
-    ``sam_embed_dim`` / ``mask_in_chans``, ``mask_inject_mode`` (``global_kv`` | ``global_qkv`` |
-    ``pre_backbone``), ``use_global_attn_mask``, MoCo ``contrastive`` / ``contrastive_proj_dim`` /
-    ``contrastive_queue_size`` / ``contrastive_momentum`` / ``contrastive_temperature`` /
-    ``contrastive_all_gather`` / ``contrastive_key_encoder_ema`` (``official`` | ``fp32_master``, see
-    ``docs/moco_ema.md``), freezing ``freeze_encoder`` / ``freeze_prompt_encoder`` (SAM parts; default
-    = ``freeze_encoder``), the quirk flags of ``QUIRKS``, ``activation_checkpointing`` (recompute decoder
-    blocks in the backward pass: paper-scale training memory for compute), and ``backbone_kwargs`` (extra
-    variant arguments).
+def _check_parts(backbone: GeoBackbone, prompt_encoder: PromptEncoder, box_head: BoxHead, mask_head: MaskHead,
+                 heatmap_head: HeatmapHead, camera_head: Pi3CameraHead, contrastive_head: ContrastiveHead | None,
+                 intermediate_heads: IntermediateHeads) -> None:
+    """Refuse parts that do not fit together, naming the part and both sizes."""
+    width, feature = backbone.embed_dim, 2 * backbone.embed_dim
+    if prompt_encoder.embed_dim != width:
+        raise ValueError(f"GAGeo parts: prompt_encoder.embed_dim {prompt_encoder.embed_dim} differs from the "
+                         f"backbone width embed_dim {width} (prompt tokens join the backbone's query stream)")
+    image = prompt_encoder.input_image_size
+    grid = tuple(prompt_encoder.image_embedding_size)
+    if image[0] != image[1] or image[0] % backbone.patch_size or grid != (image[0] // backbone.patch_size,) * 2:
+        raise ValueError(f"GAGeo parts: the prompt encoder is for {image[0]}x{image[1]} images on a {grid} grid, "
+                         f"which is not a square image cut into the backbone's {backbone.patch_size}-pixel patches")
+    widths = {"box_head": box_head.class_embed.in_features, "mask_head": mask_head.in_dim,
+              "heatmap_head": heatmap_head.query_to_weight.in_features,
+              "camera_head": camera_head.camera_decoder.projects.in_features,
+              "intermediate_heads": intermediate_heads.in_dim}
+    if contrastive_head is not None:
+        widths["contrastive_head"] = contrastive_head.encoder_q[0].in_features
+    wrong = {name: got for name, got in widths.items() if got != feature}
+    if wrong:
+        raise ValueError(f"GAGeo parts: the heads read the backbone's features of width 2 x embed_dim = {feature}; "
+                         f"these are built for another width: {wrong}")
+    if intermediate_heads.layers != list(backbone.supervision_layers):
+        raise ValueError(f"GAGeo parts: intermediate_heads are for layers {intermediate_heads.layers} but the "
+                         f"backbone supervises (projects) layers {list(backbone.supervision_layers)}: one box / mask "
+                         "head pair per supervised layer")
+
+
+
+def _check_record(settings: Mapping[str, Any], built: Mapping[str, Any]) -> None:
+    """The record must describe the parts it comes with (``save_pretrained`` rebuilds from it): a config
+    that changed a part directly, or a group that set a part without its setting, is refused here."""
+    wrong = {k: (settings[k], v) for k, v in built.items()
+             if k in settings and (sorted(settings[k]) if k == "supervision_layers" else settings[k]) != v}
+    if wrong:
+        details = ", ".join(f"{k}={a!r} but the parts have {b!r}" for k, (a, b) in wrong.items())
+        raise ValueError(f"GAGeo settings disagree with the parts: {details} (in a config, set "
+                         "model.net.settings.<name>: the parts read it from there)")
+
+class GAGeo(nn.Module):
+    """GAGeo network (pure ``nn.Module``; knows nothing of configs), assembled from built parts.
+
+    Parts: ``backbone`` (a :class:`GeoBackbone`: image encoder, alternating-attention decoder, task tokens,
+    projections to the head width 2C), ``prompt_encoder`` (:class:`PromptEncoder`), the heads ``box_head``,
+    ``mask_head``, ``heatmap_head``, ``camera_head`` (:class:`Pi3CameraHead`; its ``official_positions`` is the
+    quirk ``official_camera_positions``), ``contrastive_head`` (MoCo; None: no contrastive loss) and
+    ``intermediate_heads`` (:class:`IntermediateHeads`, one box / mask head pair per supervised backbone
+    layer; None: no deep supervision). Sizes (image size, patch, grid, width, supervised layers, task
+    tokens) are read from the parts, and the constructor checks that they fit together. Two quirk flags of
+    ``QUIRKS`` are the forward's own: ``official_prompt_rope``, ``official_contrastive_eval_update``.
+    ``settings`` (optional) records the flat settings the parts were built from (``build_gageo``'s names;
+    what ``save_pretrained`` writes and ``build_gageo(**settings)`` rebuilds); nothing is built from it.
+    ``gageo.models.build_gageo`` builds the parts from a size preset; a config composes them
+    (``conf/size/<size>.yaml``).
 
     ``forward(inputs: NetInputs, return_aux=None) -> NetOutputs``: the fields, shapes and conventions are
     documented once, in ``gageo.models.io``. With both contrastive masks and a contrastive head,
@@ -145,100 +183,56 @@ class GAGeo(nn.Module):
 
     def __init__(
         self,
-        backbone: str = "pi3",
-        image_size: int = 518,
-        patch_size: int = 14,
-        encoder_dim: int = 1024,
-        encoder_depth: int = 24,
-        encoder_heads: int = 16,
-        pos_embed_grid: int = 37,
-        embed_dim: int = 1024,
-        depth: int = 36,
-        num_heads: int = 16,
-        head_dim: int | None = None,
-        num_object_tokens: int = 1,
-        num_position_tokens: int = 1,
-        supervision_layers: Sequence[int] = (4, 11, 17),
-        camera_out_dim: int = 512,
-        camera_depth: int = 5,
-        camera_heads: int | None = None,
-        sam_embed_dim: int | None = 256,
-        mask_in_chans: int = 16,
-        mask_inject_mode: str = "global_kv",
-        use_global_attn_mask: bool = True,
-        contrastive: bool = True,
-        contrastive_proj_dim: int = 256,
-        contrastive_queue_size: int = 16384,
-        contrastive_momentum: float = 0.999,
-        contrastive_temperature: float = 0.07,
-        contrastive_all_gather: bool = False,
-        contrastive_key_encoder_ema: str = "official",
-        freeze_encoder: bool = True,
-        freeze_prompt_encoder: bool | None = None,
+        backbone: GeoBackbone,
+        prompt_encoder: PromptEncoder,
+        box_head: BoxHead,
+        mask_head: MaskHead,
+        heatmap_head: HeatmapHead,
+        camera_head: Pi3CameraHead,
+        contrastive_head: ContrastiveHead | None = None,
+        intermediate_heads: IntermediateHeads | None = None,
         official_prompt_rope: bool = True,
-        official_camera_positions: bool = True,
-        official_mask_resize: bool = True,
         official_contrastive_eval_update: bool = True,
-        activation_checkpointing: bool = False,
-        decoder_layerscale_init: float = 0.01,
-        backbone_kwargs: dict | None = None,
+        settings: Mapping[str, Any] | None = None,
     ) -> None:
-        arguments = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         super().__init__()
-        # the constructor arguments, JSON-ready: what save_pretrained writes and GAGeo(**init_kwargs) rebuilds
-        self.init_kwargs: dict[str, Any] = {k: list(v) if isinstance(v, tuple) else v for k, v in arguments.items()}
-        if image_size % patch_size:
-            raise ValueError(f"image_size {image_size} must be a multiple of patch_size {patch_size}")
-        if num_object_tokens < 1 or num_position_tokens < 1:
-            raise ValueError("num_object_tokens and num_position_tokens must be >= 1")
-        layers = sorted(set(int(x) for x in supervision_layers))
-        self.image_size = image_size
-        self.patch_size = patch_size
-        self.grid = image_size // patch_size
-        self.embed_dim = embed_dim
-        self.num_object_tokens = num_object_tokens
-        self.num_position_tokens = num_position_tokens
-        self.supervision_layers: list[int] = layers
+        intermediate_heads = intermediate_heads or IntermediateHeads([], 2 * backbone.embed_dim)
+        _check_parts(backbone, prompt_encoder, box_head, mask_head, heatmap_head, camera_head, contrastive_head,
+                     intermediate_heads)
+        image_size = prompt_encoder.input_image_size[0]
+        self.image_size: int = image_size
+        self.patch_size: int = backbone.patch_size
+        self.grid: int = image_size // backbone.patch_size
+        self.embed_dim: int = backbone.embed_dim
+        self.num_object_tokens: int = backbone.num_object_tokens
+        self.num_position_tokens: int = backbone.num_position_tokens
+        self.supervision_layers: list[int] = list(backbone.supervision_layers)
         self.official_prompt_rope = official_prompt_rope
-        self.official_camera_positions = official_camera_positions
+        self.official_camera_positions = camera_head.official_positions
         self.official_contrastive_eval_update = official_contrastive_eval_update
-        self.backbone_name = backbone
-        feature_dim = 2 * embed_dim
-        head_dim = head_dim or feature_dim
+        self.backbone_name = backbone.name
+        self.freeze_prompt_encoder = prompt_encoder.freeze_sam_parts
+        # the flat settings the parts were built from, JSON-ready (a record: see the class docstring)
+        self.settings: dict[str, Any] | None = (
+            None if settings is None else {k: list(v) if isinstance(v, tuple) else v for k, v in dict(settings).items()}
+        )
+        if self.settings is not None:
+            _check_record(self.settings, {
+                "backbone": backbone.name, "image_size": image_size, "patch_size": backbone.patch_size,
+                "embed_dim": backbone.embed_dim, "depth": 2 * backbone.num_pair_layers,
+                "num_object_tokens": backbone.num_object_tokens, "num_position_tokens": backbone.num_position_tokens,
+                "supervision_layers": list(backbone.supervision_layers), "contrastive": contrastive_head is not None,
+            })
 
-        backbone_cls = get_backbone_class(backbone)
-        self.backbone: GeoBackbone = backbone_cls(
-            encoder_dim=encoder_dim, encoder_depth=encoder_depth, encoder_heads=encoder_heads,
-            embed_dim=embed_dim, depth=depth, num_heads=num_heads, patch_size=patch_size,
-            pos_embed_grid=pos_embed_grid, num_object_tokens=num_object_tokens,
-            num_position_tokens=num_position_tokens, supervision_layers=layers,
-            mask_inject_mode=mask_inject_mode, use_global_attn_mask=use_global_attn_mask,
-            freeze_encoder=freeze_encoder, layerscale_init=decoder_layerscale_init, **(backbone_kwargs or {}),
-        )
-        self.backbone.activation_checkpointing = activation_checkpointing
-        self.prompt_encoder = PromptEncoder(
-            embed_dim, (self.grid, self.grid), (image_size, image_size), mask_in_chans=mask_in_chans,
-            sam_embed_dim=sam_embed_dim, mask_resize_antialias=not official_mask_resize,
-        )
-        self.freeze_prompt_encoder = freeze_encoder if freeze_prompt_encoder is None else freeze_prompt_encoder
-        if self.freeze_prompt_encoder:
-            for name in PromptEncoder.SAM_PARTS:
-                getattr(self.prompt_encoder, name).requires_grad_(False)
-
-        self.bbox_head = BoxHead(feature_dim, head_dim)
-        self.mask_head = MaskHead(feature_dim, head_dim)
-        self.heatmap_head = HeatmapHead(feature_dim)
-        self.camera_head = Pi3CameraHead(
-            feature_dim, embed_dim, camera_heads or max(1, embed_dim // 64), camera_out_dim, camera_depth,
-            position_offset=0 if official_camera_positions else 1,
-        )
-        self.contrastive_head = (
-            ContrastiveHead(feature_dim, contrastive_proj_dim, contrastive_queue_size, contrastive_momentum,
-                            contrastive_temperature, contrastive_all_gather, contrastive_key_encoder_ema)
-            if contrastive else None
-        )
-        self.inter_bbox_heads = nn.ModuleDict({str(layer): BoxHead(feature_dim, head_dim) for layer in layers})
-        self.inter_mask_heads = nn.ModuleDict({str(layer): MaskHead(feature_dim, head_dim) for layer in layers})
+        self.backbone = backbone
+        self.prompt_encoder = prompt_encoder
+        self.bbox_head = box_head  # the official checkpoint's names
+        self.mask_head = mask_head
+        self.heatmap_head = heatmap_head
+        self.camera_head = camera_head
+        self.contrastive_head = contrastive_head
+        self.inter_bbox_heads = intermediate_heads.box
+        self.inter_mask_heads = intermediate_heads.mask
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -395,13 +389,3 @@ class GAGeo(nn.Module):
             else:
                 groups["heads"].append(param)
         return groups
-
-
-def build_gageo(size: str = "tiny", backbone: str = "pi3", image_size: int = 112, **overrides: Any) -> GAGeo:
-    """Build the GAGeo network from size preset ``size`` (``tiny`` | ``small`` | ``base`` | ``large``; table in
-    ``gageo.models.presets``) and backbone variant; ``overrides`` are ``GAGeo`` constructor arguments and win
-    over the preset. ``large`` at ``image_size=518`` is the official checkpoint layout."""
-    kwargs = preset_kwargs(size, backbone)
-    kwargs.update(backbone=backbone, image_size=image_size)
-    kwargs.update(overrides)
-    return GAGeo(**kwargs)

@@ -1,10 +1,14 @@
-"""Size presets of the GAGeo network, nameable from a config (``model.size: tiny``).
+"""The flat settings of the GAGeo network and its size presets: the vocabulary of ``build_gageo``.
 
-``gageo.models.build_gageo(size="tiny", backbone="pi3", image_size=112, **overrides)`` builds :class:`GAGeo` from a
-preset; ``overrides`` are plain ``GAGeo`` constructor arguments and win over the preset. ``large`` is the
-official layout (its state_dict matches ``reference/gageo_state_dict.tsv``); the official code builds only
-``large``, ours builds every size (a width projection ``backbone.encoder_proj`` exists only where encoder and
-decoder widths differ). ``tiny`` is the CPU default: 112 px (8 x 8 patches), trainable encoder.
+``gageo.models.build_gageo(size="tiny", backbone="pi3", image_size=112, **overrides)`` builds :class:`GAGeo` from
+parts sized by a preset; ``overrides`` are flat settings (the names of ``SETTINGS``) and win over the preset.
+The same names are what ``save_pretrained`` writes (``gageo_config.json`` → ``gageo_kwargs``), what a stored
+Lightning checkpoint's old ``model.net`` node holds, and ``model.net.settings`` of today's configs, whose
+``conf/size/<size>.yaml`` files hold these numbers too (``tests/test_configs.py`` checks that the two agree for
+every size and backbone). ``large`` is the official layout (its state_dict matches
+``reference/gageo_state_dict.tsv``); the official code builds only ``large``, ours builds every size (a width
+projection ``backbone.encoder_proj`` exists only where encoder and decoder widths differ). ``tiny`` is the CPU
+default: 112 px (8 x 8 patches), trainable encoder.
 
 | preset | encoder (dim/depth/heads) | decoder (dim/blocks/heads) | supervision | camera (out/depth/heads) | head width | MoCo (proj/queue) | encoder frozen |
 |---|---|---|---|---|---|---|---|
@@ -27,7 +31,52 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["BACKBONE_PRESETS", "PRESETS", "SIZES", "preset_kwargs"]
+__all__ = ["BACKBONE_PRESETS", "DEFAULTS", "PRESETS", "SETTINGS", "SIZES", "preset_kwargs", "settings_of",
+           "upgrade_settings"]
+
+# Every flat setting: (type as the settings file checker reads it, default). The defaults are the official
+# layout (``large``, 518 px, pi3) and are what a setting left out of an earlier gageo's ``gageo_kwargs`` meant.
+SETTINGS: dict[str, tuple[str, Any]] = {
+    "size": ("str", "large"),
+    "backbone": ("str", "pi3"),            # pi3 | vggt | worldmirror
+    "image_size": ("int", 518),            # S, a multiple of patch_size
+    "patch_size": ("int", 14),
+    "encoder_dim": ("int", 1024),
+    "encoder_depth": ("int", 24),
+    "encoder_heads": ("int", 16),
+    "pos_embed_grid": ("int", 37),         # grid of the stored DINOv2 pos_embed (interpolated to S / patch)
+    "embed_dim": ("int", 1024),            # decoder width C (features and task tokens come out at 2C)
+    "depth": ("int", 36),                  # decoder blocks, two per pair-layer
+    "num_heads": ("int", 16),
+    "head_dim": ("int | None", None),      # hidden width of the box / mask MLPs; None: 2C
+    "num_object_tokens": ("int", 1),
+    "num_position_tokens": ("int", 1),
+    "supervision_layers": ("Sequence[int]", [4, 11, 17]),  # pair-layers; empty: no deep supervision
+    "camera_out_dim": ("int", 512),
+    "camera_depth": ("int", 5),
+    "camera_heads": ("int | None", None),  # None: C // 64
+    "sam_embed_dim": ("int | None", 256),  # None: no SAM width, no prompt projections
+    "mask_in_chans": ("int", 16),
+    "mask_inject_mode": ("str", "global_kv"),  # global_kv | global_qkv | pre_backbone
+    "use_global_attn_mask": ("bool", True),
+    "contrastive": ("bool", True),
+    "contrastive_proj_dim": ("int", 256),
+    "contrastive_queue_size": ("int", 16384),
+    "contrastive_momentum": ("float", 0.999),
+    "contrastive_temperature": ("float", 0.07),
+    "contrastive_all_gather": ("bool", False),
+    "contrastive_key_encoder_ema": ("str", "official"),  # official | fp32_master (docs/moco_ema.md)
+    "freeze_encoder": ("bool", True),
+    "freeze_prompt_encoder": ("bool | None", None),  # the SAM parts; None: as freeze_encoder
+    "official_prompt_rope": ("bool", True),
+    "official_camera_positions": ("bool", True),
+    "official_mask_resize": ("bool", True),
+    "official_contrastive_eval_update": ("bool", True),
+    "activation_checkpointing": ("bool", False),
+    "decoder_layerscale_init": ("float", 0.01),
+    "backbone_kwargs": ("dict | None", None),  # extra arguments of the backbone variant
+}
+DEFAULTS: dict[str, Any] = {name: default for name, (_, default) in SETTINGS.items()}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(
@@ -64,7 +113,7 @@ BACKBONE_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
 
 
 def preset_kwargs(size: str, backbone: str = "pi3") -> dict[str, Any]:
-    """A copy of the ``GAGeo`` constructor arguments of preset ``size`` for backbone variant ``backbone``."""
+    """A copy of the settings that preset ``size`` sets for backbone variant ``backbone``."""
     if size not in PRESETS:
         raise ValueError(f"unknown GAGeo size {size!r}; choose one of {SIZES}")
     kwargs = dict(PRESETS[size])
@@ -72,11 +121,31 @@ def preset_kwargs(size: str, backbone: str = "pi3") -> dict[str, Any]:
     return kwargs
 
 
-def preset_value(name: str, size: str, backbone: str = "pi3") -> Any:
-    """One constructor argument of preset ``size`` for ``backbone`` (configs read it through the
-    ``gageo_preset`` resolver, so the YAML files and ``build_gageo`` never disagree)."""
-    kwargs = preset_kwargs(size, backbone)
-    if name not in kwargs:
-        raise KeyError(f"GAGeo preset {size!r} ({backbone}) has no argument {name!r}; it has {sorted(kwargs)}")
-    value = kwargs[name]
-    return list(value) if isinstance(value, tuple) else value
+def settings_of(size: str = "tiny", backbone: str = "pi3", image_size: int = 112, **overrides: Any) -> dict[str, Any]:
+    """Every flat setting of ``build_gageo(size, backbone, image_size, **overrides)``, JSON-ready (lists, not
+    tuples): the defaults, then the preset, then the arguments (``freeze_prompt_encoder`` None becomes the
+    value it stands for). An unknown name is refused, naming it."""
+    unknown = sorted(set(overrides) - set(SETTINGS))
+    if unknown:
+        raise TypeError(f"build_gageo: unknown setting(s) {unknown}; the settings are {sorted(SETTINGS)}")
+    settings = {**DEFAULTS, **preset_kwargs(size, backbone), "size": size, "backbone": backbone,
+                "image_size": image_size, **overrides}
+    if settings["freeze_prompt_encoder"] is None:  # recorded as built: the SAM parts follow the encoder
+        settings["freeze_prompt_encoder"] = settings["freeze_encoder"]
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in settings.items()}
+
+
+def upgrade_settings(settings: dict) -> dict:
+    """Flat settings as an earlier gageo stored them in today's form. ``deep_supervision=False`` is
+    ``supervision_layers=[]``. Settings without ``size`` are ``GAGeo`` constructor arguments of an earlier
+    gageo (``gageo_config.json``, converted folders): what they leave out meant the constructor's defaults,
+    the official layout, so those are spelt out (``size`` alone would fill them from a preset, which differs:
+    VGGT at ``large`` has 48 blocks where the constructor defaulted to 36). A stored node with a
+    ``_target_`` (a checkpoint's ``model.net``, ``build_gageo``'s form) keeps its own defaults."""
+    settings = dict(settings)
+    if "deep_supervision" in settings:
+        if not settings.pop("deep_supervision"):
+            settings["supervision_layers"] = []
+    if "size" not in settings and "_target_" not in settings:
+        settings = {**DEFAULTS, **settings}
+    return settings

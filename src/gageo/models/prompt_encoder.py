@@ -14,6 +14,8 @@ GAGeo adds ``sparse_proj`` (Linear + LayerNorm) and ``dense_proj`` (Conv1x1 + La
 * ``masks``: [B,1,H,W] float {0,1}; resized bilinearly to 4P x 4P (antialias off by default: the official
   quirk; ``mask_resize_antialias=True`` is SAM2's own behaviour), then downscaled to the dense embedding.
   Without a mask the dense output is the projected ``no_mask_embed`` (spatially constant).
+
+``freeze_sam_parts`` keeps the SAM parts out of training (the projections still train).
 """
 
 from __future__ import annotations
@@ -62,6 +64,7 @@ class PromptEncoder(nn.Module):
         mask_in_chans: int = 16,
         sam_embed_dim: int | None = 256,
         mask_resize_antialias: bool = False,
+        freeze_sam_parts: bool = False,
     ) -> None:
         super().__init__()
         inner = sam_embed_dim if sam_embed_dim is not None else embed_dim
@@ -90,6 +93,25 @@ class PromptEncoder(nn.Module):
         else:
             self.sparse_proj = nn.Identity()
             self.dense_proj = nn.Identity()
+        # the SAM parts stay as pretrained (the paper's recipe freezes them with the image encoder)
+        self.freeze_sam_parts = freeze_sam_parts
+        if freeze_sam_parts:
+            for name in self.SAM_PARTS:
+                getattr(self, name).requires_grad_(False)
+
+    @classmethod
+    def for_image(cls, embed_dim: int, image_size: int, patch_size: int, mask_in_chans: int = 16,
+                  sam_embed_dim: int | None = 256, official_mask_resize: bool = True,
+                  freeze_sam_parts: bool = False) -> PromptEncoder:
+        """The prompt encoder of square ``image_size`` images cut into ``patch_size`` patches (the dense
+        embedding on the ``image_size // patch_size`` grid), in GAGeo's terms: ``official_mask_resize`` is the
+        quirk of that name (True: resize the mask prompt without antialias)."""
+        if image_size % patch_size:
+            raise ValueError(f"image_size {image_size} must be a multiple of patch_size {patch_size}")
+        grid = image_size // patch_size
+        return cls(embed_dim, (grid, grid), (image_size, image_size), mask_in_chans=mask_in_chans,
+                   sam_embed_dim=sam_embed_dim, mask_resize_antialias=not official_mask_resize,
+                   freeze_sam_parts=freeze_sam_parts)
 
     # SAM parts (pretrained at paper scale) vs GAGeo's new projections; used for freezing and LR groups.
     SAM_PARTS: tuple[str, ...] = ("pe_layer", "point_embeddings", "not_a_point_embed", "mask_downscaling",

@@ -36,11 +36,12 @@ prompt types:
        ``reference_view`` / ``query_view`` [B,N_special+P²,2C] (the same with the special tokens; needed
        only by the corrected camera-position option ``official_camera_positions=False``).
 
-Construction: :class:`gageo.models.gageo.GAGeo` builds its backbone with these keyword arguments (plus
-the variant's own ``backbone_kwargs``): ``encoder_dim``, ``encoder_depth``, ``encoder_heads``, ``embed_dim``,
-``depth`` (blocks, two per pair-layer), ``num_heads``, ``patch_size``, ``pos_embed_grid``,
-``num_object_tokens``, ``num_position_tokens``, ``supervision_layers``, ``mask_inject_mode``,
-``use_global_attn_mask``, ``freeze_encoder``. ``gageo.models.backbones.get_backbone_class(name)`` finds the
+Construction: every variant takes these keyword arguments (``gageo.models.build_gageo`` passes them, plus
+the variant's own ``backbone_kwargs``; a config names the class as the ``backbone`` part's ``_target_``):
+``encoder_dim``, ``encoder_depth``, ``encoder_heads``, ``embed_dim``, ``depth`` (blocks, two per pair-layer),
+``num_heads``, ``patch_size``, ``pos_embed_grid``, ``num_object_tokens``, ``num_position_tokens``,
+``supervision_layers``, ``mask_inject_mode``, ``use_global_attn_mask``, ``layerscale_init``,
+``freeze_encoder``, ``activation_checkpointing``. ``gageo.models.backbones.get_backbone_class(name)`` finds the
 class (the one ``GeoBackbone`` subclass of module ``gageo.models.backbones.<name>``, or its
 ``BACKBONE_CLASS``). A variant may accept extra forward keywords (WorldMirror: ``priors``); the network passes
 ``inputs["priors"]`` through when given.
@@ -105,11 +106,15 @@ class GeoBackbone(nn.Module):
     * ``encoder_dim`` (C_enc), ``patch_size``,
     * ``num_special_tokens`` (per-view tokens in front of the patches),
     * ``num_pair_layers`` (frame + global block pairs), ``num_task_tokens`` (Q = Qb + Qh),
-    * ``mask_inject_mode`` in ``MASK_INJECT_MODES``.
+    * ``mask_inject_mode`` in ``MASK_INJECT_MODES``,
+    * ``supervision_layers`` (sorted pair-layer indices with an intermediate projection), ``name``.
     """
 
     MASK_INJECT_MODES: tuple[str, ...] = ("global_kv", "global_qkv", "pre_backbone")
-    # Recompute each decoder block in the backward pass instead of keeping its activations (set by GAGeo).
+    # The variant's name in configs and flat settings (``backbone: pi3``); each subclass sets its own.
+    name: str = ""
+    # Recompute each decoder block in the backward pass instead of keeping its activations (constructor
+    # argument; paper-scale training memory for compute).
     activation_checkpointing: bool = False
 
     embed_dim: int
@@ -125,7 +130,7 @@ class GeoBackbone(nn.Module):
     def _init_layout(self, *, depth: int, supervision_layers: Sequence[int], mask_inject_mode: str,
                      embed_dim: int, encoder_dim: int, patch_size: int, num_special_tokens: int,
                      num_object_tokens: int, num_position_tokens: int, use_global_attn_mask: bool,
-                     freeze_encoder: bool) -> int:
+                     freeze_encoder: bool, activation_checkpointing: bool = False) -> int:
         """Check the layout arguments every variant takes and set the interface attributes; returns the
         number of pair-layers."""
         if depth % 2:
@@ -147,6 +152,10 @@ class GeoBackbone(nn.Module):
         self.mask_inject_mode = mask_inject_mode
         self.use_global_attn_mask = use_global_attn_mask
         self.freeze_encoder = freeze_encoder
+        self.activation_checkpointing = activation_checkpointing
+        # the supervised pair-layers, each with an ``intermediate_projs`` entry (the heads' network checks
+        # that it has one intermediate head pair per layer)
+        self.supervision_layers: list[int] = sorted(set(int(layer) for layer in supervision_layers))
         return pairs
 
     def _init_task_parts(self, embed_dim: int, supervision_layers: Sequence[int], freeze_encoder: bool) -> None:

@@ -33,6 +33,8 @@ __all__ = ["Pi3Backbone"]
 class Pi3Backbone(GeoBackbone):
     """π³ encoder + decoder with GAGeo's task tokens, prompt tokens, mask injection and projections."""
 
+    name = "pi3"
+
     def __init__(
         self,
         encoder_dim: int = 1024,
@@ -53,6 +55,7 @@ class Pi3Backbone(GeoBackbone):
         mlp_ratio: float = 4.0,
         layerscale_init: float = 0.01,
         freeze_encoder: bool = True,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__()
         self._init_layout(
@@ -60,6 +63,7 @@ class Pi3Backbone(GeoBackbone):
             embed_dim=embed_dim, encoder_dim=encoder_dim, patch_size=patch_size, num_special_tokens=num_register_tokens,
             num_object_tokens=num_object_tokens, num_position_tokens=num_position_tokens,
             use_global_attn_mask=use_global_attn_mask, freeze_encoder=freeze_encoder,
+            activation_checkpointing=activation_checkpointing,
         )
 
         self.encoder = DinoV2Encoder(encoder_dim, encoder_depth, encoder_heads, patch_size, pos_embed_grid)

@@ -41,6 +41,8 @@ class VGGTBackbone(GeoBackbone):
     ``norm_eps`` (VGGT: 1e-5 on the block LayerNorms; the q/k norms are 1e-5 in every variant).
     """
 
+    name = "vggt"
+
     def __init__(
         self,
         encoder_dim: int = 1024,
@@ -62,6 +64,7 @@ class VGGTBackbone(GeoBackbone):
         layerscale_init: float = 0.01,
         norm_eps: float = 1e-5,
         freeze_encoder: bool = True,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__()
         pairs = self._init_layout(
@@ -69,6 +72,7 @@ class VGGTBackbone(GeoBackbone):
             embed_dim=embed_dim, encoder_dim=encoder_dim, patch_size=patch_size, num_special_tokens=1 + num_register_tokens,
             num_object_tokens=num_object_tokens, num_position_tokens=num_position_tokens,
             use_global_attn_mask=use_global_attn_mask, freeze_encoder=freeze_encoder,
+            activation_checkpointing=activation_checkpointing,
         )
         self.num_register_tokens = num_register_tokens  # [camera | registers]; subclasses may add more
 

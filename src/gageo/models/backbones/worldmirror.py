@@ -104,6 +104,8 @@ class WorldMirrorBackbone(VGGTBackbone):
     prior token slots; the released checkpoint has them).
     """
 
+    name = "worldmirror"
+
     def __init__(
         self,
         encoder_dim: int = 1024,
@@ -125,6 +127,7 @@ class WorldMirrorBackbone(VGGTBackbone):
         layerscale_init: float = 0.01,
         norm_eps: float = 1e-5,
         freeze_encoder: bool = True,
+        activation_checkpointing: bool = False,
         priors: bool = True,
     ) -> None:
         super().__init__(
@@ -135,6 +138,7 @@ class WorldMirrorBackbone(VGGTBackbone):
             supervision_layers=supervision_layers, mask_inject_mode=mask_inject_mode,
             use_global_attn_mask=use_global_attn_mask, rope_base=rope_base, mlp_ratio=mlp_ratio,
             layerscale_init=layerscale_init, norm_eps=norm_eps, freeze_encoder=freeze_encoder,
+            activation_checkpointing=activation_checkpointing,
         )
         self.priors = priors
         if priors:

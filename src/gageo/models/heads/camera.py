@@ -112,18 +112,20 @@ class CameraRegressor(nn.Module):
 class Pi3CameraHead(nn.Module):
     """Camera decoder + regressor on both views; relative rotation R_refᵀ·R_query and its ZYX Euler angles.
 
-    ``position_offset`` is the RoPE offset of the patch grid: 0 is the official GAGeo behaviour (quirk:
-    (row, col) without π³'s +1, patches only); 1 is π³'s own layout. RoPE is relative, so a uniform shift
-    alone changes nothing beyond rounding: what differs is that π³ also feeds its ``num_special`` register
-    tokens at position (0, 0) through the decoder (pass ``num_special`` > 0 with features that include them;
-    only the patch tokens reach the regressor).
+    ``official_positions`` (the quirk ``official_camera_positions``): True, the official GAGeo behaviour, puts
+    the patch grid at RoPE (row, col) without π³'s +1 (``position_offset`` 0) and the network feeds patches
+    only; False is π³'s own layout (offset 1). RoPE is relative, so a uniform shift alone changes nothing
+    beyond rounding: what differs is that π³ also feeds its ``num_special`` register tokens at position
+    (0, 0) through the decoder (pass ``num_special`` > 0 with features that include them; only the patch
+    tokens reach the regressor).
     """
 
     def __init__(self, in_dim: int, dim: int, num_heads: int, out_dim: int = 512, depth: int = 5,
-                 rope_base: float = 100.0, position_offset: int = 0) -> None:
+                 rope_base: float = 100.0, official_positions: bool = True) -> None:
         super().__init__()
         self.rope = RoPE2D(rope_base)
-        self.position_offset = position_offset
+        self.official_positions = official_positions
+        self.position_offset = 0 if official_positions else 1
         self.camera_decoder = CameraDecoder(in_dim, dim, num_heads, out_dim, depth, rope=self.rope)
         self.camera_head = CameraRegressor(out_dim)
 
