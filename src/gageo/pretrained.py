@@ -2,7 +2,8 @@
 kind of weights a user may hold turned into a network in one call.
 
 A **gageo folder** is ``model.safetensors`` (the network's state dict, float32) + ``gageo_config.json``
-(``{"format": "gageo", "gageo_kwargs": ...}``: the ``GAGeo`` constructor arguments) + ``README.md`` (a short
+(``{"format": "gageo", "gageo_kwargs": ...}``: the network's flat settings, ``net.settings``, that
+``gageo.models.build_gageo`` rebuilds it from) + ``README.md`` (a short
 model card); it is the layout ``python -m gageo.models.convert`` writes, so a converted official checkpoint
 is one too. ``from_pretrained(source)`` accepts:
 
@@ -55,7 +56,7 @@ the satellite tile, camera position and rotation), saved by gageo.
 
 - backbone: {backbone}; image size: {image_size} px; object / position task tokens: {tokens}
 - parameters: {params:,}
-- files: `model.safetensors` (weights, float32), `gageo_config.json` (constructor arguments)
+- files: `model.safetensors` (weights, float32), `gageo_config.json` (settings for `build_gageo`)
 
 ```python
 import gageo
@@ -67,12 +68,29 @@ net = gageo.from_pretrained("{where}")
 
 
 def save_pretrained(net: nn.Module, directory: str | Path, *, card: str = "") -> Path:
-    """Write ``net`` (a ``GAGeo``) as a gageo folder; ``card`` is appended to the model card."""
+    """Write ``net`` (a ``GAGeo``) as a gageo folder; ``card`` is appended to the model card.
+
+    ``gageo_kwargs`` is the network's record of its flat settings (``net.settings``: set by ``build_gageo`` and
+    by a config's ``model.net.settings``); before anything is written, ``build_gageo(**settings)`` is built on
+    the meta device and must have the network's state-dict keys and shapes, so a folder never names
+    settings that do not rebuild its weights' network (a config that changed a part directly)."""
     from safetensors.torch import save_file
 
-    kwargs = getattr(net, "init_kwargs", None)
+    from gageo.models.build import build_gageo
+
+    kwargs = getattr(net, "settings", None)
     if not isinstance(kwargs, dict):
-        raise TypeError(f"save_pretrained needs a GAGeo network (with init_kwargs), got {type(net).__name__}")
+        raise TypeError(f"save_pretrained needs a GAGeo network with its flat settings (net.settings, set by "
+                        f"build_gageo or a config's model.net.settings), got {type(net).__name__}")
+    with torch.device("meta"):
+        rebuilt = build_gageo(**kwargs).state_dict()
+    ours = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    if {k: tuple(v.shape) for k, v in rebuilt.items()} != ours:
+        differ = sorted(set(ours).symmetric_difference(rebuilt)) or \
+            sorted(k for k in ours if tuple(rebuilt[k].shape) != ours[k])
+        raise ValueError(f"save_pretrained: the network's settings do not rebuild its layout (build_gageo(**net.settings) "
+                         f"differs at {differ[:5]}{' ...' if len(differ) > 5 else ''}); was a part changed without "
+                         "its setting (model.net.settings.<name>)?")
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to("cpu", torch.float32 if v.is_floating_point() else v.dtype).contiguous()
@@ -115,7 +133,7 @@ def backbone_of_file(path: str | Path) -> str | None:
 
 def _from_backbone_file(path: Path, backbone: str, size: str, image_size: int, allow_pickle: bool,
                         overrides: dict) -> nn.Module:
-    from gageo.models.gageo import build_gageo
+    from gageo.models.build import build_gageo
 
     net = build_gageo(size=size, backbone=backbone, image_size=image_size, **overrides)
     report = load_backbone_weights(net, path, allow_pickle=allow_pickle)

@@ -2,22 +2,20 @@
 read with every problem named: the file, the key and what is wrong.
 
 ``read_converted_config(path)`` returns the parsed object after checking that it is JSON, that it is an
-object, that ``gageo_kwargs`` (the ``GAGeo`` constructor arguments) is an object whose keys are arguments
-of ``GAGeo`` (in today's form, after ``gageo.config.upgrade_net_settings``), and that each value has the
-type the constructor declares (``depth: "four"`` used to end deep inside the network's construction in a
-``TypeError`` about string formatting). Types are read from the constructor's annotations, so a new
-argument needs no change here.
+object, that ``gageo_kwargs`` (the network's flat settings, rebuilt with ``gageo.models.build_gageo``) is an
+object whose keys are settings (``gageo.models.presets.SETTINGS``, in today's form after
+``gageo.models.presets.upgrade_settings``), and that each value has the type the settings table declares
+(``depth: "four"`` used to end deep inside the network's construction in a ``TypeError`` about string
+formatting). Types are read from that table, so a new setting needs no change here.
 """
 
 from __future__ import annotations
 
-import inspect
 import json
 from pathlib import Path
 from typing import Any
 
-from gageo.config import upgrade_net_settings
-from gageo.models.gageo import GAGeo
+from gageo.models.presets import SETTINGS, upgrade_settings
 from gageo.stored_config import check_stored_config
 from gageo.weights.errors import CheckpointReadError
 
@@ -32,7 +30,7 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
 
-# annotation (as written in GAGeo.__init__) -> (test, description); unknown annotations are not checked
+# type (as written in presets.SETTINGS) -> (test, description); unknown types are not checked
 _SCALARS = {
     "int": (_is_int, "an integer"),
     "float": (lambda v: _is_int(v) or isinstance(v, float), "a number"),
@@ -56,14 +54,13 @@ def _expected(annotation: str) -> tuple[Any, str] | None:
 
 def _check_kwargs(path: Path, kwargs: Any) -> None:
     if not isinstance(kwargs, dict):
-        raise ConfigFileError(f"{path}: 'gageo_kwargs' must be an object of GAGeo constructor arguments, got "
+        raise ConfigFileError(f"{path}: 'gageo_kwargs' must be an object of GAGeo settings (build_gageo's), got "
                               f"{type(kwargs).__name__}")
-    params = {n: p for n, p in inspect.signature(GAGeo.__init__).parameters.items() if n != "self"}
-    for key, value in upgrade_net_settings(kwargs).items():
-        if key not in params:
-            raise ConfigFileError(f"{path}: 'gageo_kwargs.{key}' is not an argument of GAGeo (known: "
-                                  f"{', '.join(sorted(params))})")
-        expected = _expected(params[key].annotation)
+    for key, value in upgrade_settings(kwargs).items():
+        if key not in SETTINGS:
+            raise ConfigFileError(f"{path}: 'gageo_kwargs.{key}' is not a setting of GAGeo (build_gageo's; known: "
+                                  f"{', '.join(sorted(SETTINGS))})")
+        expected = _expected(SETTINGS[key][0])
         if expected is not None and not expected[0](value):
             raise ConfigFileError(f"{path}: 'gageo_kwargs.{key}' is {value!r} ({type(value).__name__}); "
                                   f"expected {expected[1]}")
@@ -81,7 +78,7 @@ def read_converted_config(path: str | Path) -> dict[str, Any]:
     if not isinstance(settings, dict):
         raise ConfigFileError(f"{path}: expected a JSON object with 'gageo_kwargs', got {type(settings).__name__}")
     if "gageo_kwargs" not in settings:
-        raise ConfigFileError(f"{path}: no 'gageo_kwargs' (the GAGeo constructor arguments)")
+        raise ConfigFileError(f"{path}: no 'gageo_kwargs' (the GAGeo settings)")
     # a foreign _target_ is refused first, by the check every stored config passes (names key and target)
     check_stored_config(settings, path)
     _check_kwargs(path, settings["gageo_kwargs"])

@@ -5,11 +5,13 @@ notebooks go through it). It sits above the network and the weight readers it co
 imports its loader). Three kinds are recognised, in this order:
 
 * a **Lightning checkpoint** written by ``gageo.engine`` (``*.ckpt``): the network is instantiated from the
-  resolved run config embedded under ``gageo_config`` (``model.net``) and its ``net.*`` weights are loaded
-  strictly;
-* a **converted official checkpoint** (a folder with ``gageo_config.json`` + ``model.safetensors``, written by
-  ``python -m gageo.models.convert``): ``GAGeo(**gageo_kwargs)`` from the JSON, weights through
-  ``gageo.weights.official.load_gageo_checkpoint``;
+  resolved run config embedded under ``gageo_config`` (``model.net``: today's parts and ``settings``, or an
+  earlier gageo's flat ``build_gageo`` node) and its ``net.*`` weights are loaded strictly; with overrides,
+  today's node is rebuilt with ``build_gageo`` from its ``settings`` and the overrides (the stored parts
+  hold resolved values, so a changed setting would not reach them);
+* a **converted official checkpoint** or a gageo folder (``gageo_config.json`` + ``model.safetensors``,
+  written by ``python -m gageo.models.convert`` / ``save_pretrained``): ``build_gageo(**gageo_kwargs)`` from
+  the JSON, weights through ``gageo.weights.official.load_gageo_checkpoint``;
 * an **official GAGeo checkpoint** (``mp_rank_00_model_states.pt``, ``pytorch_model.bin``,
   ``model.safetensors`` or a folder holding one): the settings are read off the weights
   (``infer_gageo_settings``), then loaded the same way. The weights do not tell how the task tokens split
@@ -17,7 +19,7 @@ imports its loader). Three kinds are recognised, in this order:
   else the official run's ``config.yaml`` beside the checkpoint; a checkpoint with 2 task tokens (the
   released one) can only be 1 + 1, any other count without either is refused with what to pass.
 
-``net_overrides`` (plain ``GAGeo`` / ``build_gageo`` arguments, e.g. ``image_size``) win over what the
+``net_overrides`` (flat ``build_gageo`` settings, e.g. ``image_size``) win over what the
 checkpoint says; weights that then do not fit raise inference's ``CheckpointMismatchError`` (a
 ``gageo.inference.PredictError``: bad user input) listing the offending keys; every file is read through
 ``gageo.weights.reader``.
@@ -35,7 +37,8 @@ from torch import nn
 
 from gageo.inference.config_file import read_converted_config
 from gageo.inference.errors import CheckpointMismatchError
-from gageo.models.gageo import GAGeo
+from gageo.models.build import build_gageo
+from gageo.models.presets import upgrade_settings
 from gageo.stored_config import StoredConfigError, check_stored_config
 from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
 from gageo.weights.errors import CheckpointFileError, WeightsError
@@ -119,9 +122,13 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
     except StoredConfigError as err:
         raise _mismatch(str(err)) from err
     net_cfg = OmegaConf.create(upgrade_net_settings(dict(embedded["model"]["net"])))
-    for key, value in overrides.items():
-        OmegaConf.update(net_cfg, key, value, force_add=True)
-    net = hydra.utils.instantiate(net_cfg, _convert_="partial")
+    if "settings" in net_cfg and overrides:  # today's node: its record, with the overrides, rebuilds it
+        net_cfg = OmegaConf.create({**OmegaConf.to_container(net_cfg.settings), **overrides})
+        net = build_gageo(**OmegaConf.to_container(net_cfg))
+    else:
+        for key, value in overrides.items():
+            OmegaConf.update(net_cfg, key, value, force_add=True)
+        net = hydra.utils.instantiate(net_cfg, _convert_="partial")
     state = {k.removeprefix("net."): v for k, v in checkpoint["state_dict"].items() if k.startswith("net.")}
     if not state:
         raise _mismatch(f"checkpoint {path}: 'state_dict' has no 'net.*' keys")
@@ -159,15 +166,13 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
             settings = infer_gageo_settings(state, **split, run_config=run_config, source=file)
         except WeightsError as err:
             raise _mismatch(str(err)) from err
-    from gageo.config import upgrade_net_settings
-
-    kwargs = upgrade_net_settings(dict(settings.get("gageo_kwargs") or {}))
+    kwargs = upgrade_settings(dict(settings.get("gageo_kwargs") or {}))
     if not kwargs:
         raise _mismatch(f"{described}: no 'gageo_kwargs' (network settings)")
     kwargs.update(overrides)
     if overrides:
         described += f" with overrides {dict(overrides)}"
-    net = GAGeo(**kwargs)
+    net = build_gageo(**kwargs)
     check_state_fits(net, state, str(path), described)
     try:
         load_gageo_checkpoint(net, state).raise_if_failed()

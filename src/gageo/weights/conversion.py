@@ -1,6 +1,6 @@
 """Converting an official GAGeo checkpoint into gageo's own format, and the settings read off its weights.
 
-``infer_gageo_settings`` reads the ``gageo.models.GAGeo`` constructor arguments off a canonical state dict
+``infer_gageo_settings`` reads the network's flat settings (``build_gageo``'s) off a canonical state dict
 (shapes and key presence only; the backbone's network names come from its entry in
 ``gageo.weights.sources.SOURCES``). No weight shape tells how the task tokens split into object and position
 tokens: ``task_token_split_from_config`` reads it from a training config, and the split is otherwise taken
@@ -46,8 +46,9 @@ def task_token_split_from_config(config: Mapping[str, Any] | str | Path) -> tupl
     Accepts the official run config (``model.num_bbox_mask_queries`` / ``num_heatmap_queries`` /
     ``num_learnable_tokens``, read as the official ``train.py`` reads them: a missing
     ``num_bbox_mask_queries`` means 1, a null one the model's legacy rule ``max(num_learnable_tokens - Qh,
-    1)``; a missing ``num_heatmap_queries`` means 1), gageo's resolved config (``model.net.num_object_tokens``
-    / ``num_position_tokens``, as embedded under ``gageo_config`` in a gageo checkpoint) or either ``model``
+    1)``; a missing ``num_heatmap_queries`` means 1), gageo's resolved config (``model.net.settings.num_object_tokens``
+    / ``num_position_tokens``, or ``model.net.*`` in an earlier gageo's flat node, as embedded under
+    ``gageo_config`` in a gageo checkpoint) or either ``model``
     node alone. A path is read as YAML (JSON is YAML too).
     """
     if not isinstance(config, Mapping):
@@ -64,6 +65,8 @@ def task_token_split_from_config(config: Mapping[str, Any] | str | Path) -> tupl
     if not isinstance(model, Mapping):
         return None
     net = model.get("net")
+    if isinstance(net, Mapping) and isinstance(net.get("settings"), Mapping):
+        net = net["settings"]  # today's node: the parts read the flat settings from there
     if isinstance(net, Mapping) and ("num_object_tokens" in net or "num_position_tokens" in net):
         return int(net.get("num_object_tokens", 1)), int(net.get("num_position_tokens", 1))
     if "num_object_tokens" in model or "num_position_tokens" in model:
@@ -143,8 +146,9 @@ def infer_gageo_settings(
     """Model settings read off a canonical GAGeo state dict (``pi3`` backbone; shapes and key presence only).
 
     Returns ``{"format", "backbone", "gageo_kwargs", "task_tokens", "undetermined"}``. ``gageo_kwargs`` are
-    ``gageo.models.GAGeo`` constructor arguments that rebuild a network this state dict loads into strictly
-    (``GAGeo(**settings["gageo_kwargs"])``).
+    flat settings (``gageo.models.presets.SETTINGS``) that rebuild a network this state dict loads into
+    strictly (``build_gageo(**upgrade_settings(settings["gageo_kwargs"]))``: without ``size``, what no shape
+    tells takes the defaults of ``gageo.models.presets.SETTINGS``, the official layout).
 
     The weights fix the number of task tokens (``backbone.learnable_queries`` is (1, Qb + Qh, D)) but not
     their split into ``num_object_tokens`` Qb and ``num_position_tokens`` Qh: no tensor's shape depends on
@@ -241,7 +245,7 @@ def convert_gageo_checkpoint(
     ``num_position_tokens``, else from ``run_config``, else from the official run's ``config.yaml`` found
     beside ``src`` (``find_official_run_config``); see ``infer_gageo_settings``.
 
-    ``model_factory(settings)`` may build the target network (e.g. ``GAGeo(**settings["gageo_kwargs"])``
+    ``model_factory(settings)`` may build the target network (e.g. ``build_gageo(**settings["gageo_kwargs"])``
     on the meta device); the converted state is then checked against it with a dry-run strict load
     before anything is written.
     Returns the settings dict written to the JSON.
