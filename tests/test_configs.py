@@ -67,20 +67,26 @@ def test_group_option_composes(group, option, tmp_path):
 def test_axis_groups_write_into_the_model(tmp_path):
     cfg = compose_config("train", ["backbone=vggt", "prompt=box", "task_tokens=obj2", "trainer.max_epochs=1",
                                    "size=small", "deep_supervision=off"], output_dir=tmp_path)
-    assert cfg.model.net.backbone == "vggt"
-    assert cfg.model.net.size == "small"
-    assert cfg.model.net.num_object_tokens == 2
-    assert list(cfg.model.net.supervision_layers) == []
+    assert cfg.model.net.settings.backbone == "vggt"
+    assert cfg.model.net.backbone._target_ == "gageo.models.backbones.vggt.VGGTBackbone"
+    assert cfg.model.net.settings.size == "small"
+    assert cfg.model.net.settings.num_object_tokens == 2
+    assert list(cfg.model.net.settings.supervision_layers) == []
+    assert list(cfg.model.net.intermediate_heads.layers) == [] == list(cfg.model.net.backbone.supervision_layers)
     assert "supervision_layers" not in OmegaConf.to_container(cfg.model.criterion)  # the network's setting alone
     assert cfg.data.fixed_prompt_type == "box"
     assert cfg.trainer.max_epochs == 1
     on = compose_config("train", ["size=large"], output_dir=tmp_path)
-    assert list(on.model.net.supervision_layers) == [4, 11, 17]
-    chosen = compose_config("train", ["size=large", "model.net.supervision_layers=[2,9]", "deep_supervision=off"],
-                            output_dir=tmp_path)  # the command line wins over any group, in any order
-    assert list(chosen.model.net.supervision_layers) == [2, 9]
+    assert list(on.model.net.settings.supervision_layers) == [4, 11, 17]
+    chosen = compose_config("train", ["size=large", "model.net.settings.supervision_layers=[2,9]",
+                                      "deep_supervision=off"], output_dir=tmp_path)  # the command line wins
+    assert list(chosen.model.net.settings.supervision_layers) == [2, 9]
+    assert list(chosen.model.net.intermediate_heads.layers) == [2, 9]  # the parts read it from there
     vggt = compose_config("train", ["deep_supervision=on", "size=large", "backbone=vggt"], output_dir=tmp_path)
-    assert list(vggt.model.net.supervision_layers) == [5, 15, 23]  # the preset of this size and backbone
+    assert list(vggt.model.net.settings.supervision_layers) == [5, 15, 23]  # the preset of this size and backbone
+    assert vggt.model.net.backbone.depth == 48 and vggt.hydra.runtime.choices["size/backbone"] == "large_vggt"
+    off = compose_config("train", ["deep_supervision=off", "size=large", "backbone=worldmirror"], output_dir=tmp_path)
+    assert list(off.model.net.settings.supervision_layers) == [] and off.model.net.backbone.depth == 48
 
 
 @pytest.mark.parametrize("size", ["tiny", "small", "base", "large"])
@@ -92,18 +98,18 @@ def test_size_configs_take_the_supervision_layers_of_the_preset(tmp_path, size, 
 
     cfg = compose_config("train", [f"size={size}", f"backbone={backbone}"], output_dir=tmp_path)
     expected = list(preset_kwargs(size, backbone)["supervision_layers"])
-    assert list(cfg.model.net.supervision_layers) == expected
+    assert list(cfg.model.net.settings.supervision_layers) == expected
     assert len(cfg.model.criterion.supervision_weights) == len(expected)
     if size == "large":
         assert expected == ([4, 11, 17] if backbone == "pi3" else [5, 15, 23])
     resolved = OmegaConf.masked_copy(cfg, [key for key in cfg if key != "hydra"])
     OmegaConf.resolve(resolved)  # in place, as `--cfg job --resolve` does
-    assert list(resolved.model.net.supervision_layers) == expected
+    assert list(resolved.model.net.settings.supervision_layers) == expected
 
 
 def test_scale_sets_the_recipe_and_cli_wins(tmp_path):
     paper = compose_config("train", ["scale=paper"], output_dir=tmp_path)
-    assert paper.model.net.size == "large" and paper.data.image_size == 518
+    assert paper.model.net.settings.size == "large" and paper.data.image_size == 518
     assert paper.data.batch_size * paper.trainer.accumulate_grad_batches * paper.trainer.devices == 96
     assert paper.trainer.precision == "bf16-mixed" and paper.trainer.gradient_clip_val == 1.0
     assert paper.trainer.max_epochs == 30 and paper.model.scheduler.warmup_epochs == 5 and paper.seed == 42
@@ -111,9 +117,9 @@ def test_scale_sets_the_recipe_and_cli_wins(tmp_path):
         == (1e-5, 5e-4, 1e-4)
     assert paper.callbacks.model_checkpoint.monitor == "val/loss" and paper.model.val_prompt == "point"
     mixed = compose_config("train", ["scale=paper", "size=base"], output_dir=tmp_path)
-    assert mixed.model.net.size == "base"
+    assert mixed.model.net.settings.size == "base"
     laptop = compose_config("train", [], output_dir=tmp_path)
-    assert laptop.model.net.size == "tiny" and laptop.hydra.runtime.choices.data == "synthcity"
+    assert laptop.model.net.settings.size == "tiny" and laptop.hydra.runtime.choices.data == "synthcity"
 
 
 @pytest.mark.parametrize("debug", GROUPS["debug"])
@@ -186,7 +192,7 @@ def test_model_instantiates(override, tmp_path):
     from gageo.engine.run import build_lit_module
 
     cfg = compose_config("train", [override], output_dir=tmp_path)
-    if cfg.model.net.size != "tiny":
+    if cfg.model.net.settings.size != "tiny":
         with torch.device("meta"):
             net = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
         assert net.param_groups()
@@ -194,7 +200,7 @@ def test_model_instantiates(override, tmp_path):
     torch.manual_seed(0)
     lit = build_lit_module(cfg.model)
     assert set(lit.net.param_groups()) <= {"backbone", "new_tokens", "heads"}
-    assert lit.uses_contrastive == ("loss_contrastive" in cfg.model.criterion.terms) == cfg.model.net.contrastive
+    assert lit.uses_contrastive == ("loss_contrastive" in cfg.model.criterion.terms) == cfg.model.net.settings.contrastive
     assert set(lit.criterion.terms) == set(cfg.model.criterion.terms)
     assert lit.metrics_factory() is not lit.metrics_factory()  # a factory: fresh metric state each call
 
@@ -258,8 +264,8 @@ def test_slurm_launcher_composes(tmp_path):
 
 def test_a_launchers_worker_gets_the_resolvers_by_unpickling_the_task():
     """A launcher's worker (submitit) unpickles the task function and runs it; unpickling imports the
-    entry-point module, whose body registers the resolvers (``${gageo_preset:...}`` of the size presets,
-    ``${gageo_run_name:...}`` of the run folder) explicitly. Importing the engine registers nothing."""
+    entry-point module, whose body registers the resolvers (``${gageo_run_name:...}`` of the run folder,
+    ``${gageo_device_count:...}`` of the launcher) explicitly. Importing the engine registers nothing."""
     import os
     import subprocess
     import sys
@@ -275,14 +281,13 @@ def test_a_launchers_worker_gets_the_resolvers_by_unpickling_the_task():
         assert task.__module__.encode() in cloudpickle.dumps(task)
     # one fresh process: importing the engine registers nothing; unpickling the task registers the resolvers
     code = ("import pickle, sys; from omegaconf import OmegaConf; import gageo.engine.run\n"
-            "c = OmegaConf.create({'size': 'large', 'backbone': 'vggt', "
-            "'layers': '${gageo_preset:supervision_layers,${size},${backbone}}'})\n"
+            "c = OmegaConf.create({'devices': [0, 1, 2], 'layers': '${gageo_device_count:${devices}}'})\n"
             "try:\n    c.layers\n    print('registered by the import')\nexcept Exception:\n    print('not registered')\n"
-            "pickle.loads(sys.stdin.buffer.read()); print(list(c.layers))")
+            "pickle.loads(sys.stdin.buffer.read()); print(c.layers)")
     out = subprocess.run([sys.executable, "-c", code], input=cloudpickle.dumps(train_task), capture_output=True,
                          timeout=300, env={**os.environ, "PYTHONPATH": str(src)})
     assert out.returncode == 0, out.stderr.decode()[-2000:]
-    assert out.stdout.decode().split() == ["not", "registered", "[5,", "15,", "23]"]
+    assert out.stdout.decode().split() == ["not", "registered", "3"]
 
 
 def test_model_nodes_of_earlier_versions_build_the_same_objective(tmp_path):
@@ -301,7 +306,7 @@ def test_model_nodes_of_earlier_versions_build_the_same_objective(tmp_path):
     for old, row in ((old_full, "full"), (old_row_b, "deep_supervision")):
         cfg = compose_config("train", [f"+loss_ablation={row}"], output_dir=tmp_path)
         today = instantiate(OmegaConf.to_container(cfg.model.criterion, resolve=True))
-        today.bind_network(SimpleNamespace(supervision_layers=list(cfg.model.net.supervision_layers)))
+        today.bind_network(SimpleNamespace(supervision_layers=list(cfg.model.net.settings.supervision_layers)))
         upgraded = instantiate(upgrade_model_config({"criterion": old})["criterion"])
         assert (upgraded.terms, upgraded.weights, upgraded.supervision_weights) == \
             (today.terms, today.weights, today.supervision_weights), row
@@ -317,3 +322,70 @@ def test_a_quoted_value_with_a_comma_is_one_value_as_the_readme_says(tmp_path):
     # README (Quick start): a comma in an unquoted override value makes Hydra read a sweep
     cfg = compose_config("train", ['model.weights.backbone="/w/a,b.safetensors"'], output_dir=tmp_path)
     assert cfg.model.weights.backbone == "/w/a,b.safetensors"
+
+
+@pytest.mark.parametrize("size", ["tiny", "small", "base", "large"])
+@pytest.mark.parametrize("backbone", ["pi3", "vggt", "worldmirror"])
+def test_size_files_build_what_build_gageo_builds(tmp_path, size, backbone):
+    """One source of truth for the numbers: ``conf/size/<size>.yaml`` (and ``conf/size/backbone/``) compose
+    the same network as ``build_gageo`` from ``gageo.models.presets``: the same flat settings record, the same
+    state-dict keys and shapes (on the meta device), and for ``tiny`` the same weights under one seed."""
+    from gageo.models import build_gageo
+
+    cfg = compose_config("train", [f"size={size}", f"backbone={backbone}"], output_dir=tmp_path)
+    image_size = cfg.data.image_size
+    if size == "tiny":
+        torch.manual_seed(0)
+        composed = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
+        torch.manual_seed(0)
+        built = build_gageo(size, backbone, image_size)
+        theirs = built.state_dict()
+        assert list(composed.state_dict()) == list(theirs)
+        assert all(torch.equal(v, theirs[k]) for k, v in composed.state_dict().items())
+    else:
+        with torch.device("meta"):
+            composed = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
+            built = build_gageo(size, backbone, image_size)
+        assert [(k, v.shape) for k, v in composed.state_dict().items()] == \
+            [(k, v.shape) for k, v in built.state_dict().items()]
+    assert composed.settings == built.settings
+    assert [(k, p.requires_grad) for k, p in composed.named_parameters()] == \
+        [(k, p.requires_grad) for k, p in built.named_parameters()]
+
+
+def test_a_flat_model_net_of_an_earlier_checkpoint_still_builds(tmp_path):
+    """Checkpoints written before the network was assembled from parts store ``model.net`` as the flat
+    ``build_gageo`` node; it loads unchanged (the factory keeps the names) and builds the same network."""
+    from gageo.config import upgrade_model_config
+    from gageo.models import build_gageo
+
+    flat = {"_target_": "gageo.models.build_gageo", "size": "tiny", "backbone": "pi3", "image_size": 112,
+            "num_object_tokens": 2, "activation_checkpointing": False, "contrastive_all_gather": False,
+            "supervision_layers": [1, 2, 3], "contrastive": True, "contrastive_key_encoder_ema": "official"}
+    node = upgrade_model_config({"net": dict(flat)})["net"]
+    assert node == flat
+    torch.manual_seed(0)
+    net = hydra.utils.instantiate(node, _convert_="partial")
+    torch.manual_seed(0)
+    same = build_gageo("tiny", image_size=112, num_object_tokens=2)
+    assert all(torch.equal(v, same.state_dict()[k]) for k, v in net.state_dict().items())
+    assert net.settings == same.settings and net.num_object_tokens == 2
+    old = upgrade_model_config({"net": {**flat, "deep_supervision": False}})["net"]
+    assert old["supervision_layers"] == [] and "deep_supervision" not in old
+
+
+def test_old_net_keys_are_refused_naming_where_they_are_now(tmp_path):
+    from gageo.engine.validation import ConfigError, validate_config
+
+    cfg = compose_config("train", ["+model.net.image_size=112"], output_dir=tmp_path)
+    with pytest.raises(ConfigError, match=r"model\.net\.image_size: .*model\.net\.settings\.image_size"):
+        validate_config(cfg)
+    cfg = compose_config("train", ["+model.net.freeze_encoder=true"], output_dir=tmp_path)
+    with pytest.raises(ConfigError, match=r"model\.net\.settings\.freeze_encoder"):
+        validate_config(cfg)
+    cfg = compose_config("train", ["model.net.settings.activation_checkpointing=true",
+                                   "model.net.settings.contrastive_key_encoder_ema=fp32_master"], output_dir=tmp_path)
+    validate_config(cfg)
+    with torch.device("meta"):
+        net = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
+    assert net.backbone.activation_checkpointing and net.contrastive_head.key_encoder_ema == "fp32_master"

@@ -1,7 +1,6 @@
 """The project's one config module: its OmegaConf resolvers and composing its Hydra configs from Python.
 
-``register_resolvers()`` adds the resolvers the configs use (``${gageo_preset:NAME,SIZE,BACKBONE}``: a value
-of ``gageo.models.presets``; ``${gageo_run_name:NAME}``: a checked run-folder name;
+``register_resolvers()`` adds the resolvers the configs use (``${gageo_run_name:NAME}``: a checked run-folder name;
 ``${gageo_device_count:DEVICES}``: processes per node; ``${gageo_new_dir:PATH}``: a run or sweep folder of its
 own, created atomically, ``PATH`` or ``PATH_1``, ``PATH_2``, ... when another run took it first). Nothing registers them as a side effect of an import
 elsewhere: the entry points (``gageo.cli.*``, whose module bodies a launcher's worker also runs when it
@@ -26,14 +25,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 CONF_DIR = Path(__file__).resolve().parent / "conf"  # inside the package: found from any install
-
-
-def _preset(name: str, size: str, backbone: str = "pi3"):
-    from gageo.models.presets import preset_value
-
-    value = preset_value(str(name), str(size), str(backbone))
-    # a container, so that in-place OmegaConf.resolve (and `--cfg job --resolve`) accepts a list
-    return OmegaConf.create(value) if isinstance(value, (list, dict)) else value
 
 
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._=,+-]*")
@@ -88,10 +79,8 @@ def new_dir(base: str) -> str:
 
 
 def register_resolvers() -> None:
-    """Register (idempotent) ``gageo_preset`` (``${gageo_preset:supervision_layers,${.size},${.backbone}}``
-    is the preset's value for that size and backbone variant) and ``gageo_run_name`` (``run_name``)."""
-    if not OmegaConf.has_resolver("gageo_preset"):
-        OmegaConf.register_new_resolver("gageo_preset", _preset)
+    """Register (idempotent) ``gageo_run_name`` (``run_name``), ``gageo_device_count`` (``device_count``) and
+    ``gageo_new_dir`` (``new_dir``)."""
     if not OmegaConf.has_resolver("gageo_run_name"):
         OmegaConf.register_new_resolver("gageo_run_name", run_name)
     if not OmegaConf.has_resolver("gageo_device_count"):
@@ -145,8 +134,11 @@ _OLD_CRITERION_SWITCHES = ("use_deep_supervision", "use_contrastive_loss", "use_
 
 
 def upgrade_net_settings(settings: dict) -> dict:
-    """``GAGeo`` constructor arguments as an earlier gageo stored them (``gageo_config.json``, a
-    checkpoint's ``model.net``) in today's form: ``deep_supervision=False`` is ``supervision_layers=[]``."""
+    """A checkpoint's ``model.net`` node as an earlier gageo stored it, in a form that loads today:
+    ``deep_supervision=False`` is ``supervision_layers=[]``. The earlier flat node (``_target_:
+    gageo.models.build_gageo`` + flat settings) stays flat: the factory still builds it, with the same
+    names; today's node (``_target_: gageo.models.GAGeo``, its parts and ``settings``) is left as it is.
+    (A folder's ``gageo_config.json`` settings are upgraded by ``gageo.models.presets.upgrade_settings``.)"""
     settings = dict(settings)
     if "deep_supervision" in settings:
         if not settings.pop("deep_supervision"):

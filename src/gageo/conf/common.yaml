@@ -4,8 +4,10 @@
 defaults:
   - data: synthcity
   - model: gageo
-  - backbone: pi3
   - size: tiny
+  - backbone: pi3
+  # what a size changes for a backbone variant (e.g. large_vggt: 48 blocks); most pairs change nothing
+  - optional size/backbone: ${size}_${backbone}
   - prompt: all
   - task_tokens: obj1
   - deep_supervision: "on"

@@ -42,48 +42,59 @@ def _select(cfg: DictConfig, key: str, default=None):
     return default if value is None else value
 
 
-def _backbone_pair_layers(size: str, depth_override, backbone: str = "pi3") -> int | None:
-    """Number of (frame, global) pair-layers of the backbone of a size preset (depth / 2)."""
-    depth = depth_override
-    if depth is None:
-        try:
-            from gageo.models.presets import preset_kwargs
-        except ImportError:
-            return None
-        try:
-            depth = preset_kwargs(size, backbone)["depth"]
-        except (ValueError, KeyError):
-            raise ConfigError(f"model.net.size={size!r} is not a known size preset") from None
-    return int(depth) // 2
+def net_settings(cfg: DictConfig) -> tuple[dict, str]:
+    """(the network's flat settings, the config key they sit under): ``model.net.settings`` of today's
+    node (the parts read them from there), or ``model.net`` itself in the earlier flat ``build_gageo`` form
+    that a checkpoint's config may hold. Every setting is given in today's node; a flat node leaves the
+    preset's to ``gageo.models.presets``."""
+    net = _select(cfg, "model.net", {}) or {}
+    if isinstance(net, DictConfig) and "settings" in net:
+        settings = _select(cfg, "model.net.settings", {}) or {}
+        return dict(settings.items()) if isinstance(settings, DictConfig) else dict(settings), "model.net.settings"
+    return (dict(net.items()) if isinstance(net, DictConfig) else dict(net)), "model.net"
+
+
+def _preset_value(settings: dict, name: str, where: str):
+    """A setting a flat node may leave to its size preset (None where the preset is unknown)."""
+    if settings.get(name) is not None:
+        return settings[name]
+    size, backbone = str(settings.get("size", "tiny")), str(settings.get("backbone", "pi3"))
+    from gageo.models.presets import DEFAULTS, preset_kwargs
+
+    try:
+        return {**DEFAULTS, **preset_kwargs(size, backbone)}.get(name)
+    except ValueError:
+        raise ConfigError(f"{where}.size={size!r} is not a known size preset") from None
 
 
 def validate_config(cfg: DictConfig, stage: str = "fit") -> None:
     """Raise ``ConfigError`` on the first configuration problem found (see the module docstring)."""
-    net = _select(cfg, "model.net", {})
-    patch = int(_select(cfg, "model.net.patch_size", PATCH_SIZE))
-    # data.image_size first: model.net.image_size usually interpolates it, and the user set that one
-    for key in ("data.image_size", "model.net.image_size"):
-        _check_image_size(key, _select(cfg, key), patch)
-    image_size = _select(cfg, "model.net.image_size", _select(cfg, "data.image_size"))
+    net, where = net_settings(cfg)
+    patch = int(net.get("patch_size") or PATCH_SIZE)
+    # data.image_size first: the network's image_size usually interpolates it, and the user set that one
+    _check_image_size("data.image_size", _select(cfg, "data.image_size"), patch)
+    _check_image_size(f"{where}.image_size", net.get("image_size"), patch)
+    image_size = net.get("image_size", _select(cfg, "data.image_size"))
     data_size = _select(cfg, "data.image_size")
     if data_size is not None and image_size is not None and int(data_size) != int(image_size):
-        raise ConfigError(f"model.net.image_size={image_size} differs from data.image_size={data_size}")
+        raise ConfigError(f"{where}.image_size={image_size} differs from data.image_size={data_size}")
 
-    tokens = net.get("num_object_tokens", 1) if net else 1
+    tokens = net.get("num_object_tokens", 1)
     if tokens is None or int(tokens) < 1:
-        raise ConfigError(f"model.net.num_object_tokens={tokens}: at least one object task token is needed")
+        raise ConfigError(f"{where}.num_object_tokens={tokens}: at least one object task token is needed")
 
-    layers = list(net.get("supervision_layers", []) or []) if net else []
+    layers = list(net.get("supervision_layers", []) or [])
     if layers:
-        pairs = _backbone_pair_layers(str(net.get("size", "tiny")), net.get("depth"), str(net.get("backbone", "pi3")))
-        if pairs is not None:
-            bad = [layer for layer in layers if not 0 <= int(layer) < pairs]
-            if bad:
-                raise ConfigError(
-                    f"model.net.supervision_layers={layers}: layer(s) {bad} outside the backbone's "
-                    f"{pairs} pair-layers (valid: 0..{pairs - 1}) for size {net.get('size')!r}")
+        pairs = int(_preset_value(net, "depth", where)) // 2
+        bad = [layer for layer in layers if not 0 <= int(layer) < pairs]
+        if bad:
+            raise ConfigError(
+                f"{where}.supervision_layers={layers}: layer(s) {bad} outside the backbone's "
+                f"{pairs} pair-layers (valid: 0..{pairs - 1}) for size {net.get('size')!r}")
         if len(set(layers)) != len(layers) or sorted(layers) != [int(v) for v in layers]:
-            raise ConfigError(f"model.net.supervision_layers={layers} must be strictly increasing")
+            raise ConfigError(f"{where}.supervision_layers={layers} must be strictly increasing")
+    if where == "model.net.settings":
+        _check_net_keys(cfg)
 
     for key in ("data.fixed_prompt_type", "model.val_prompt"):
         value = _select(cfg, key)
@@ -163,28 +174,39 @@ def _check_constructor_keys(cfg: DictConfig, node: str) -> None:
                           f"(unknown keys {unknown}; accepted: {sorted(k for k in params if k != 'self')})")
 
 
+def _check_net_keys(cfg: DictConfig) -> None:
+    """``model.net`` holds the network's parts, its two forward flags and ``settings``; a flat setting given
+    where it stood before the network was assembled from parts (``+model.net.image_size=...``) is refused,
+    naming where it is now (``model.net.settings.image_size``), and so is any other key GAGeo does not take."""
+    from gageo.models.presets import SETTINGS
+
+    net = _select(cfg, "model.net")
+    moved = [k for k in net if k in SETTINGS and k not in ("backbone", "official_prompt_rope",
+                                                          "official_contrastive_eval_update")]
+    if moved:
+        raise ConfigError(f"model.net.{moved[0]}: the network's settings are under model.net.settings now "
+                          f"(set model.net.settings.{moved[0]}=...; the parts read it from there)")
+    _check_constructor_keys(cfg, "model.net")
+
+
 def frozen_parts_without_weights(cfg: DictConfig) -> list[str]:
     """The pretrained weights a training run of ``cfg`` lacks, one line each naming the config key to set.
 
-    The rule: a network whose encoder is frozen (``model.net.freeze_encoder``; the size presets small / base /
+    The rule: a network whose encoder is frozen (``model.net.settings.freeze_encoder``; the sizes small / base /
     large freeze it, tiny trains its own, and ``scale=paper`` freezes it at every size) must start from the
     DINOv2 encoder (``model.weights.encoder``, or the backbone file, which carries it), from the SAM2.1 prompt
-    encoder when that is frozen too (``model.net.freeze_prompt_encoder``, default: as the encoder) and, at
+    encoder when that is frozen too (``model.net.settings.freeze_prompt_encoder``, default: as the encoder) and, at
     ``size=large`` (the one width the official backbone files have), from the backbone file. A whole GAGeo
     checkpoint (``model.weights.gageo``) or a checkpoint to resume from (``ckpt_path``) supplies them all."""
-    net = _select(cfg, "model.net", {}) or {}
+    net, where = net_settings(cfg)
     weights = _select(cfg, "model.weights", {}) or {}
     if weights.get("gageo") or _select(cfg, "ckpt_path"):
         return []
     size, backbone = str(net.get("size", "tiny")), str(net.get("backbone", "pi3"))
     try:
-        from gageo.models.presets import preset_kwargs
-
-        preset = preset_kwargs(size, backbone)
-    except (ImportError, ValueError, KeyError):
-        preset = {}
-    frozen = net.get("freeze_encoder")
-    frozen = bool(preset.get("freeze_encoder", True)) if frozen is None else bool(frozen)
+        frozen = bool(_preset_value(net, "freeze_encoder", where))
+    except ConfigError:
+        frozen = True
     if not frozen:
         return []
     prompt_frozen = net.get("freeze_prompt_encoder")

@@ -1,3 +1,7 @@
 # @package model.net
-# Backbone variant (alternating-attention family); official weights via model.weights.backbone.
-backbone: vggt
+# Backbone variant (alternating-attention family): the backbone part's class; official weights via
+# model.weights.backbone. What a size changes for this variant: conf/size/backbone/<size>_vggt.yaml.
+settings:
+  backbone: vggt
+backbone:
+  _target_: gageo.models.backbones.vggt.VGGTBackbone

@@ -1,3 +1,4 @@
 # @package model.net
 # Deep supervision off (official `use_deep_supervision: false`): no intermediate heads or projections.
-supervision_layers: []
+settings:
+  supervision_layers: []

@@ -1,21 +1,48 @@
 # GAGeoLitModule and what it receives, instantiated as it stands (everything but `weights`): the network
-# (`net`), the criterion (`criterion`, the `loss` group) and a metrics factory. The network groups
-# (backbone, size, task_tokens, deep_supervision, contrastive_head) write into `net`, the loss group into
-# `criterion`. Learning rates are the official three groups (paper values here; the `scale` group sets
+# (`net`, assembled from its parts by the size group), the criterion (`criterion`, the `loss` group) and a
+# metrics factory. The network groups (backbone, size, task_tokens, deep_supervision, contrastive_head)
+# write into `net` (its parts and `net.settings`), the loss group into `criterion`. Learning rates are the official three groups (paper values here; the `scale` group sets
 # the laptop values).
 _target_: gageo.engine.lit_module.GAGeoLitModule
 
 net:
-  _target_: gageo.models.build_gageo
-  size: tiny
-  backbone: pi3
-  image_size: ${data.image_size}
-  num_object_tokens: 1
-  # recompute decoder blocks in the backward pass (paper-scale training memory for compute)
-  activation_checkpointing: false
-  # under DDP: enqueue the MoCo keys of all processes (official GAGEO_CONTRASTIVE_ALL_GATHER) instead of
-  # each process's own
-  contrastive_all_gather: false
+  # the network (gageo.models.GAGeo) is assembled from its parts in conf/size/<size>.yaml; these are its
+  # run-level settings, the same for every size (build_gageo's flat names; a run changes one with
+  # model.net.settings.<name>=..., and the parts read it from here)
+  settings:
+    # the backbone group sets it, with the backbone part's class
+    backbone: pi3
+    image_size: ${data.image_size}
+    # task tokens: object (box / mask queries; the task_tokens group) and position (heatmap) tokens
+    num_object_tokens: 1
+    num_position_tokens: 1
+    # SAM prompt encoder width (null: none, no prompt projections) and mask-downscaling channels
+    sam_embed_dim: 256
+    mask_in_chans: 16
+    # how the dense mask embedding enters the backbone: global_kv | global_qkv | pre_backbone
+    mask_inject_mode: global_kv
+    # the directional keep-mask that isolates prompts from the reference stream in global blocks
+    use_global_attn_mask: true
+    # the MoCo contrastive head (the contrastive_head group sets it, with the head)
+    contrastive: true
+    contrastive_momentum: 0.999
+    contrastive_temperature: 0.07
+    # under DDP: enqueue the MoCo keys of all processes (official GAGEO_CONTRASTIVE_ALL_GATHER) instead of
+    # each process's own
+    contrastive_all_gather: false
+    contrastive_key_encoder_ema: official
+    # the SAM2 parts of the prompt encoder train or not: as the image encoder (the size's freeze_encoder)
+    freeze_prompt_encoder: ${.freeze_encoder}
+    # the official quirks (one place documents them: gageo.models.gageo.QUIRKS); false: corrected
+    official_prompt_rope: true
+    official_camera_positions: true
+    official_mask_resize: true
+    official_contrastive_eval_update: true
+    # recompute decoder blocks in the backward pass (paper-scale training memory for compute)
+    activation_checkpointing: false
+    # extra arguments of the backbone variant: in a config, put them on the backbone part instead
+    # (+model.net.backbone.<name>=...); this stays null
+    backbone_kwargs: null
 
 metrics:
   _target_: gageo.metrics.GeoLocMetrics
@@ -72,7 +99,7 @@ weights:
   # follows the run's one opt-in, allow_pickle=true (weight files that safe loading refuses; trusted only)
   allow_pickle: ${oc.select:allow_pickle,false}
   # Training a frozen encoder needs its weights (gageo.engine.validation.check_training_weights): where
-  # model.net.freeze_encoder is true (presets small / base / large, and scale=paper at every size; tiny,
+  # model.net.settings.freeze_encoder is true (presets small / base / large, and scale=paper at every size; tiny,
   # the laptop default, trains its own encoder), the run refuses to start without the DINOv2 encoder
   # (encoder, or backbone: every backbone file carries it), the SAM2.1 prompt encoder (sam2) when it is
   # frozen too, and at size=large the backbone file; gageo (or resuming from ckpt_path) covers all.

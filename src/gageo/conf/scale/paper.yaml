@@ -34,8 +34,9 @@ model:
     warmup_epochs: 5
   val_prompt: point
   net:
-    # the paper's recipe (official train.py): the encoder and the SAM2 prompt parts never train
-    freeze_encoder: true
+    settings:
+      # the paper's recipe (official train.py): the encoder and the SAM2 prompt parts never train
+      freeze_encoder: true
 callbacks:
   model_checkpoint:
     monitor: val/loss

@@ -1,3 +1,4 @@
 # @package model.net
 # Number of object task tokens (box / mask queries) in the reference stream.
-num_object_tokens: 4
+settings:
+  num_object_tokens: 4
