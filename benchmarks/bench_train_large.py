@@ -33,7 +33,7 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
 
     # the paper-scale network and criterion, built from the same config as `scale=paper` at 224 px
     cfg = compose_config("train", ["scale=paper", f"data.image_size={image_size}",
-                                   f"model.net.activation_checkpointing={str(activation_checkpointing).lower()}"])
+                                   f"model.net.settings.activation_checkpointing={str(activation_checkpointing).lower()}"])
     torch.manual_seed(0)
     net = hydra.utils.instantiate(cfg.model.net, _convert_="partial").train()
     criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")

@@ -272,7 +272,7 @@ def test_size_option_builds_its_preset(size, tmp_path):
     assert net.embed_dim == embed_dim and len(net.backbone.decoder) == depth
     encoder = [p for name, p in net.backbone.named_parameters() if name.startswith("encoder.")]
     assert encoder and all(p.requires_grad is not frozen for p in encoder)
-    assert tuple(net.supervision_layers) == tuple(cfg.model.net.supervision_layers)
+    assert tuple(net.supervision_layers) == tuple(cfg.model.net.settings.supervision_layers)
 
 
 @pytest.mark.parametrize("draw", ["step", "batch"])

@@ -39,7 +39,7 @@ def test_eval_reproduces_the_training_run_metrics(trained, tmp_path):
     best = next((run / "checkpoints").glob("best_*.ckpt"))
     assert (run / "checkpoints" / "last.ckpt").is_file()
     checkpoint = torch.load(best, map_location="cpu", weights_only=False)
-    assert checkpoint["gageo_config"]["model"]["net"]["size"] == "tiny"  # resolved config embedded
+    assert checkpoint["gageo_config"]["model"]["net"]["settings"]["size"] == "tiny"  # resolved config embedded
 
     cfg = compose_config("eval", [*EVAL_QUIET, "debug=limit", "trainer.limit_test_batches=2", f"ckpt_path={best}"],
                          output_dir=tmp_path)
@@ -58,7 +58,7 @@ def test_eval_reproduces_the_training_run_metrics(trained, tmp_path):
 def test_load_model_rebuilds_the_network(trained):
     run, _ = trained
     model = load_model(run / "checkpoints" / "last.ckpt")
-    assert not model.training and model.run_config["model"]["net"]["backbone"] == "pi3"
+    assert not model.training and model.run_config["model"]["net"]["settings"]["backbone"] == "pi3"
     state = torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)["state_dict"]
     for key, value in model.state_dict().items():
         assert torch.equal(value, state[key]), key
@@ -174,7 +174,7 @@ def test_merge_checkpoint_config_takes_model_and_data_from_the_checkpoint(tmp_pa
     assert OmegaConf.to_container(merged.model) == embedded["model"]
     assert OmegaConf.to_container(merged.data) == embedded["data"]
     assert merged.trainer == cfg.trainer and merged.paths == cfg.paths and merged.task_name == "eval"
-    assert cfg.model.net.size == "tiny" and cfg.data.root != "/trained/on"  # the eval config is not modified
+    assert cfg.model.net.settings.size == "tiny" and cfg.data.root != "/trained/on"  # the eval config is not modified
     # test-time data keys of an eval experiment replace the embedded ones
     with_overrides = cfg.copy()
     OmegaConf.update(with_overrides, "eval_data_overrides", {"root": "/zero/shot", "image_size": 112}, force_add=True)

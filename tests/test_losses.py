@@ -283,10 +283,10 @@ def test_loss_ablation_configs_build_the_intended_objective(loss_vectors, tmp_pa
     terms, deep, contrastive = ABLATION_ROWS[row]
     criterion = instantiate(model["criterion"])
     assert isinstance(criterion, GAGeoCriterion)
-    assert model["net"]["supervision_layers"] == (layers if deep else [])
-    assert model["net"]["contrastive"] is contrastive
+    assert model["net"]["settings"]["supervision_layers"] == (layers if deep else [])
+    assert model["net"]["settings"]["contrastive"] is contrastive
     assert criterion.uses_contrastive is contrastive
-    criterion.bind_network(SimpleNamespace(supervision_layers=model["net"]["supervision_layers"]))
+    criterion.bind_network(SimpleNamespace(supervision_layers=model["net"]["settings"]["supervision_layers"]))
     outputs, batch = case_inputs(tensors, "A")
     if not deep:  # the network builds no intermediate heads for this row
         outputs.pop("aux_outputs")

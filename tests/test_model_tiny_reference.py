@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from gageo.models import GAGeo
+from gageo.models import GAGeo, build_gageo
 
 # README tolerances for the reduced model.
 TOL = {"default": (1e-4, 1e-4), "heatmap_logits": (5e-4, 1e-4)}
@@ -27,8 +27,8 @@ def _tol(key: str) -> tuple[float, float]:
 def build_from_reference(cfg: dict) -> GAGeo:
     """GAGeo with the hyper-parameters recorded in ``tiny_model.json``."""
     tiny, kw = cfg["tiny_cfg"], cfg["model_kwargs"]
-    return GAGeo(
-        image_size=kw["img_size"], patch_size=kw["patch_size"],
+    return build_gageo(
+        "large", image_size=kw["img_size"], patch_size=kw["patch_size"],
         encoder_dim=tiny["dim"], encoder_depth=tiny["enc_depth"], encoder_heads=tiny["enc_heads"],
         embed_dim=tiny["dim"], depth=tiny["dec_depth"], num_heads=tiny["dec_heads"],
         num_object_tokens=kw["num_bbox_mask_queries"], num_position_tokens=kw["num_heatmap_queries"],

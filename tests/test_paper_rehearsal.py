@@ -165,8 +165,8 @@ def test_it_ran_the_paper_recipe(rehearsal):
     assert {k: model["optimizer"][k] for k in ("lr_backbone", "lr_new_tokens", "lr_heads", "weight_decay")} == {
         "lr_backbone": 1e-5, "lr_new_tokens": 5e-4, "lr_heads": 1e-4, "weight_decay": 1e-4}
     assert model["val_prompt"] == "point" and model["test_precision"] == "32-true"
-    assert model["net"]["supervision_layers"] and model["net"]["contrastive"] is not False
-    assert model["net"]["freeze_encoder"] is True and model["weights"]["allow_random_encoders"] is True
+    assert model["net"]["settings"]["supervision_layers"] and model["net"]["settings"]["contrastive"] is not False
+    assert model["net"]["settings"]["freeze_encoder"] is True and model["weights"]["allow_random_encoders"] is True
     assert cfg["callbacks"]["model_checkpoint"]["monitor"] == "val/loss"
     assert cfg["callbacks"]["model_checkpoint"]["mode"] == "min"
 
@@ -312,8 +312,8 @@ def test_small_network_on_three_processes(data_root, tmp_path_factory):
     assert f"MEMBER: {SMALL_DEVICES}/{SMALL_DEVICES}" in small.log
     assert "training with RANDOM weights" in small.log
     cfg = yaml.safe_load((small.run_dir / "config_resolved.yaml").read_text())
-    assert cfg["model"]["net"]["size"] == "small" and cfg["trainer"]["devices"] == SMALL_DEVICES
-    assert cfg["trainer"]["precision"] == "bf16-mixed" and cfg["model"]["net"]["freeze_encoder"] is True
+    assert cfg["model"]["net"]["settings"]["size"] == "small" and cfg["trainer"]["devices"] == SMALL_DEVICES
+    assert cfg["trainer"]["precision"] == "bf16-mixed" and cfg["model"]["net"]["settings"]["freeze_encoder"] is True
     val = small.val_losses()
     assert sorted(val) == list(range(EPOCHS)) and all(math.isfinite(v) for v in val.values())
     best = next((small.run_dir / "checkpoints").glob("best_*.ckpt"))

@@ -45,7 +45,7 @@ def test_save_then_load_round_trips(net, tmp_path):
     back = from_pretrained(folder)
     assert isinstance(back, GAGeo) and not back.training
     _same(net, back)
-    assert back.init_kwargs == net.init_kwargs
+    assert back.settings == net.settings
 
 
 def test_a_gageo_lightning_checkpoint(net, tmp_path):
@@ -151,7 +151,7 @@ def test_a_corrupt_safetensors_file_is_a_weights_error_naming_it(net, tmp_path, 
     (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": {**cfg["gageo_kwargs"], "depth": "four"}}),
      r"'gageo_kwargs\.depth' is 'four' \(str\); expected an integer"),
     (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": {**cfg["gageo_kwargs"], "depthh": 4}}),
-     r"'gageo_kwargs\.depthh' is not an argument of GAGeo"),
+     r"'gageo_kwargs\.depthh' is not a setting of GAGeo"),
     (lambda text, cfg: json.dumps({**cfg, "gageo_kwargs": {**cfg["gageo_kwargs"], "supervision_layers": [1, "2"]}}),
      r"'gageo_kwargs\.supervision_layers' is \[1, '2'\] \(list\); expected a list of integers"),
 ])
@@ -166,3 +166,23 @@ def test_a_bad_gageo_config_json_names_the_file_and_the_key(net, tmp_path, edit,
     config.write_text(edit(text, json.loads(text)))
     with pytest.raises(WeightsError, match=rf"{config}: {message}"):
         from_pretrained(folder)
+
+
+def test_a_network_composed_by_a_config_saves_and_reloads(tmp_path):
+    """A config-built network records its flat settings (``model.net.settings``) and saves like a
+    ``build_gageo`` one; a part changed without its setting is refused before anything is written."""
+    import hydra
+
+    from gageo.config import compose_config
+
+    cfg = compose_config("train", ["task_tokens=obj2"], output_dir=tmp_path / "run")
+    torch.manual_seed(0)
+    net = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
+    back = from_pretrained(save_pretrained(net, tmp_path / "saved"))
+    assert back.settings == net.settings and back.num_object_tokens == 2
+    assert all(torch.equal(v, back.state_dict()[k]) for k, v in net.state_dict().items())
+    cfg = compose_config("train", ["model.net.camera_head.depth=1"], output_dir=tmp_path / "run")
+    changed = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
+    with pytest.raises(ValueError, match=r"settings do not rebuild its layout.*camera_head"):
+        save_pretrained(changed, tmp_path / "changed")
+    assert not (tmp_path / "changed").exists()

@@ -36,7 +36,7 @@ def test_load_from_checkpoint_rebuilds_the_module(saved, where):
     assert own.keys() == back.keys()
     for key in own:
         assert torch.equal(own[key], back[key]), key
-    assert loaded.run_config["model"]["net"]["size"] == "tiny"
+    assert loaded.run_config["model"]["net"]["settings"]["size"] == "tiny"
 
 
 def test_load_from_checkpoint_refuses_what_it_cannot_honour(saved):

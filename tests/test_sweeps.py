@@ -38,7 +38,7 @@ def _report(folder):
 def test_failing_job_is_reported_and_the_sweep_goes_on(data_root, tmp_path):
     sweep = tmp_path / "multirun"
     # job 0 fails at start-up (0 task tokens), job 1 trains (fast_dev_run) and tests
-    proc = _sweep([*tiny_overrides(data_root), "debug=fdr", "model.net.num_object_tokens=0,1",
+    proc = _sweep([*tiny_overrides(data_root), "debug=fdr", "model.net.settings.num_object_tokens=0,1",
                    f"hydra.sweep.dir={sweep}"])
     assert proc.returncode != 0, "Hydra re-raises the failed job's error once every job has run"
     assert "num_object_tokens=0" in proc.stderr
@@ -49,8 +49,8 @@ def test_failing_job_is_reported_and_the_sweep_goes_on(data_root, tmp_path):
     report = _report(sweep)
     assert report.returncode == 0, report.stderr
     ablation = (sweep / "report" / "ablation.md").read_text()
-    assert "model.net.num_object_tokens=0" in ablation and "**FAILED**" in ablation
-    assert "model.net.num_object_tokens=1" in ablation
+    assert "model.net.settings.num_object_tokens=0" in ablation and "**FAILED**" in ablation
+    assert "model.net.settings.num_object_tokens=1" in ablation
     assert "1 of 2 runs did not finish" in report.stderr
 
 

@@ -67,7 +67,7 @@ def test_the_rule_follows_the_frozen_encoder_not_the_scale(tmp_path):
     assert [m.split(":")[0] for m in small] == ["DINOv2 image encoder (frozen)", "SAM2.1 prompt encoder (frozen)"]
     # scale=paper freezes the encoder at every size, the shrunk rehearsal's tiny one too
     assert frozen_parts_without_weights(_cfg(tmp_path, PAPER_ON_CPU + ["size=tiny"]))
-    assert frozen_parts_without_weights(_cfg(tmp_path, PAPER_ON_CPU + ["model.net.freeze_encoder=false",
+    assert frozen_parts_without_weights(_cfg(tmp_path, PAPER_ON_CPU + ["model.net.settings.freeze_encoder=false",
                                                                        "size=small"])) == []
     # resuming restores every weight from the checkpoint
     assert frozen_parts_without_weights(_cfg(tmp_path, PAPER_ON_CPU + ["ckpt_path=last.ckpt"])) == []

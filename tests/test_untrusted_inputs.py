@@ -77,9 +77,11 @@ def test_the_target_really_writes_the_file(tmp_path):
 
 def test_allow_list_follows_the_config_tree():
     targets = project_targets()
-    assert "lightning.pytorch.Trainer" in targets and "gageo.models.build_gageo" in targets
+    assert "lightning.pytorch.Trainer" in targets and "gageo.models.GAGeo" in targets
+    assert "gageo.models.prompt_encoder.PromptEncoder.for_image" in targets  # a part's constructor
     assert allowed_target("gageo.engine.lit_module.GAGeoLitModule")  # defined in gageo, named in conf/
     assert allowed_target("gageo.models.gageo.GAGeo")  # defined in gageo, not in conf/
+    assert allowed_target("gageo.models.build_gageo")  # an earlier checkpoint's flat model.net
     for bad in (EVIL, "builtins.open", "os.system", "gageo.engine.run.Path.touch", "gageo.engine.run.hydra.utils.instantiate",
                 "gageo.engine.run.json.loads", "lightning.pytorch.callbacks.BasePredictionWriter", None, 3):
         assert not allowed_target(bad), bad

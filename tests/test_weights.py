@@ -643,11 +643,11 @@ def test_load_mapped_state_dict_rejects_two_keys_onto_one(tiny_state):
 
 def tiny_reference_network(cfg: dict):
     """GAGeo with the hyper-parameters recorded in ``tiny_model.json`` (nothing hard-coded here)."""
-    from gageo.models import GAGeo
+    from gageo.models import build_gageo
 
     dims, kw = cfg["tiny_cfg"], cfg["model_kwargs"]
-    return GAGeo(
-        image_size=kw["img_size"], patch_size=kw["patch_size"], encoder_dim=dims["dim"],
+    return build_gageo(  # the official layout's defaults ("large") for what the file does not record
+        "large", image_size=kw["img_size"], patch_size=kw["patch_size"], encoder_dim=dims["dim"],
         encoder_depth=dims["enc_depth"], encoder_heads=dims["enc_heads"], embed_dim=dims["dim"],
         depth=dims["dec_depth"], num_heads=dims["dec_heads"], num_object_tokens=kw["num_bbox_mask_queries"],
         num_position_tokens=kw["num_heatmap_queries"], supervision_layers=kw["supervision_layers"],

@@ -162,7 +162,7 @@ def main(strategy: str, out: Path) -> None:
     meta, tensors = reference()
     tiny = json.loads((TINY / "tiny_model.json").read_text())
     kw = tiny["model_kwargs"]
-    net = [f"++model.net.{k}={v}" for k, v in dict(
+    net = [f"++model.net.settings.{k}={v}" for k, v in dict(
         encoder_dim=tiny["tiny_cfg"]["dim"], encoder_depth=tiny["tiny_cfg"]["enc_depth"],
         encoder_heads=tiny["tiny_cfg"]["enc_heads"], embed_dim=tiny["tiny_cfg"]["dim"],
         depth=tiny["tiny_cfg"]["dec_depth"], num_heads=tiny["tiny_cfg"]["dec_heads"],
@@ -170,10 +170,12 @@ def main(strategy: str, out: Path) -> None:
         contrastive_proj_dim=kw["contrastive_proj_dim"], contrastive_queue_size=kw["contrastive_queue_size"],
         contrastive_momentum=kw["contrastive_momentum"], contrastive_temperature=kw["contrastive_temperature"],
         sam_embed_dim=kw["sam_embed_dim"], freeze_encoder=True).items()]
+    # the heads' feature width 2C is written once in the size file (box_head.in_dim; no arithmetic in a config)
+    net.append(f"model.net.box_head.in_dim={2 * tiny['tiny_cfg']['dim']}")
     overrides = [
         "scale=paper", "size=tiny", f"data.image_size={kw['img_size']}", *net,
-        f"model.net.supervision_layers=[{','.join(str(x) for x in kw['supervision_layers'])}]",
-        f"model.net.num_object_tokens={kw['num_bbox_mask_queries']}",
+        f"model.net.settings.supervision_layers=[{','.join(str(x) for x in kw['supervision_layers'])}]",
+        f"model.net.settings.num_object_tokens={kw['num_bbox_mask_queries']}",
         f"model.scheduler.warmup_epochs={meta['warmup_epochs']}", f"trainer.max_epochs={meta['num_epochs']}",
         f"trainer.accumulate_grad_batches={meta['accumulation']}", f"trainer.gradient_clip_val={meta['grad_clip']}",
         "trainer.accelerator=cpu", "trainer.precision=32-true", "++trainer.use_distributed_sampler=false",

@@ -131,7 +131,7 @@ class GAGeoCriterion(StagedTerms):
         if len(table) != len(layers):
             raise ValueError(
                 f"supervision_weights {list(table)} must have one weight per supervised layer of the network "
-                f"{layers} (model.net.supervision_layers; or be a mapping layer -> weight)")
+                f"{layers} (model.net.settings.supervision_layers; or be a mapping layer -> weight)")
         return dict(zip(layers, table))
 
     def layer_terms(self, pose: bool) -> tuple[str, ...]:

@@ -16,7 +16,14 @@ from typing import Any
 
 from gageo.models.backbones import get_backbone_class
 from gageo.models.gageo import GAGeo
-from gageo.models.heads import BoxHead, ContrastiveHead, HeatmapHead, IntermediateHeads, MaskHead, Pi3CameraHead
+from gageo.models.heads import (
+    BoxHead,
+    ContrastiveHead,
+    HeatmapHead,
+    IntermediateHeads,
+    MaskHead,
+    Pi3CameraHead,
+)
 from gageo.models.presets import settings_of
 from gageo.models.prompt_encoder import PromptEncoder
 

@@ -22,7 +22,14 @@ import torch
 from torch import Tensor, nn
 
 from gageo.models.backbones.base import GeoBackbone
-from gageo.models.heads import BoxHead, ContrastiveHead, HeatmapHead, IntermediateHeads, MaskHead, Pi3CameraHead
+from gageo.models.heads import (
+    BoxHead,
+    ContrastiveHead,
+    HeatmapHead,
+    IntermediateHeads,
+    MaskHead,
+    Pi3CameraHead,
+)
 from gageo.models.io import PROMPT_TYPES, AuxOutputs, NetInputs, NetOutputs, canonical_prompt_type
 from gageo.models.prompt_encoder import PromptEncoder
 
