@@ -135,7 +135,8 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
     described = "its embedded config (model.net)" + (f" with overrides {dict(overrides)}" if overrides else "")
     check_state_fits(net, state, str(path), described)
     net.load_state_dict(state, strict=True)
-    settings = OmegaConf.to_container(net_cfg, resolve=True)
+    # the flat settings the network records (an earlier flat node: the node itself)
+    settings = getattr(net, "settings", None) or OmegaConf.to_container(net_cfg, resolve=True)
     return LoadedNetwork(net, "lightning", path, int(net.image_size), settings)
 
 
