@@ -229,6 +229,11 @@ class GAGeo(nn.Module):
                 "embed_dim": backbone.embed_dim, "depth": 2 * backbone.num_pair_layers,
                 "num_object_tokens": backbone.num_object_tokens, "num_position_tokens": backbone.num_position_tokens,
                 "supervision_layers": list(backbone.supervision_layers), "contrastive": contrastive_head is not None,
+                "freeze_encoder": backbone.freeze_encoder, "freeze_prompt_encoder": prompt_encoder.freeze_sam_parts,
+                "activation_checkpointing": backbone.activation_checkpointing,
+                "official_prompt_rope": official_prompt_rope, "official_camera_positions": camera_head.official_positions,
+                "official_mask_resize": not prompt_encoder.mask_resize_antialias,
+                "official_contrastive_eval_update": official_contrastive_eval_update,
             })
 
         self.backbone = backbone
