@@ -5,6 +5,7 @@ answer drawn on the tile. ``python src/demo.py ckpt_path=...`` starts it (``gage
 * ``model``: checkpoint loading, device / precision, the no-checkpoint message;
 * ``examples``: the gallery, read through ``gageo.data.cmaloc.CMALocDataset``;
 * ``session``: one visitor's pair and prompt, uploads, predictions and drawings (no Gradio);
+* ``messages``: the text of an answer (fields, the three-prompt table);
 * ``app``: the Gradio page and its server.
 """
 
