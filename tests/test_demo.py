@@ -368,3 +368,71 @@ def test_browser_non_image_upload_shows_the_message(browser, page_url, tmp_path)
     upload.send_keys(str(small))
     wait.until(lambda d: "too small" in d.find_element(By.ID, "demo-status").text)
     assert f"at least {MIN_IMAGE_SIDE} px per side" in browser.find_element(By.ID, "demo-status").text
+
+
+# what covers a point of an image: every element made hit-testable for the check (a label badge drawn over the
+# image ignores the pointer, but the user still cannot see through it), and of the elements above the image at
+# that point those that paint something (visible, with a background, an image or text of their own: a hidden
+# status overlay or an empty wrapper covers nothing). The points are fractions of the drawn picture
+# (object-fit: contain); the answer lists the covered points.
+_COVERED_JS = """
+const [img, points] = arguments;
+img.scrollIntoView({block: 'center'});
+const style = document.createElement('style');
+style.textContent = '* { pointer-events: auto !important; }';
+document.head.appendChild(style);
+const paints = el => {
+  if (!el.checkVisibility({checkOpacity: true, checkVisibilityCSS: true})) return false;
+  if (['IMG', 'svg', 'CANVAS', 'VIDEO', 'INPUT', 'BUTTON', 'TEXTAREA'].includes(el.tagName)) return true;
+  const s = getComputedStyle(el);
+  if (s.backgroundImage !== 'none') return true;
+  if (!/^(transparent|rgba\\(.*, 0\\))$/.test(s.backgroundColor)) return true;
+  return [...el.childNodes].some(n => n.nodeType === 3 && n.textContent.trim());
+};
+try {
+  const r = img.getBoundingClientRect(), nw = img.naturalWidth, nh = img.naturalHeight;
+  const f = Math.min(r.width / nw, r.height / nh), dx = (r.width - nw * f) / 2, dy = (r.height - nh * f) / 2;
+  return points.map(([u, v]) => {
+    const x = r.left + dx + u * nw * f, y = r.top + dy + v * nh * f, stack = document.elementsFromPoint(x, y);
+    const at = stack.indexOf(img), above = (at < 0 ? stack : stack.slice(0, at)).filter(paints);
+    if (at >= 0 && !above.length) return null;
+    return `(${u.toFixed(2)}, ${v.toFixed(2)}) under ${above.length ? above[0].outerHTML.slice(0, 160) : 'not the image'}`;
+  }).filter(Boolean);
+} finally { style.remove(); }
+"""
+
+
+@pytest.mark.browser
+def test_browser_nothing_covers_the_images_the_answer_is_drawn_on(app, browser, page_url):
+    """No label, caption or button lies over the query, the answer tile, the ground truth, the heatmap or the
+    three prompts' tiles (issue 33: the tile's label hid a camera near the top-left): the whole picture is
+    checked, its top-left corner included, and the predicted camera marker's area on the tile and heatmap."""
+    from selenium.webdriver.common.by import By
+
+    wait = _open(browser, page_url)
+    browser.find_elements(By.CSS_SELECTOR, "#demo-gallery .thumbnail-item")[0].click()
+    wait.until(lambda d: _src(d, "demo-query") and _src(d, "demo-tile") and _src(d, "demo-truth"))
+    browser.find_element(By.ID, "demo-run-all").click()
+    wait.until(lambda d: _value(d, "demo-score") and _src(d, "demo-heatmap")
+               and len(d.find_elements(By.CSS_SELECTOR, "#demo-three img")) == 3)
+    wait.until(lambda d: all(int(i.get_attribute("naturalWidth") or 0) > 0 for i in d.find_elements(
+        By.CSS_SELECTOR, "#demo-query img, #demo-tile img, #demo-truth img, #demo-heatmap img, #demo-three img")))
+
+    grid = [(u, v) for u in (0.01, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.96, 0.99)
+            for v in (0.01, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.96, 0.99)]
+    tile_h, tile_w = cv2.imread(str(app.examples[0].reference)).shape[:2]
+    cx, cy = (float(v) for v in _value(browser, "demo-camera").split(")")[0].strip("(").split(","))
+    # the camera marker and around it (its disc is a few display pixels wide)
+    marker = [(min(max(cx / tile_w + du, 0.0), 1.0), min(max(cy / tile_h + dv, 0.0), 1.0))
+              for du in (-0.02, 0, 0.02) for dv in (-0.02, 0, 0.02)]
+    covered = {}
+    images = [(f"#{i} img", browser.find_element(By.CSS_SELECTOR, f"#{i} img"))
+              for i in ("demo-query", "demo-tile", "demo-truth", "demo-heatmap")]
+    images += [(f"#demo-three img[{k}]", e) for k, e in enumerate(browser.find_elements(By.CSS_SELECTOR, "#demo-three img"))]
+    for name, img in images:
+        points = grid + (marker if name in ("#demo-tile img", "#demo-heatmap img") else [])
+        hidden = browser.execute_script(_COVERED_JS, img, points)
+        if hidden:
+            covered[name] = hidden[:3] + ([f"... {len(hidden) - 3} more"] if len(hidden) > 3 else [])
+    print(f"\ncamera marker at ({cx:.1f}, {cy:.1f}) px of a {tile_w}x{tile_h} tile")
+    assert not covered, "covered points:\n" + "\n".join(f"{k}: {v}" for k, v in covered.items())

@@ -27,6 +27,7 @@ import numpy as np
 
 from gageo.demo.examples import Example, load_examples, thumbnail
 from gageo.demo.files import checkpoint_from_page, page_folders, upload_path
+from gageo.demo.layout import ThreeView, captioned_image
 from gageo.demo.messages import answer_fields, three_table
 from gageo.demo.model import DemoError, DemoModel, load_model, no_checkpoint_message
 from gageo.demo.session import (
@@ -175,15 +176,13 @@ def build_app(app: DemoApp):
                 load_btn = gr.Button("Load checkpoint", elem_id="demo-load", scale=1)
         examples_info = gr.Markdown(app.examples_message, elem_id="demo-examples-info")
         gallery = gr.Gallery(app.thumbnails, label="Examples (SynthCity test = seen, unseen_test = unseen)",
-                             elem_id="demo-gallery", columns=6, height="auto", allow_preview=False, format="png",
-                             object_fit="contain",
-                             interactive=False)
+                             show_label=False, elem_id="demo-gallery", columns=6, height="auto", allow_preview=False,
+                             format="png", object_fit="contain", interactive=False)
         status = gr.Markdown("Pick an example above, or upload a query image and a satellite tile.",
                              elem_id="demo-status")
-        with gr.Row():
+        with gr.Row():  # no image has a label over it: each one's caption is above it (layout.captioned_image)
             with gr.Column(min_width=240):
-                query_img = gr.Image(None, label="Query: click the building", elem_id="demo-query", type="numpy",
-                                     format="png", interactive=False, height=h, buttons=[])
+                query_img = captioned_image("**Query**: click the building", "demo-query", h)
                 with gr.Row():
                     up_query = gr.UploadButton("Upload query image", elem_id="demo-upload-query", size="sm")
                     up_mask = gr.UploadButton("Upload mask PNG", elem_id="demo-upload-mask", size="sm")
@@ -196,16 +195,12 @@ def build_app(app: DemoApp):
                     run_btn = gr.Button("Run", variant="primary", elem_id="demo-run")
                     all_btn = gr.Button("Run all three prompts", elem_id="demo-run-all")
             with gr.Column(min_width=240):
-                tile_img = gr.Image(None, label="Satellite tile: answer (box, score, mask, camera + heading)",
-                                    elem_id="demo-tile", type="numpy", format="png", interactive=False, height=h,
-                                    buttons=[])
+                tile_img = captioned_image("**Answer**: box + score, mask, camera", "demo-tile", h)
                 up_tile = gr.UploadButton("Upload satellite tile", elem_id="demo-upload-tile", size="sm")
             with gr.Column(min_width=240):
-                truth_img = gr.Image(None, label="Ground truth (examples)", elem_id="demo-truth", type="numpy",
-                                     format="png", interactive=False, height=h, buttons=[])
+                truth_img = captioned_image("**Ground truth** (examples)", "demo-truth", h)
             with gr.Column(min_width=240):
-                heat_img = gr.Image(None, label="Camera position heatmap", elem_id="demo-heatmap", type="numpy",
-                                    format="png", interactive=False, height=h, buttons=[])
+                heat_img = captioned_image("**Camera position** heatmap", "demo-heatmap", h)
         with gr.Row():
             score = gr.Textbox("", label="objectness score", elem_id="demo-score", interactive=False)
             iou = gr.Textbox("", label="box IoU with the ground truth", elem_id="demo-iou", interactive=False)
@@ -214,14 +209,12 @@ def build_app(app: DemoApp):
             angles = gr.Textbox("", label="camera rotation", elem_id="demo-angles", interactive=False)
         timing = gr.Textbox("", label="prediction time", elem_id="demo-time", interactive=False)
         with gr.Accordion("All three prompts on the same encoder features", open=True):
-            three = gr.Gallery([], label="point | box | mask", elem_id="demo-three", columns=3, height="auto",
-                               allow_preview=False, format="png", interactive=False)
-            three_md = gr.Markdown("", elem_id="demo-three-table")
+            three = ThreeView(h)
 
         fields = {"score": score, "iou": iou, "mask_iou": mask_iou, "camera": camera, "angles": angles,
                   "time": timing}
         outputs = [state, status, model_info, ckpt, examples_info, gallery, query_img, tile_img, truth_img, heat_img,
-                   mode, box_text, three, three_md, *fields.values()]
+                   mode, box_text, *three.components, *fields.values()]
 
         def session_of(s: DemoSession | None) -> DemoSession:
             return s if isinstance(s, DemoSession) else app.new_session()
@@ -277,7 +270,7 @@ def build_app(app: DemoApp):
             view = pair_view(s, m)
             view[state] = s
             view[box_text] = ""
-            view[three], view[three_md] = [], ""
+            view.update(three.cleared())
             view[status] = (f"Loaded example {example.label}. Click the building on the query "
                             f"(ground truth in green on the right).")
             return view
@@ -326,15 +319,9 @@ def build_app(app: DemoApp):
             with app.lock:
                 answers, seconds, encoded, missing = predict_all_prompts(model, s)
             has_truth = s.example is not None
-            images = []
-            for a in answers:
-                cap = f"{a.prompt_type}: score {a.score:.2f}"
-                if has_truth and a.box_iou is not None:
-                    cap += f", IoU {a.box_iou:.2f}"
-                images.append((render_tile(s, a, h), cap))
             view = pair_view(s, m, answers[0] if m not in s.answers else s.answers[m])
-            view[three] = images
-            view[three_md] = three_table(answers, seconds, encoded, missing, has_truth)
+            view.update(three.shown(answers, lambda a: render_tile(s, a, h), has_truth,
+                                    three_table(answers, seconds, encoded, missing, has_truth)))
             view[state] = s
             view[status] = (f"**Done:** {len(answers)} prompts in {seconds * 1000:.0f} ms; encoder ran on {encoded} "
                             "image(s).")
@@ -345,7 +332,8 @@ def build_app(app: DemoApp):
             s = session_of(s)
             s.upload_query(upload_path(file))
             view = pair_view(s, m)
-            view[state], view[three], view[three_md], view[box_text] = s, [], "", ""
+            view[state], view[box_text] = s, ""
+            view.update(three.cleared())
             h0, w0 = s.query_rgb.shape[:2]  # type: ignore[union-attr]
             view[status] = (f"Query loaded ({w0}×{h0} px). " + ("Now click the building." if s.reference
                             else "Now upload the satellite tile."))
@@ -356,7 +344,8 @@ def build_app(app: DemoApp):
             s = session_of(s)
             s.upload_reference(upload_path(file))
             view = pair_view(s, m)
-            view[state], view[three], view[three_md] = s, [], ""
+            view[state] = s
+            view.update(three.cleared())
             h0, w0 = s.reference_rgb.shape[:2]  # type: ignore[union-attr]
             view[status] = (f"Satellite tile loaded ({w0}×{h0} px). " + ("Now click the building on the query."
                             if s.query else "Now upload the query image."))
