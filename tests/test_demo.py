@@ -436,3 +436,37 @@ def test_browser_nothing_covers_the_images_the_answer_is_drawn_on(app, browser, 
             covered[name] = hidden[:3] + ([f"... {len(hidden) - 3} more"] if len(hidden) > 3 else [])
     print(f"\ncamera marker at ({cx:.1f}, {cy:.1f}) px of a {tile_w}x{tile_h} tile")
     assert not covered, "covered points:\n" + "\n".join(f"{k}: {v}" for k, v in covered.items())
+
+
+@pytest.mark.browser
+def test_browser_run_error_shows_next_to_the_run_button(browser, page_url):
+    """On a laptop-sized window, scrolled down to the Run button: Run with no query shows its error inside the
+    viewport, not above the fold (issue 33)."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    browser.set_window_size(1280, 720)
+    try:
+        _open(browser, page_url)
+        run = browser.find_element(By.ID, "demo-run")
+        browser.execute_script("arguments[0].scrollIntoView({block: 'end'})", run)
+        run.click()
+        status = browser.find_element(By.ID, "demo-status")
+        WebDriverWait(browser, 30).until(lambda d: "Error" in status.text)
+        assert "Pick an example from the gallery, or upload" in status.text
+
+        def in_view(element) -> bool:
+            top, bottom, height = browser.execute_script(
+                "const r = arguments[0].getBoundingClientRect(); return [r.top, r.bottom, innerHeight];", element)
+            return top >= 0 and bottom <= height
+
+        try:
+            WebDriverWait(browser, 5).until(lambda d: in_view(status) and in_view(run))
+        except Exception:  # noqa: BLE001 - the assertion below says where they are
+            pass
+        where = browser.execute_script(
+            "return [innerHeight, scrollY, ...Array.from(arguments).map(e => [Math.round(e.getBoundingClientRect().top),"
+            " Math.round(e.getBoundingClientRect().bottom)])];", status, run)
+        assert in_view(status) and in_view(run), f"viewport height, scrollY, status and Run [top, bottom]: {where}"
+    finally:
+        browser.set_window_size(1400, 1900)

@@ -27,7 +27,7 @@ import numpy as np
 
 from gageo.demo.examples import Example, load_examples, thumbnail
 from gageo.demo.files import checkpoint_from_page, page_folders, upload_path
-from gageo.demo.layout import ThreeView, captioned_image
+from gageo.demo.layout import SHOW_ERROR_JS, ThreeView, captioned_image
 from gageo.demo.messages import answer_fields, three_table
 from gageo.demo.model import DemoError, DemoModel, load_model, no_checkpoint_message
 from gageo.demo.session import (
@@ -178,8 +178,6 @@ def build_app(app: DemoApp):
         gallery = gr.Gallery(app.thumbnails, label="Examples (SynthCity test = seen, unseen_test = unseen)",
                              show_label=False, elem_id="demo-gallery", columns=6, height="auto", allow_preview=False,
                              format="png", object_fit="contain", interactive=False)
-        status = gr.Markdown("Pick an example above, or upload a query image and a satellite tile.",
-                             elem_id="demo-status")
         with gr.Row():  # no image has a label over it: each one's caption is above it (layout.captioned_image)
             with gr.Column(min_width=240):
                 query_img = captioned_image("**Query**: click the building", "demo-query", h)
@@ -194,6 +192,9 @@ def build_app(app: DemoApp):
                 with gr.Row():
                     run_btn = gr.Button("Run", variant="primary", elem_id="demo-run")
                     all_btn = gr.Button("Run all three prompts", elem_id="demo-run-all")
+                # under the buttons, so that an error (and every step's message) shows where the user acts
+                status = gr.Markdown("Pick an example above, or upload a query image and a satellite tile.",
+                                     elem_id="demo-status")
             with gr.Column(min_width=240):
                 tile_img = captioned_image("**Answer**: box + score, mask, camera", "demo-tile", h)
                 up_tile = gr.UploadButton("Upload satellite tile", elem_id="demo-upload-tile", size="sm")
@@ -358,17 +359,18 @@ def build_app(app: DemoApp):
             return {state: s, mode: "mask", query_img: render_query(s, h, "mask")[0],
                     status: "Mask prompt loaded: press Run (mask mode) or Run all three prompts."}
 
-        load_btn.click(on_load_ckpt, [ckpt, state], outputs)
-        gallery.select(on_example, [state, mode], outputs)
-        query_img.select(on_click, [state, mode], outputs)
-        box_btn.click(on_box, [state, box_text], outputs)
-        box_text.submit(on_box, [state, box_text], outputs)
-        run_btn.click(on_run, [state, mode], outputs)
-        all_btn.click(on_all, [state, mode], outputs)
-        mode.input(on_mode, [state, mode], outputs)
-        up_query.upload(on_upload_query, [state, mode, up_query], outputs)
-        up_tile.upload(on_upload_tile, [state, mode, up_tile], outputs)
-        up_mask.upload(on_upload_mask, [state, up_mask], outputs)
+        load_btn.click(on_load_ckpt, [ckpt, state], outputs)  # its message shows above, next to the button
+        for event in (gallery.select(on_example, [state, mode], outputs),
+                      query_img.select(on_click, [state, mode], outputs),
+                      box_btn.click(on_box, [state, box_text], outputs),
+                      box_text.submit(on_box, [state, box_text], outputs),
+                      run_btn.click(on_run, [state, mode], outputs),
+                      all_btn.click(on_all, [state, mode], outputs),
+                      mode.input(on_mode, [state, mode], outputs),
+                      up_query.upload(on_upload_query, [state, mode, up_query], outputs),
+                      up_tile.upload(on_upload_tile, [state, mode, up_tile], outputs),
+                      up_mask.upload(on_upload_mask, [state, up_mask], outputs)):
+            event.then(None, [status], None, js=SHOW_ERROR_JS)  # an error off screen is scrolled into view
     return blocks
 
 

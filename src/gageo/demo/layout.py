@@ -1,6 +1,6 @@
 """Pieces of the demo page's layout (Gradio): an image with its caption above it, never a label badge drawn over
-the picture (issue 33: the tile's label hid a predicted camera near the top-left), and the row of the three
-prompts' answer tiles.
+the picture (issue 33: the tile's label hid a predicted camera near the top-left), the row of the three
+prompts' answer tiles, and the script that brings an error into view next to the button that caused it.
 """
 
 from __future__ import annotations
@@ -12,7 +12,17 @@ import numpy as np
 
 from gageo.demo.session import PROMPTS, Answer
 
-__all__ = ["ThreeView", "captioned_image"]
+__all__ = ["SHOW_ERROR_JS", "ThreeView", "captioned_image"]
+
+# run after an event (``.then(None, [status], None, js=...)``): when the status line now holds an error, scroll
+# it into view if it is not (``nearest``: the least scrolling, the button above it stays on screen). The status
+# value comes as the argument (the page's store is already updated); the next frame has the new text laid out.
+SHOW_ERROR_JS = """(status) => {
+  if (String(status ?? '').includes('Error:')) {
+    requestAnimationFrame(() => document.getElementById('demo-status')?.scrollIntoView({block: 'nearest'}));
+  }
+  return [];
+}"""
 
 
 def captioned_image(caption: str, elem_id: str, height: int):
