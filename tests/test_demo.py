@@ -23,6 +23,7 @@ import torch
 from gageo.config import compose_config
 from gageo.demo.app import DemoApp, DemoSettings, answer_fields, three_table
 from gageo.demo.examples import load_examples
+from gageo.demo.messages import without_server_folders
 from gageo.demo.model import DemoError, load_model, no_checkpoint_message
 from gageo.demo.session import (
     DemoSession,
@@ -150,6 +151,38 @@ def test_bad_uploads_get_clear_messages(tmp_path):
             parse_box(bad)
     session.close()
     assert not any((tmp_path / "sessions").iterdir())
+
+
+def test_upload_messages_name_the_users_file_not_the_server_path(tmp_path):
+    """Gradio keeps an upload as <temp>/gradio/<hash>/<the user's file name>: a message names the file the user
+    chose (its base name), never the server's temporary path (issue 33)."""
+    server = tmp_path / "gradio" / "3f9c0d1e2b"
+    server.mkdir(parents=True)
+    text = server / "notes.png"
+    text.write_text("not an image")
+    small = _png(server / "icon.png", (MIN_IMAGE_SIDE - 1, MIN_IMAGE_SIDE))
+    query = _png(server / "street.png", (64, 48))
+    empty = server / "blank_mask.png"
+    cv2.imwrite(str(empty), np.zeros((48, 64), np.uint8))
+    said = []
+    session = DemoSession(base=tmp_path / "sessions")
+    for upload, path in ((session.upload_query, text), (session.upload_query, small),
+                         (session.upload_reference, text), (session.upload_reference, small)):
+        with pytest.raises(DemoError) as err:
+            upload(path)
+        said.append((path.name, str(err.value)))
+    session.upload_query(query)
+    for path in (_png(server / "my_mask.png", (40, 40)), text, empty):  # wrong size, not an image, empty
+        with pytest.raises(DemoError, match="This mask cannot be used") as err:
+            session.upload_mask(path)
+        said.append((path.name, str(err.value)))
+    for name, message in said:
+        assert f"'{name}'" in message and "/" not in message and str(tmp_path) not in message, message
+        assert "\n" not in message  # one line
+    session.close()
+    # and the page's net under every message: a path inside the uploads' (or sessions') folder is cut to its name
+    said = f"cannot read {server / 'my photo.png'}: truncated"
+    assert without_server_folders(said, [tmp_path / "gradio"]) == "cannot read my photo.png: truncated"
 
 
 def test_upload_files_are_named_by_content(tmp_path):
@@ -470,3 +503,17 @@ def test_browser_run_error_shows_next_to_the_run_button(browser, page_url):
         assert in_view(status) and in_view(run), f"viewport height, scrollY, status and Run [top, bottom]: {where}"
     finally:
         browser.set_window_size(1400, 1900)
+
+
+@pytest.mark.browser
+def test_browser_bad_mask_upload_names_the_users_file(browser, page_url, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    wait = _open(browser, page_url)
+    browser.find_elements(By.CSS_SELECTOR, "#demo-gallery .thumbnail-item")[0].click()
+    wait.until(lambda d: _src(d, "demo-query"))
+    upload = browser.find_element(By.CSS_SELECTOR, 'input[data-testid="Upload mask PNG-upload-button"]')
+    upload.send_keys(str(_png(tmp_path / "my_mask.png", (40, 40))))
+    wait.until(lambda d: "mask cannot be used" in d.find_element(By.ID, "demo-status").text)
+    text = browser.find_element(By.ID, "demo-status").text
+    assert "'my_mask.png' is 40x40" in text and "/" not in text, text  # the user's file, no server path

@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from gageo.demo.examples import Example, load_examples, thumbnail
-from gageo.demo.files import checkpoint_from_page, page_folders, upload_path
+from gageo.demo.files import checkpoint_from_page, page_folders, upload_folder, upload_path
 from gageo.demo.layout import SHOW_ERROR_JS, ThreeView, captioned_image
-from gageo.demo.messages import answer_fields, three_table
+from gageo.demo.messages import answer_fields, three_table, without_server_folders
 from gageo.demo.model import DemoError, DemoModel, load_model, no_checkpoint_message
 from gageo.demo.session import (
     PROMPTS,
@@ -156,6 +156,9 @@ class DemoApp:
     def new_session(self) -> DemoSession:
         return DemoSession(base=self.base, allowed_folders=self.page_folders)
 
+    def page_text(self, message: str) -> str:  # a message for the page: uploads named as the visitor chose them
+        return without_server_folders(message, [upload_folder(), self.base])
+
 
 # ---------------------------------------------------------------------------------------------- the page
 def build_app(app: DemoApp):
@@ -233,11 +236,11 @@ def build_app(app: DemoApp):
                 try:
                     return fn(*args)
                 except DemoError as err:
-                    return {status: f"**Error:** {err}"}
+                    return {status: f"**Error:** {app.page_text(str(err))}"}
                 except Exception as err:  # noqa: BLE001 - never a stack trace in the page
                     log.exception("demo handler %s failed", fn.__name__)
-                    return {status: f"**Error:** Something went wrong ({type(err).__name__}: {err}); the details are in "
-                                    "the terminal that runs the demo."}
+                    return {status: f"**Error:** Something went wrong ({type(err).__name__}: {app.page_text(str(err))}); "
+                                    "the details are in the terminal that runs the demo."}
             return run
 
         def answered(s: DemoSession, m: str, kind: str) -> dict:

@@ -1,13 +1,16 @@
 """The text the demo page shows about an answer: the score / IoU / camera / angles / time fields of one
-answer and the table of the three prompts. Nothing here imports Gradio."""
+answer, the table of the three prompts, and a message cleared of the server's folders. Nothing here imports
+Gradio."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
+from pathlib import Path
 
 from gageo.demo.session import Answer
 
-__all__ = ["answer_fields", "three_table"]
+__all__ = ["answer_fields", "three_table", "without_server_folders"]
 
 
 def _fmt(value: float | None, digits: int = 3) -> str:
@@ -49,3 +52,12 @@ def three_table(answers: Sequence[Answer], seconds: float, encoded: int, missing
     if missing:
         note += f" Not run (no prompt): {', '.join(missing)}."
     return "\n".join(rows) + note
+
+
+def without_server_folders(text: str, folders: Sequence[Path]) -> str:
+    """``text`` with every path inside one of ``folders`` (Gradio's uploads, the sessions' files) cut to its file
+    name: the page names the file a visitor chose, never the server's temporary copy of it."""
+    for folder in folders:
+        for prefix in dict.fromkeys((str(folder), str(Path(folder).resolve()))):
+            text = re.sub(re.escape(prefix.rstrip("/\\")) + r"[/\\](?:[^/\\\s'\"`]+[/\\])*", "", text)
+    return text

@@ -202,10 +202,12 @@ class DemoSession:
         if path is None or not Path(str(path)).is_file():
             raise DemoError("No mask file was received; choose a PNG the size of the query (building = non-zero).")
         h, w = self.query_rgb.shape[:2]
+        path = Path(str(path))
         try:
-            read_mask(Path(str(path)), (w, h), "mask upload")
-        except PredictError as err:
-            raise DemoError(f"This mask cannot be used: {str(err).removeprefix('mask upload: ')}") from err
+            read_mask(path, (w, h), "mask upload")
+        except PredictError as err:  # named by the user's file, not the server's copy (Gradio's temp folder)
+            said = str(err).removeprefix("mask upload: ").replace(str(path), f"'{path.name}'")
+            raise DemoError(f"This mask cannot be used: {said}") from err
         self.mask = to_predictor_file(Path(str(path)), self.folder, "mask")
 
     # ------------------------------------------------------------------ prompts
