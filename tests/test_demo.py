@@ -11,6 +11,7 @@ The browser tests skip when Gradio, Selenium, Chromium or chromedriver is missin
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -89,6 +90,23 @@ def test_no_checkpoint_message_says_how_to_get_one(tmp_path):
     assert page.model is None and "No checkpoint loaded" in page.model_message and str(run) in page.model_message
     with pytest.raises(DemoError, match="No checkpoint is loaded"):
         page.need_model()
+
+
+def test_no_checkpoint_message_gives_a_quick_run_that_composes():
+    """The quickest way to a usable checkpoint on a CPU laptop: the main job and a one-epoch run, with how long
+    each takes and how to point the demo at the run folder; the quick command is a valid train config."""
+    text = no_checkpoint_message()
+    assert "make train" in text and "min on a 2-core CPU" in text
+    quick = re.search(r"`(?:\.venv/bin/)?python src/train\.py ([^`]+)`", text)
+    assert quick, text
+    cfg = compose_config("train", quick.group(1).split())
+    assert cfg.trainer.max_epochs == 1 and cfg.train
+    demo = re.search(r"`(?:\.venv/bin/)?python src/demo\.py ([^`]+)`", text)
+    assert demo and "ckpt_path=outputs/train/runs/<timestamp>" in demo.group(1), text
+    demo_cfg = compose_config("demo", [o.replace("<timestamp>", "2026-12-24_10-00-00") for o in demo.group(1).split()])
+    assert demo_cfg.ckpt_path == "outputs/train/runs/2026-12-24_10-00-00"
+    # typing the path into the page: the page reads run folders only under files_dir
+    assert "files_dir=outputs" in text
 
 
 def test_wrong_checkpoint_is_a_message_and_keeps_the_loaded_model(app, tmp_path):

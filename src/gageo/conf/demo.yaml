@@ -17,7 +17,8 @@ hydra:
   job:
     name: demo  # the run folder's log is demo.log, whichever module holds the entry point
 # a gageo .ckpt or run folder (outputs/train/runs/<timestamp>), a converted folder or an official GAGeo
-# checkpoint; null: the page says how to get one and takes a path
+# checkpoint; null: the page says how to get one (make train, or a one-epoch run) and takes a path (one
+# under files_dir)
 ckpt_path: null
 # plain GAGeo / build_gageo arguments that override the checkpoint's (as in predict.yaml)
 net: {}

@@ -37,14 +37,22 @@ def find_run_folders(log_dir: str | Path, task: str = "train", limit: int = 5) -
 
 
 def no_checkpoint_message(log_dir: str | Path | None = None) -> str:
-    """Markdown: how to get a checkpoint (the main job's run folder), with the run folders found here."""
+    """Markdown: the quickest ways to a checkpoint on a CPU laptop (the main job, a one-epoch run) and how to
+    start the demo on it, with the run folders found here. The one-epoch run's time on this project's quiet
+    2-core CPU machine: SynthCity generated in 0.5–1 min, an epoch of training and validation 1.34 min, the
+    test 1.5 min (docs/results/laptop_budgets.md, the 4x run); one run of it on 2026-12-24 beside other jobs
+    (load 15) took far longer."""
+    quick_minutes = 4
     lines = [
-        "**No checkpoint loaded.** The demo needs a trained GAGeo checkpoint. To get one:",
+        "**No checkpoint loaded.** The demo needs a trained GAGeo checkpoint; the quickest ways on a CPU laptop:",
         "",
-        "1. run the main job, `make train` (or `.venv/bin/python src/train.py`): on a CPU laptop it generates "
-        "SynthCity and trains the tiny preset in about 20 minutes, into `outputs/train/runs/<timestamp>/`;",
-        "2. start the demo on that run folder (it stands for its best checkpoint): "
-        "`python src/demo.py ckpt_path=outputs/train/runs/<timestamp>`, or type the path in *Checkpoint* below.",
+        "1. the main job, `make train` (about 15–20 min on a 2-core CPU): generates SynthCity and trains the tiny "
+        "preset for 12 epochs (the README's results);",
+        f"2. in a hurry, one epoch: `python src/train.py trainer.max_epochs=1` (about {quick_minutes} min on a "
+        "2-core CPU, SynthCity generation included): the page works with it, its answers are rough;",
+        "3. either run writes `outputs/train/runs/<timestamp>/`: start the demo on it with "
+        "`python src/demo.py ckpt_path=outputs/train/runs/<timestamp>` (the folder stands for its best checkpoint), "
+        "or start `python src/demo.py files_dir=outputs` and type the path in *Checkpoint* below.",
         "",
         "A `.ckpt` file, a folder converted by `python -m gageo.models.convert` or an official GAGeo checkpoint "
         "work too.",
