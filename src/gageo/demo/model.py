@@ -40,8 +40,8 @@ def no_checkpoint_message(log_dir: str | Path | None = None) -> str:
     """Markdown: the quickest ways to a checkpoint on a CPU laptop (the main job, a one-epoch run) and how to
     start the demo on it, with the run folders found here. The one-epoch run's time on this project's quiet
     2-core CPU machine: SynthCity generated in 0.5–1 min, an epoch of training and validation 1.34 min, the
-    test 1.5 min (docs/results/laptop_budgets.md, the 4x run); one run of it on 2026-12-24 beside other jobs
-    (load 15) took far longer."""
+    test 1.5 min (docs/results/laptop_budgets.md, the 4x run). Run once on 2026-12-24 with ``nice`` beside other
+    jobs (load 9-16) it took 41 min; its test boxes were the mean-box baseline's (Acc@50 0.5-2.4 %)."""
     quick_minutes = 4
     lines = [
         "**No checkpoint loaded.** The demo needs a trained GAGeo checkpoint; the quickest ways on a CPU laptop:",
@@ -49,7 +49,7 @@ def no_checkpoint_message(log_dir: str | Path | None = None) -> str:
         "1. the main job, `make train` (about 15–20 min on a 2-core CPU): generates SynthCity and trains the tiny "
         "preset for 12 epochs (the README's results);",
         f"2. in a hurry, one epoch: `python src/train.py trainer.max_epochs=1` (about {quick_minutes} min on a "
-        "2-core CPU, SynthCity generation included): the page works with it, its answers are rough;",
+        "2-core CPU, SynthCity generation included): enough to try the page, its boxes no better than guesses;",
         "3. either run writes `outputs/train/runs/<timestamp>/`: start the demo on it with "
         "`python src/demo.py ckpt_path=outputs/train/runs/<timestamp>` (the folder stands for its best checkpoint), "
         "or start `python src/demo.py files_dir=outputs` and type the path in *Checkpoint* below.",
