@@ -11,6 +11,7 @@ The browser tests skip when Gradio, Selenium, Chromium or chromedriver is missin
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 from pathlib import Path
@@ -23,6 +24,7 @@ import torch
 from gageo.config import compose_config
 from gageo.demo.app import DemoApp, DemoSettings, answer_fields, three_table
 from gageo.demo.examples import load_examples
+from gageo.demo.messages import without_server_folders
 from gageo.demo.model import DemoError, load_model, no_checkpoint_message
 from gageo.demo.session import (
     DemoSession,
@@ -90,6 +92,23 @@ def test_no_checkpoint_message_says_how_to_get_one(tmp_path):
         page.need_model()
 
 
+def test_no_checkpoint_message_gives_a_quick_run_that_composes():
+    """The quickest way to a usable checkpoint on a CPU laptop: the main job and a one-epoch run, with how long
+    each takes and how to point the demo at the run folder; the quick command is a valid train config."""
+    text = no_checkpoint_message()
+    assert "make train" in text and "min on a 2-core CPU" in text
+    quick = re.search(r"`(?:\.venv/bin/)?python src/train\.py ([^`]+)`", text)
+    assert quick, text
+    cfg = compose_config("train", quick.group(1).split())
+    assert cfg.trainer.max_epochs == 1 and cfg.train
+    demo = re.search(r"`(?:\.venv/bin/)?python src/demo\.py ([^`]+)`", text)
+    assert demo and "ckpt_path=outputs/train/runs/<timestamp>" in demo.group(1), text
+    demo_cfg = compose_config("demo", [o.replace("<timestamp>", "2026-12-24_10-00-00") for o in demo.group(1).split()])
+    assert demo_cfg.ckpt_path == "outputs/train/runs/2026-12-24_10-00-00"
+    # typing the path into the page: the page reads run folders only under files_dir
+    assert "files_dir=outputs" in text
+
+
 def test_wrong_checkpoint_is_a_message_and_keeps_the_loaded_model(app, tmp_path):
     with pytest.raises(DemoError, match="Cannot use this checkpoint.*no checkpoint file or folder"):
         load_model(tmp_path / "nothing.ckpt")
@@ -150,6 +169,38 @@ def test_bad_uploads_get_clear_messages(tmp_path):
             parse_box(bad)
     session.close()
     assert not any((tmp_path / "sessions").iterdir())
+
+
+def test_upload_messages_name_the_users_file_not_the_server_path(tmp_path):
+    """Gradio keeps an upload as <temp>/gradio/<hash>/<the user's file name>: a message names the file the user
+    chose (its base name), never the server's temporary path (issue 33)."""
+    server = tmp_path / "gradio" / "3f9c0d1e2b"
+    server.mkdir(parents=True)
+    text = server / "notes.png"
+    text.write_text("not an image")
+    small = _png(server / "icon.png", (MIN_IMAGE_SIDE - 1, MIN_IMAGE_SIDE))
+    query = _png(server / "street.png", (64, 48))
+    empty = server / "blank_mask.png"
+    cv2.imwrite(str(empty), np.zeros((48, 64), np.uint8))
+    said = []
+    session = DemoSession(base=tmp_path / "sessions")
+    for upload, path in ((session.upload_query, text), (session.upload_query, small),
+                         (session.upload_reference, text), (session.upload_reference, small)):
+        with pytest.raises(DemoError) as err:
+            upload(path)
+        said.append((path.name, str(err.value)))
+    session.upload_query(query)
+    for path in (_png(server / "my_mask.png", (40, 40)), text, empty):  # wrong size, not an image, empty
+        with pytest.raises(DemoError, match="This mask cannot be used") as err:
+            session.upload_mask(path)
+        said.append((path.name, str(err.value)))
+    for name, message in said:
+        assert f"'{name}'" in message and "/" not in message and str(tmp_path) not in message, message
+        assert "\n" not in message  # one line
+    session.close()
+    # and the page's net under every message: a path inside the uploads' (or sessions') folder is cut to its name
+    said = f"cannot read {server / 'my photo.png'}: truncated"
+    assert without_server_folders(said, [tmp_path / "gradio"]) == "cannot read my photo.png: truncated"
 
 
 def test_upload_files_are_named_by_content(tmp_path):
@@ -368,3 +419,119 @@ def test_browser_non_image_upload_shows_the_message(browser, page_url, tmp_path)
     upload.send_keys(str(small))
     wait.until(lambda d: "too small" in d.find_element(By.ID, "demo-status").text)
     assert f"at least {MIN_IMAGE_SIDE} px per side" in browser.find_element(By.ID, "demo-status").text
+
+
+# what covers a point of an image: every element made hit-testable for the check (a label badge drawn over the
+# image ignores the pointer, but the user still cannot see through it), and of the elements above the image at
+# that point those that paint something (visible, with a background, an image or text of their own: a hidden
+# status overlay or an empty wrapper covers nothing). The points are fractions of the drawn picture
+# (object-fit: contain); the answer lists the covered points.
+_COVERED_JS = """
+const [img, points] = arguments;
+img.scrollIntoView({block: 'center'});
+const style = document.createElement('style');
+style.textContent = '* { pointer-events: auto !important; }';
+document.head.appendChild(style);
+const paints = el => {
+  if (!el.checkVisibility({checkOpacity: true, checkVisibilityCSS: true})) return false;
+  if (['IMG', 'svg', 'CANVAS', 'VIDEO', 'INPUT', 'BUTTON', 'TEXTAREA'].includes(el.tagName)) return true;
+  const s = getComputedStyle(el);
+  if (s.backgroundImage !== 'none') return true;
+  if (!/^(transparent|rgba\\(.*, 0\\))$/.test(s.backgroundColor)) return true;
+  return [...el.childNodes].some(n => n.nodeType === 3 && n.textContent.trim());
+};
+try {
+  const r = img.getBoundingClientRect(), nw = img.naturalWidth, nh = img.naturalHeight;
+  const f = Math.min(r.width / nw, r.height / nh), dx = (r.width - nw * f) / 2, dy = (r.height - nh * f) / 2;
+  return points.map(([u, v]) => {
+    const x = r.left + dx + u * nw * f, y = r.top + dy + v * nh * f, stack = document.elementsFromPoint(x, y);
+    const at = stack.indexOf(img), above = (at < 0 ? stack : stack.slice(0, at)).filter(paints);
+    if (at >= 0 && !above.length) return null;
+    return `(${u.toFixed(2)}, ${v.toFixed(2)}) under ${above.length ? above[0].outerHTML.slice(0, 160) : 'not the image'}`;
+  }).filter(Boolean);
+} finally { style.remove(); }
+"""
+
+
+@pytest.mark.browser
+def test_browser_nothing_covers_the_images_the_answer_is_drawn_on(app, browser, page_url):
+    """No label, caption or button lies over the query, the answer tile, the ground truth, the heatmap or the
+    three prompts' tiles (issue 33: the tile's label hid a camera near the top-left): the whole picture is
+    checked, its top-left corner included, and the predicted camera marker's area on the tile and heatmap."""
+    from selenium.webdriver.common.by import By
+
+    wait = _open(browser, page_url)
+    browser.find_elements(By.CSS_SELECTOR, "#demo-gallery .thumbnail-item")[0].click()
+    wait.until(lambda d: _src(d, "demo-query") and _src(d, "demo-tile") and _src(d, "demo-truth"))
+    browser.find_element(By.ID, "demo-run-all").click()
+    wait.until(lambda d: _value(d, "demo-score") and _src(d, "demo-heatmap")
+               and len(d.find_elements(By.CSS_SELECTOR, "#demo-three img")) == 3)
+    wait.until(lambda d: all(int(i.get_attribute("naturalWidth") or 0) > 0 for i in d.find_elements(
+        By.CSS_SELECTOR, "#demo-query img, #demo-tile img, #demo-truth img, #demo-heatmap img, #demo-three img")))
+
+    grid = [(u, v) for u in (0.01, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.96, 0.99)
+            for v in (0.01, 0.04, 0.1, 0.2, 0.35, 0.5, 0.65, 0.8, 0.9, 0.96, 0.99)]
+    tile_h, tile_w = cv2.imread(str(app.examples[0].reference)).shape[:2]
+    cx, cy = (float(v) for v in _value(browser, "demo-camera").split(")")[0].strip("(").split(","))
+    # the camera marker and around it (its disc is a few display pixels wide)
+    marker = [(min(max(cx / tile_w + du, 0.0), 1.0), min(max(cy / tile_h + dv, 0.0), 1.0))
+              for du in (-0.02, 0, 0.02) for dv in (-0.02, 0, 0.02)]
+    covered = {}
+    images = [(f"#{i} img", browser.find_element(By.CSS_SELECTOR, f"#{i} img"))
+              for i in ("demo-query", "demo-tile", "demo-truth", "demo-heatmap")]
+    images += [(f"#demo-three img[{k}]", e) for k, e in enumerate(browser.find_elements(By.CSS_SELECTOR, "#demo-three img"))]
+    for name, img in images:
+        points = grid + (marker if name in ("#demo-tile img", "#demo-heatmap img") else [])
+        hidden = browser.execute_script(_COVERED_JS, img, points)
+        if hidden:
+            covered[name] = hidden[:3] + ([f"... {len(hidden) - 3} more"] if len(hidden) > 3 else [])
+    print(f"\ncamera marker at ({cx:.1f}, {cy:.1f}) px of a {tile_w}x{tile_h} tile")
+    assert not covered, "covered points:\n" + "\n".join(f"{k}: {v}" for k, v in covered.items())
+
+
+@pytest.mark.browser
+def test_browser_run_error_shows_next_to_the_run_button(browser, page_url):
+    """On a laptop-sized window, scrolled down to the Run button: Run with no query shows its error inside the
+    viewport, not above the fold (issue 33)."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    browser.set_window_size(1280, 720)
+    try:
+        _open(browser, page_url)
+        run = browser.find_element(By.ID, "demo-run")
+        browser.execute_script("arguments[0].scrollIntoView({block: 'end'})", run)
+        run.click()
+        status = browser.find_element(By.ID, "demo-status")
+        WebDriverWait(browser, 30).until(lambda d: "Error" in status.text)
+        assert "Pick an example from the gallery, or upload" in status.text
+
+        def in_view(element) -> bool:
+            top, bottom, height = browser.execute_script(
+                "const r = arguments[0].getBoundingClientRect(); return [r.top, r.bottom, innerHeight];", element)
+            return top >= 0 and bottom <= height
+
+        try:
+            WebDriverWait(browser, 5).until(lambda d: in_view(status) and in_view(run))
+        except Exception:  # noqa: BLE001 - the assertion below says where they are
+            pass
+        where = browser.execute_script(
+            "return [innerHeight, scrollY, ...Array.from(arguments).map(e => [Math.round(e.getBoundingClientRect().top),"
+            " Math.round(e.getBoundingClientRect().bottom)])];", status, run)
+        assert in_view(status) and in_view(run), f"viewport height, scrollY, status and Run [top, bottom]: {where}"
+    finally:
+        browser.set_window_size(1400, 1900)
+
+
+@pytest.mark.browser
+def test_browser_bad_mask_upload_names_the_users_file(browser, page_url, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    wait = _open(browser, page_url)
+    browser.find_elements(By.CSS_SELECTOR, "#demo-gallery .thumbnail-item")[0].click()
+    wait.until(lambda d: _src(d, "demo-query"))
+    upload = browser.find_element(By.CSS_SELECTOR, 'input[data-testid="Upload mask PNG-upload-button"]')
+    upload.send_keys(str(_png(tmp_path / "my_mask.png", (40, 40))))
+    wait.until(lambda d: "mask cannot be used" in d.find_element(By.ID, "demo-status").text)
+    text = browser.find_element(By.ID, "demo-status").text
+    assert "'my_mask.png' is 40x40" in text and "/" not in text, text  # the user's file, no server path

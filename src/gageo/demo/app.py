@@ -26,7 +26,9 @@ from typing import Any
 import numpy as np
 
 from gageo.demo.examples import Example, load_examples, thumbnail
-from gageo.demo.files import checkpoint_from_page, page_folders, upload_path
+from gageo.demo.files import checkpoint_from_page, page_folders, upload_folder, upload_path
+from gageo.demo.layout import SHOW_ERROR_JS, ThreeView, captioned_image
+from gageo.demo.messages import answer_fields, three_table, without_server_folders
 from gageo.demo.model import DemoError, DemoModel, load_model, no_checkpoint_message
 from gageo.demo.session import (
     PROMPTS,
@@ -47,7 +49,8 @@ except ImportError:  # pragma: no cover - the page says how to install it
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DemoApp", "DemoSettings", "build_app", "free_port", "gradio_missing_message", "launch"]
+__all__ = ["DemoApp", "DemoSettings", "answer_fields", "build_app", "free_port", "gradio_missing_message", "launch",
+           "three_table"]
 
 GRADIO_MISSING = ("The demo needs Gradio, an optional extra: `pip install -e \".[demo]\"` "
                   "(or `.venv/bin/pip install -e \".[demo]\"`).")
@@ -153,49 +156,11 @@ class DemoApp:
     def new_session(self) -> DemoSession:
         return DemoSession(base=self.base, allowed_folders=self.page_folders)
 
+    def page_text(self, message: str) -> str:  # a message for the page: uploads named as the visitor chose them
+        return without_server_folders(message, [upload_folder(), self.base])
+
 
 # ---------------------------------------------------------------------------------------------- the page
-def _fmt(value: float | None, digits: int = 3) -> str:
-    return "–" if value is None else f"{value:.{digits}f}"
-
-
-def answer_fields(answer: Answer | None, has_truth: bool) -> dict[str, str]:
-    """The text fields of one answer (score, IoU, camera, angles, time)."""
-    if answer is None:
-        return dict.fromkeys(("score", "iou", "mask_iou", "camera", "angles", "time"), "")
-    r = answer.result
-    cam = r["camera_position"]
-    camera = f"({cam[0]:.1f}, {cam[1]:.1f}) px"
-    if r.get("camera_error_px") is not None:
-        camera += f", {r['camera_error_px']:.1f} px from the truth"
-    no_truth = "– (no ground truth for uploads)"
-    return {
-        "score": _fmt(r["score"]),
-        "iou": _fmt(r.get("box_iou")) if has_truth else no_truth,
-        "mask_iou": _fmt(r.get("mask_iou")) if has_truth else no_truth,
-        "camera": camera,
-        "angles": f"yaw {r['yaw_deg']:.1f}°, pitch {r['pitch_deg']:.1f}°, roll {r['roll_deg']:.1f}°",
-        "time": f"{answer.seconds * 1000:.0f} ms ({answer.prompt_type} prompt; " + (
-            "query and tile features reused from the encoder cache)" if answer.encoded_images == 0
-            else f"{answer.encoded_images} image(s) through the encoder)"),
-    }
-
-
-def three_table(answers: Sequence[Answer], seconds: float, encoded: int, missing: Sequence[str],
-                has_truth: bool) -> str:
-    rows = ["| prompt | score | box IoU | mask IoU | camera px | time |", "|---|---:|---:|---:|---|---:|"]
-    for a in answers:
-        r = a.result
-        rows.append(f"| {a.prompt_type} | {_fmt(a.score)} | {_fmt(r.get('box_iou')) if has_truth else '–'} | "
-                    f"{_fmt(r.get('mask_iou')) if has_truth else '–'} | ({r['camera_position'][0]:.0f}, "
-                    f"{r['camera_position'][1]:.0f}) | {a.seconds * 1000:.0f} ms |")
-    note = (f"\n\n{len(answers)} prompt(s) in {seconds * 1000:.0f} ms; the encoder ran on {encoded} image(s) "
-            f"in all: the query and tile features are computed once and reused by every prompt.")
-    if missing:
-        note += f" Not run (no prompt): {', '.join(missing)}."
-    return "\n".join(rows) + note
-
-
 def build_app(app: DemoApp):
     """The ``gr.Blocks`` page of ``app``."""
     if gr is None:
@@ -214,15 +179,11 @@ def build_app(app: DemoApp):
                 load_btn = gr.Button("Load checkpoint", elem_id="demo-load", scale=1)
         examples_info = gr.Markdown(app.examples_message, elem_id="demo-examples-info")
         gallery = gr.Gallery(app.thumbnails, label="Examples (SynthCity test = seen, unseen_test = unseen)",
-                             elem_id="demo-gallery", columns=6, height="auto", allow_preview=False, format="png",
-                             object_fit="contain",
-                             interactive=False)
-        status = gr.Markdown("Pick an example above, or upload a query image and a satellite tile.",
-                             elem_id="demo-status")
-        with gr.Row():
+                             show_label=False, elem_id="demo-gallery", columns=6, height="auto", allow_preview=False,
+                             format="png", object_fit="contain", interactive=False)
+        with gr.Row():  # no image has a label over it: each one's caption is above it (layout.captioned_image)
             with gr.Column(min_width=240):
-                query_img = gr.Image(None, label="Query: click the building", elem_id="demo-query", type="numpy",
-                                     format="png", interactive=False, height=h, buttons=[])
+                query_img = captioned_image("**Query**: click the building", "demo-query", h)
                 with gr.Row():
                     up_query = gr.UploadButton("Upload query image", elem_id="demo-upload-query", size="sm")
                     up_mask = gr.UploadButton("Upload mask PNG", elem_id="demo-upload-mask", size="sm")
@@ -234,17 +195,16 @@ def build_app(app: DemoApp):
                 with gr.Row():
                     run_btn = gr.Button("Run", variant="primary", elem_id="demo-run")
                     all_btn = gr.Button("Run all three prompts", elem_id="demo-run-all")
+                # under the buttons, so that an error (and every step's message) shows where the user acts
+                status = gr.Markdown("Pick an example above, or upload a query image and a satellite tile.",
+                                     elem_id="demo-status")
             with gr.Column(min_width=240):
-                tile_img = gr.Image(None, label="Satellite tile: answer (box, score, mask, camera + heading)",
-                                    elem_id="demo-tile", type="numpy", format="png", interactive=False, height=h,
-                                    buttons=[])
+                tile_img = captioned_image("**Answer**: box + score, mask, camera", "demo-tile", h)
                 up_tile = gr.UploadButton("Upload satellite tile", elem_id="demo-upload-tile", size="sm")
             with gr.Column(min_width=240):
-                truth_img = gr.Image(None, label="Ground truth (examples)", elem_id="demo-truth", type="numpy",
-                                     format="png", interactive=False, height=h, buttons=[])
+                truth_img = captioned_image("**Ground truth** (examples)", "demo-truth", h)
             with gr.Column(min_width=240):
-                heat_img = gr.Image(None, label="Camera position heatmap", elem_id="demo-heatmap", type="numpy",
-                                    format="png", interactive=False, height=h, buttons=[])
+                heat_img = captioned_image("**Camera position** heatmap", "demo-heatmap", h)
         with gr.Row():
             score = gr.Textbox("", label="objectness score", elem_id="demo-score", interactive=False)
             iou = gr.Textbox("", label="box IoU with the ground truth", elem_id="demo-iou", interactive=False)
@@ -253,14 +213,12 @@ def build_app(app: DemoApp):
             angles = gr.Textbox("", label="camera rotation", elem_id="demo-angles", interactive=False)
         timing = gr.Textbox("", label="prediction time", elem_id="demo-time", interactive=False)
         with gr.Accordion("All three prompts on the same encoder features", open=True):
-            three = gr.Gallery([], label="point | box | mask", elem_id="demo-three", columns=3, height="auto",
-                               allow_preview=False, format="png", interactive=False)
-            three_md = gr.Markdown("", elem_id="demo-three-table")
+            three = ThreeView(h)
 
         fields = {"score": score, "iou": iou, "mask_iou": mask_iou, "camera": camera, "angles": angles,
                   "time": timing}
         outputs = [state, status, model_info, ckpt, examples_info, gallery, query_img, tile_img, truth_img, heat_img,
-                   mode, box_text, three, three_md, *fields.values()]
+                   mode, box_text, *three.components, *fields.values()]
 
         def session_of(s: DemoSession | None) -> DemoSession:
             return s if isinstance(s, DemoSession) else app.new_session()
@@ -278,11 +236,11 @@ def build_app(app: DemoApp):
                 try:
                     return fn(*args)
                 except DemoError as err:
-                    return {status: f"**Error:** {err}"}
+                    return {status: f"**Error:** {app.page_text(str(err))}"}
                 except Exception as err:  # noqa: BLE001 - never a stack trace in the page
                     log.exception("demo handler %s failed", fn.__name__)
-                    return {status: f"**Error:** Something went wrong ({type(err).__name__}: {err}); the details are in "
-                                    "the terminal that runs the demo."}
+                    return {status: f"**Error:** Something went wrong ({type(err).__name__}: {app.page_text(str(err))}); "
+                                    "the details are in the terminal that runs the demo."}
             return run
 
         def answered(s: DemoSession, m: str, kind: str) -> dict:
@@ -316,7 +274,7 @@ def build_app(app: DemoApp):
             view = pair_view(s, m)
             view[state] = s
             view[box_text] = ""
-            view[three], view[three_md] = [], ""
+            view.update(three.cleared())
             view[status] = (f"Loaded example {example.label}. Click the building on the query "
                             f"(ground truth in green on the right).")
             return view
@@ -365,15 +323,9 @@ def build_app(app: DemoApp):
             with app.lock:
                 answers, seconds, encoded, missing = predict_all_prompts(model, s)
             has_truth = s.example is not None
-            images = []
-            for a in answers:
-                cap = f"{a.prompt_type}: score {a.score:.2f}"
-                if has_truth and a.box_iou is not None:
-                    cap += f", IoU {a.box_iou:.2f}"
-                images.append((render_tile(s, a, h), cap))
             view = pair_view(s, m, answers[0] if m not in s.answers else s.answers[m])
-            view[three] = images
-            view[three_md] = three_table(answers, seconds, encoded, missing, has_truth)
+            view.update(three.shown(answers, lambda a: render_tile(s, a, h), has_truth,
+                                    three_table(answers, seconds, encoded, missing, has_truth)))
             view[state] = s
             view[status] = (f"**Done:** {len(answers)} prompts in {seconds * 1000:.0f} ms; encoder ran on {encoded} "
                             "image(s).")
@@ -384,7 +336,8 @@ def build_app(app: DemoApp):
             s = session_of(s)
             s.upload_query(upload_path(file))
             view = pair_view(s, m)
-            view[state], view[three], view[three_md], view[box_text] = s, [], "", ""
+            view[state], view[box_text] = s, ""
+            view.update(three.cleared())
             h0, w0 = s.query_rgb.shape[:2]  # type: ignore[union-attr]
             view[status] = (f"Query loaded ({w0}×{h0} px). " + ("Now click the building." if s.reference
                             else "Now upload the satellite tile."))
@@ -395,7 +348,8 @@ def build_app(app: DemoApp):
             s = session_of(s)
             s.upload_reference(upload_path(file))
             view = pair_view(s, m)
-            view[state], view[three], view[three_md] = s, [], ""
+            view[state] = s
+            view.update(three.cleared())
             h0, w0 = s.reference_rgb.shape[:2]  # type: ignore[union-attr]
             view[status] = (f"Satellite tile loaded ({w0}×{h0} px). " + ("Now click the building on the query."
                             if s.query else "Now upload the query image."))
@@ -408,17 +362,18 @@ def build_app(app: DemoApp):
             return {state: s, mode: "mask", query_img: render_query(s, h, "mask")[0],
                     status: "Mask prompt loaded: press Run (mask mode) or Run all three prompts."}
 
-        load_btn.click(on_load_ckpt, [ckpt, state], outputs)
-        gallery.select(on_example, [state, mode], outputs)
-        query_img.select(on_click, [state, mode], outputs)
-        box_btn.click(on_box, [state, box_text], outputs)
-        box_text.submit(on_box, [state, box_text], outputs)
-        run_btn.click(on_run, [state, mode], outputs)
-        all_btn.click(on_all, [state, mode], outputs)
-        mode.input(on_mode, [state, mode], outputs)
-        up_query.upload(on_upload_query, [state, mode, up_query], outputs)
-        up_tile.upload(on_upload_tile, [state, mode, up_tile], outputs)
-        up_mask.upload(on_upload_mask, [state, up_mask], outputs)
+        load_btn.click(on_load_ckpt, [ckpt, state], outputs)  # its message shows above, next to the button
+        for event in (gallery.select(on_example, [state, mode], outputs),
+                      query_img.select(on_click, [state, mode], outputs),
+                      box_btn.click(on_box, [state, box_text], outputs),
+                      box_text.submit(on_box, [state, box_text], outputs),
+                      run_btn.click(on_run, [state, mode], outputs),
+                      all_btn.click(on_all, [state, mode], outputs),
+                      mode.input(on_mode, [state, mode], outputs),
+                      up_query.upload(on_upload_query, [state, mode, up_query], outputs),
+                      up_tile.upload(on_upload_tile, [state, mode, up_tile], outputs),
+                      up_mask.upload(on_upload_mask, [state, up_mask], outputs)):
+            event.then(None, [status], None, js=SHOW_ERROR_JS)  # an error off screen is scrolled into view
     return blocks
 
 
