@@ -14,7 +14,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from gageo.box_ops import (
@@ -147,6 +147,7 @@ def test_cxcywh_norm_to_xyxy_px_rounds_each_step_in_float32():
 
 @FAST
 @given(box=st.lists(st.floats(-200, 300, width=32), min_size=4, max_size=4), s=st.sampled_from([16, 56, 518]))
+@example(box=[1.0000001192092896, 0.0, 1.0000001192092896, 0.0], s=16)  # x1 + 1 is not a float32: rounded
 def test_clip_and_sanitize(box, s):
     clipped = clip_xyxy(np.array([box]), s)
     assert clipped.dtype == np.float32
@@ -155,9 +156,9 @@ def test_clip_and_sanitize(box, s):
     c = clipped[0].tolist()
     x1, x2 = min(c[0], c[2]), max(c[0], c[2])
     y1, y2 = min(c[1], c[3]), max(c[1], c[3])
-    # the 1-px minimum, capped at S - 1
-    x2 = min(s - 1.0, x1 + 1.0) if x2 <= x1 else x2
-    y2 = min(s - 1.0, y1 + 1.0) if y2 <= y1 else y2
+    # the 1-px minimum, capped at S - 1: added in float64, the result rounded to float32
+    x2 = float(np.float32(min(s - 1.0, x1 + 1.0))) if x2 <= x1 else x2
+    y2 = float(np.float32(min(s - 1.0, y1 + 1.0))) if y2 <= y1 else y2
     assert out == [x1, y1, x2, y2]
     assert all(0 <= v <= s - 1 for v in out) and out[0] <= out[2] and out[1] <= out[3]
     # sanitising a sanitised box changes nothing unless it sits on the last pixel (zero width)
