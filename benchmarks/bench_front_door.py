@@ -3,7 +3,7 @@
 Each command is started afresh, in turn (A B C A B C ...), ``--repeats`` times; the table gives each one's
 median and minimum wall time and its median ratio to ``import torch`` (the floor any command that needed
 torch would pay). The front doors import the engine only when a job runs, so ``--help`` should stay below
-that floor. Prints the CPU first. Usage: ``python benchmarks/bench_front_door.py [--repeats 5]``.
+that floor. Prints the roofline header (``roofline.py``: CPU, flags, torch, matmul peak) first. Usage: ``python benchmarks/bench_front_door.py [--repeats 5]``.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from common import REPO_ROOT, write_table
+from roofline import cpu_model, print_header
 
 BIN = Path(sys.executable).parent
 
@@ -31,23 +32,15 @@ def commands() -> dict[str, list[str]]:
     return cases
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
+cpu_name = cpu_model  # the former name
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
-    print(f"CPU: {cpu_name()}; python {sys.version.split()[0]}")
+    print_header(1)
+    print(f"python {sys.version.split()[0]}")
     cases = commands()
     times: dict[str, list[float]] = {name: [] for name in cases}
     for _ in range(args.repeats):

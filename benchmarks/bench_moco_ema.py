@@ -13,31 +13,23 @@ Figures: the relative change ``|k_N - k_0| / |k_0|``, that change as a share of 
 distance to the reference rounded to bf16 (the closest a bf16 key encoder can be to it) over the
 reference's movement, and the share of weights that changed at all; last, fp32_master against the float32
 EMA towards the bf16-rounded query encoder (what it computes, so the difference is 0).
-It prints the CPU model first. No timing is measured. ``docs/moco_ema.md`` quotes its output.
+It prints the roofline header (``roofline.py``: CPU, flags, torch, matmul peak) first. No timing is measured. ``docs/moco_ema.md`` quotes its output.
 """
 
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from roofline import cpu_model, print_header  # noqa: E402, F401  (cpu_model: the former helper's name)
 
 from gageo.models.heads.contrastive import ContrastiveHead  # noqa: E402
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def flat_k(head: ContrastiveHead) -> torch.Tensor:
@@ -71,7 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     kw = {"in_dim": args.in_dim, "proj_dim": args.proj_dim, "spread": args.spread, "seed": args.seed}
-    print(f"CPU: {cpu_model()}; torch {torch.__version__}")
+    print_header(torch.get_num_threads())
     ref0, ref = run("official", torch.float32, args.steps, **kw)
     ref_move = (ref - ref0).norm()
     print(f"key encoder: {ref0.numel()} weights, m = 0.999, {args.steps} EMA steps, fixed q, "

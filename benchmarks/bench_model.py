@@ -11,9 +11,17 @@ machine's fp32 matmul throughput measured at the start (``bench_matmul``). Also 
 three prompt types on one pair with the encoder features reused vs three forwards, and the scaling of
 forward time with resolution and batch size.
 
+The roofline header (``roofline.py``: CPU, flags, torch, threads, fp32 / bf16 matmul peak measured now)
+comes first; each row gives the forward's FLOPs and the achieved fraction of the peak of its precision, and
+for the first prompt of each (size, resolution) a profile table says where the time goes (``torch.profiler``
+self CPU time by group: matmul / attention / norm / activation / copy-cast / other), gageo fp32 and bf16 and,
+for ``large``, the official fp32 forward beside, with the ratios.
+
     python benchmarks/bench_model.py                          # tiny + large at 224 and 518, all prompts
     python benchmarks/bench_model.py --quick                  # skip the large 518 cases
+    python benchmarks/bench_model.py --sizes tiny small       # tiny 112 / 224 and small 224
     python benchmarks/bench_model.py --prompts point mask --only-large-518 --repeats 1
+    python benchmarks/bench_model.py --smoke                  # tiny 112, point, one call: seconds (the tests)
 """
 
 from __future__ import annotations
@@ -26,6 +34,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
 from official import official_dir, official_forward_case  # noqa: E402
+from roofline import achieved, count_flops, print_header, profile_groups, write_profile_table  # noqa: E402
+
+# resolutions measured per size preset: tiny at its CPU default 112 and at 224, small at 224 (DINOv2 ViT-S/14's
+# own training resolution), large at 224 and at the official 518
+CASES = {"tiny": (112, 224), "small": (224,), "base": (224,), "large": (224, 518)}
 
 
 def _inputs(image_size: int, batch: int, prompt: str):
@@ -46,9 +59,8 @@ def _inputs(image_size: int, batch: int, prompt: str):
 
 
 def forward_case(size: str, image_size: int, prompt: str, batch: int = 1, repeats: int = 2,
-                 count_flops: bool = True, precision: str = "fp32") -> dict:
+                 count_flops: bool = True, precision: str = "fp32", profile: bool = False) -> dict:
     import torch
-    from torch.utils.flop_counter import FlopCounterMode
 
     from gageo.models import build_gageo
     from gageo.utils.precision import cast_for_inference, inference_autocast
@@ -58,14 +70,13 @@ def forward_case(size: str, image_size: int, prompt: str, batch: int = 1, repeat
     inputs = _inputs(image_size, batch, prompt)
     with torch.inference_mode(), inference_autocast(precision, "cpu"):
         timing = time_call(lambda: net(inputs), repeats=repeats, warmup=1)
-        flops = None
-        if count_flops:
-            counter = FlopCounterMode(display=False)
-            with counter:
-                net(inputs)
-            flops = counter.get_total_flops()
+        flops = count_flops_of(lambda: net(inputs)) if count_flops else None
+        prof = profile_groups(lambda: net(inputs)) if profile else None
     params = sum(p.numel() for p in net.parameters())
-    return {"latency_s": timing["min_s"], "flops": flops, "params_m": params / 1e6}
+    return {"latency_s": timing["min_s"], "flops": flops, "params_m": params / 1e6, "profile": prof}
+
+
+count_flops_of = count_flops  # forward_case's argument count_flops shadows the helper
 
 
 def bf16_accuracy_case(size: str, image_size: int, prompt: str) -> dict:
@@ -118,58 +129,81 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the large 518 cases")
     parser.add_argument("--only-large-518", action="store_true", help="only the large 518 cases (no scaling)")
+    parser.add_argument("--sizes", nargs="+", default=["tiny", "large"], choices=sorted(CASES),
+                        help="size presets (resolutions per size: CASES)")
     parser.add_argument("--prompts", nargs="+", default=["point", "box", "mask"])
     parser.add_argument("--repeats", type=int, default=2, help="timed calls of large after one warm-up")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--matmul-gflops", type=float, default=None,
-                        help="measured fp32 matmul GFLOP/s (default: measure now)")
+                        help="fp32 matmul GFLOP/s to compare with (default: the roofline header's, measured now)")
+    parser.add_argument("--no-profile", action="store_true", help="skip the where-the-time-goes tables")
+    parser.add_argument("--smoke", action="store_true",
+                        help="tiny 112, point prompt, one timed call, no official, short scaling (seconds)")
     args = parser.parse_args()
 
-    if args.matmul_gflops is None:
-        from bench_matmul import matmul_case
+    roof = print_header(args.threads)
+    peak = args.matmul_gflops or roof["fp32_gflops"]
+    bf16_peak = roof["bf16_gflops"]
+    official = None if args.smoke else official_dir()
 
-        args.matmul_gflops = run_isolated(matmul_case, threads=args.threads)["gflops"]
-    peak = args.matmul_gflops
-    official = official_dir()
-
-    cases = [("tiny", 112), ("tiny", 224), ("large", 224)] + ([] if args.quick else [("large", 518)])
+    cases = [(size, res) for size in args.sizes for res in CASES[size]
+             if not (args.quick and (size, res) == ("large", 518))]
     if args.only_large_518:
         cases = [("large", 518)]
+    if args.smoke:
+        cases, args.prompts = [("tiny", 112)], args.prompts[:1]
     rows = []
+    profiles: dict[tuple[str, int], dict] = {}
     for size, res in cases:
-        repeats = args.repeats if size == "large" else 5
+        repeats = 1 if args.smoke else (args.repeats if size == "large" else 5)
         for prompt in args.prompts:
+            profile = not args.no_profile and prompt == args.prompts[0]
             r = run_isolated(forward_case, threads=args.threads, size=size, image_size=res, prompt=prompt,
-                             repeats=repeats)
+                             repeats=repeats, profile=profile)
             row = {"size": size, "res": res, "prompt": prompt, **r}
-            if r.get("flops"):
-                row["gflop"] = r["flops"] / 1e9
-                row["achieved_gflops"] = row["gflop"] / r["latency_s"]
-                row["frac_of_matmul"] = row["achieved_gflops"] / peak
+            got = achieved(r.get("flops"), r.get("latency_s"), peak)
+            if got:
+                row.update(gflop=got["gflop"], achieved_gflops=got["achieved_gflops"], frac_of_matmul=got["frac_of_peak"])
             b = run_isolated(forward_case, threads=args.threads, size=size, image_size=res, prompt=prompt,
-                             repeats=repeats, count_flops=False, precision="bf16")
+                             repeats=repeats, count_flops=False, precision="bf16", profile=profile)
             row["bf16_s"], row["bf16_rss_mb"] = b.get("latency_s"), b.get("peak_rss_mb")
+            got = achieved(r.get("flops"), b.get("latency_s"), bf16_peak)
+            if got:
+                row["bf16_frac_of_bf16_matmul"] = got["frac_of_peak"]
+            off: dict = {}
             if size == "large" and official is not None:
                 off = run_isolated(official_forward_case, threads=args.threads, path=str(official),
-                                   image_size=res, prompt=prompt, repeats=repeats)
+                                   image_size=res, prompt=prompt, repeats=repeats, profile=profile)
                 row["official_s"], row["official_rss_mb"] = off.get("latency_s"), off.get("peak_rss_mb")
+                got = achieved(off.get("flops"), off.get("latency_s"), peak)
+                if got:
+                    row["official_gflop"], row["official_frac_of_matmul"] = got["gflop"], got["frac_of_peak"]
+                    if row.get("gflop"):
+                        row["gflop_vs_official"] = row["gflop"] / got["gflop"]
                 if off.get("latency_s") and r.get("latency_s"):
                     row["fp32_vs_official"] = r["latency_s"] / off["latency_s"]
                     row["rss_vs_official"] = r["peak_rss_mb"] / off["peak_rss_mb"]
                     if b.get("latency_s"):
                         row["bf16_speedup_vs_official_fp32"] = off["latency_s"] / b["latency_s"]
-                row["error"] = r.get("error") or b.get("error") or off.get("error")
-            else:
-                row["error"] = r.get("error") or b.get("error")
+            row["error"] = r.get("error") or b.get("error") or off.get("error")
+            if profile:
+                profiles[(size, res)] = {"gageo_fp32": r.get("profile"), "gageo_bf16": b.get("profile"),
+                                         "official_fp32": off.get("profile")}
             rows.append(row)
     write_table("model_forward", rows,
                 ["size", "res", "prompt", "params_m", "latency_s", "official_s", "fp32_vs_official", "bf16_s",
                  "bf16_speedup_vs_official_fp32", "peak_rss_mb", "official_rss_mb", "rss_vs_official",
-                 "bf16_rss_mb", "gflop", "achieved_gflops", "frac_of_matmul", "error"],
+                 "bf16_rss_mb", "gflop", "official_gflop", "gflop_vs_official", "achieved_gflops", "frac_of_matmul",
+                 "official_frac_of_matmul", "bf16_frac_of_bf16_matmul", "error"],
                 f"GAGeo forward, batch 1, {args.threads} threads ({machine_note()}); latency_s = gageo fp32, "
                 f"official_s = official fp32 in the same run"
-                + ("" if official else " (official release not found: gageo only)")
-                + f"; fp32 matmul peak {peak:.1f} GFLOP/s")
+                + ("" if official else " (official release not found or --smoke: gageo only)")
+                + f"; fp32 matmul peak {peak:.1f} GFLOP/s, bf16 {bf16_peak:.1f} GFLOP/s (frac_of_matmul: fp32 "
+                "against the fp32 peak; bf16_frac_of_bf16_matmul: bf16 against the bf16 peak)")
+    for (size, res), prof in profiles.items():
+        write_profile_table(f"model_profile_{size}_{res}", prof,
+                            f"Where the forward's time goes, {size} {res}, {args.prompts[0]} prompt",
+                            ratio_to=[("gageo_fp32", "official_fp32"), ("gageo_bf16", "gageo_fp32")])
     if ("large", 518) in cases:
         acc_rows = []
         for prompt in args.prompts:
@@ -182,22 +216,24 @@ def main() -> None:
         return
 
     scale_rows = []
-    for res in (112, 224, 336):
+    reps = 1 if args.smoke else 5
+    for res in (112,) if args.smoke else (112, 224, 336):
         r = run_isolated(forward_case, threads=args.threads, size="tiny", image_size=res, prompt="point",
-                         repeats=5, count_flops=False)
+                         repeats=reps, count_flops=False)
         scale_rows.append({"case": f"tiny res {res}", "tokens_per_view": (res // 14) ** 2, **r})
-    for batch in (1, 4, 16):
+    for batch in (1, 2) if args.smoke else (1, 4, 16):
         r = run_isolated(forward_case, threads=args.threads, size="tiny", image_size=112, prompt="point",
-                         batch=batch, repeats=5, count_flops=False)
+                         batch=batch, repeats=reps, count_flops=False)
         r["per_pair_s"] = r.get("latency_s", float("nan")) / batch
         scale_rows.append({"case": f"tiny batch {batch}", "tokens_per_view": 64, **r})
     write_table("model_scaling", scale_rows, ["case", "tokens_per_view", "latency_s", "per_pair_s", "peak_rss_mb",
                                               "error"], "Forward-time scaling with resolution and batch size")
 
     mp_rows = []
-    for size, res in [("tiny", 112)] + ([("large", 224)]):
+    mp_cases = [("tiny", 112)] if args.smoke else [("tiny", 112)] + [(s, 224) for s in args.sizes if s != "tiny"]
+    for size, res in mp_cases:
         r = run_isolated(multi_prompt_case, threads=args.threads, size=size, image_size=res,
-                         repeats=3 if size == "tiny" else 1)
+                         repeats=1 if args.smoke or size == "large" else 3)
         mp_rows.append({"case": f"{size} {res}", **r})
     write_table("multi_prompt", mp_rows, ["case", "independent_s", "reused_s", "ratio", "peak_rss_mb", "error"],
                 "Three prompt types on one pair: encoder features reused vs three forwards")

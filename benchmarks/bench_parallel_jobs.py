@@ -26,6 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import _child, machine_note, write_table  # noqa: E402
+from roofline import print_header  # noqa: E402
 
 
 def timed_steps(steps: int, batch: int, warmup: int = 3) -> dict:
@@ -77,6 +78,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args(argv)
+    print_header(args.threads)
     share = max(args.threads // args.jobs, 1)
     cases = {f"1 job x {args.threads} threads": (1, args.threads),
              f"{args.jobs} jobs x {share} thread{'s' if share > 1 else ''}": (args.jobs, share)}

@@ -7,9 +7,13 @@ gageo runs with and without activation checkpointing (``activation_checkpointing
 decoder blocks in the backward pass). Each case runs in its own process: time is the minimum of
 ``--steps`` steps after one warm-up step; memory is the process's peak RSS (weights, AdamW state and
 activations together). The official column needs the release (``GAGEO_OFFICIAL_DIR`` or
-``../shared/official``); without it only gageo's rows are printed.
+``../shared/official``); without it only gageo's rows are printed. The roofline header (``roofline.py``)
+comes first; each row gives the step's FLOPs (forward + backward, ``FlopCounterMode``) and the achieved
+fraction of the fp32 matmul peak measured in the same run, and a profile table (op groups by self CPU time
+of one more step) puts gageo's step beside the official one, with the ratios.
 
     python benchmarks/bench_train_large.py              # ~8 min on a 2-core CPU, ~15 GB peak
+    python benchmarks/bench_train_large.py --smoke      # the same code path at size=tiny, 112 px, no official
 """
 
 from __future__ import annotations
@@ -22,17 +26,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
 from official import official_dir, official_train_step_case  # noqa: E402
+from roofline import achieved, count_flops, print_header, profile_groups, write_profile_table  # noqa: E402
 
 
 def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
-                          activation_checkpointing: bool = False) -> dict:
+                          activation_checkpointing: bool = False, size: str = "large",
+                          profile: bool = False) -> dict:
     import hydra
     import torch
 
     from gageo.config import compose_config
 
     # the paper-scale network and criterion, built from the same config as `scale=paper` at 224 px
-    cfg = compose_config("train", ["scale=paper", f"data.image_size={image_size}",
+    # (`size=tiny` for the smoke run: the same code path on a small network)
+    cfg = compose_config("train", ["scale=paper", f"size={size}", f"data.image_size={image_size}",
                                    f"model.net.activation_checkpointing={str(activation_checkpointing).lower()}"])
     torch.manual_seed(0)
     net = hydra.utils.instantiate(cfg.model.net, _convert_="partial").train()
@@ -62,35 +69,64 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
         opt.step()
 
     timing = time_call(step, repeats=steps, warmup=1)
+    flops = count_flops(step)
+    prof = profile_groups(step) if profile else None
     trainable = sum(p.numel() for p in net.parameters() if p.requires_grad)
-    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6}
+    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--image-size", type=int, default=224)
+    parser.add_argument("--image-size", type=int, default=None, help="default 224 (--smoke: 112)")
     parser.add_argument("--steps", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--size", default="large", help="gageo size preset (the official code builds only large)")
+    parser.add_argument("--no-profile", action="store_true", help="skip the where-the-time-goes table")
+    parser.add_argument("--no-checkpointing-row", action="store_true", help="skip the activation-checkpointing row")
+    parser.add_argument("--smoke", action="store_true",
+                        help="size tiny at 112 px, one step, no official, no checkpointing row (seconds)")
     args = parser.parse_args()
-    official = official_dir()
+    if args.smoke:
+        args.size, args.steps, args.no_checkpointing_row = "tiny", 1, True
+    args.image_size = args.image_size or (112 if args.smoke else 224)
+    roof = print_header(args.threads)
+    peak = roof["fp32_gflops"]
+    official = official_dir() if args.size == "large" and not args.smoke else None
+    profile = not args.no_profile
     rows = []
+    profiles: dict[str, dict | None] = {}
     off = None
     if official is not None:
         off = run_isolated(official_train_step_case, threads=args.threads, timeout_s=3600, path=str(official),
-                           image_size=args.image_size, steps=args.steps)
-        rows.append({"case": "official", **off})
-    for ckpt in (False, True):
+                           image_size=args.image_size, steps=args.steps, profile=profile)
+        got = achieved(off.get("flops"), off.get("step_s"), peak)
+        rows.append({"case": "official", **off, "gflop_per_step": got.get("gflop"),
+                     "frac_of_matmul": got.get("frac_of_peak")})
+        profiles["official"] = off.get("profile")
+    for ckpt in (False,) if args.no_checkpointing_row else (False, True):
         r = run_isolated(gageo_train_step_case, threads=args.threads, timeout_s=3600, image_size=args.image_size,
-                         steps=args.steps, activation_checkpointing=ckpt)
-        row = {"case": f"gageo{' + activation checkpointing' if ckpt else ''}", **r}
+                         steps=args.steps, activation_checkpointing=ckpt, size=args.size, profile=profile and not ckpt)
+        got = achieved(r.get("flops"), r.get("step_s"), peak)
+        row = {"case": f"gageo{' + activation checkpointing' if ckpt else ''}", **r,
+               "gflop_per_step": got.get("gflop"), "frac_of_matmul": got.get("frac_of_peak")}
         if off and "step_s" in off and "step_s" in r:
             row["time_vs_official"] = r["step_s"] / off["step_s"]
             row["memory_vs_official"] = r["peak_rss_mb"] / off["peak_rss_mb"]
+            if off.get("flops") and r.get("flops"):
+                row["gflop_vs_official"] = r["flops"] / off["flops"]
+        if not ckpt:
+            profiles["gageo"] = r.get("profile")
         rows.append(row)
     write_table("train_step_large", rows,
-                ["case", "trainable_m", "step_s", "peak_rss_mb", "time_vs_official", "memory_vs_official", "error"],
-                f"large training step, {args.image_size}², batch 1, fp32, {args.threads} threads, paper split "
-                f"({machine_note()})" + ("" if official else "; official release not found"))
+                ["case", "trainable_m", "step_s", "peak_rss_mb", "time_vs_official", "memory_vs_official",
+                 "gflop_per_step", "gflop_vs_official", "frac_of_matmul", "error"],
+                f"{args.size} training step, {args.image_size}², batch 1, fp32, {args.threads} threads, paper split "
+                f"({machine_note()}; fp32 matmul peak {peak:.1f} GFLOP/s)"
+                + ("" if official else "; official release not found, or not a large / --smoke run"))
+    if profile:
+        write_profile_table("train_step_large_profile", profiles,
+                            f"Where the training step's time goes, {args.size} {args.image_size}²",
+                            ratio_to=[("gageo", "official")])
 
 
 if __name__ == "__main__":

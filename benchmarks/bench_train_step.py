@@ -9,7 +9,10 @@ step so that a busy machine slows both alike; pairs/s of each and the ratio. The
 rows run the real ``GAGeoLitModule.training_step`` inside ``Trainer.fit`` (gradient clipping at 1.0, the
 non-finite guard, logging, the per-step prompt draw and seeding, an in-memory loader), before / after the
 same way. ``--bf16`` adds the step under ``torch.autocast("cpu", dtype=torch.bfloat16)`` and ``--batches``
-other batch sizes (per-pair throughput). ``profile_train_step.py`` says where the time goes.
+other batch sizes (per-pair throughput). The roofline header (``roofline.py``) comes first; each row gives
+the step's FLOPs (forward + backward, ``FlopCounterMode``) and the achieved fraction of the matmul peak of its
+precision measured in the same run, and a short profile table (op groups by self CPU time, one block of
+steps per variant) says where the time goes; ``profile_train_step.py`` has the long version.
 
     python benchmarks/bench_train_step.py [--steps 6] [--rounds 3] [--batches 8,16,32] [--bf16] [--no-lightning]
 """
@@ -26,6 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, write_table  # noqa: E402
+from roofline import achieved, count_flops, peak_for, print_header, profile_groups, write_profile_table  # noqa: E402
 
 PROMPTS = ("point", "box", "mask")
 
@@ -121,7 +125,13 @@ def _alternate(steps: Mapping[str, object], n: int, rounds: int, warmup: int = 3
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-def plain_case(batch: int = 8, steps: int = 6, rounds: int = 3, bf16: bool = False) -> dict:
+def _cycling(fn):
+    """``fn(i)`` with i = 0, 1, 2, ... on successive calls (the prompt type turns as in the timing)."""
+    counter = iter(range(1 << 30))
+    return lambda: fn(next(counter))
+
+
+def plain_case(batch: int = 8, steps: int = 6, rounds: int = 3, bf16: bool = False, profile: bool = True) -> dict:
     import torch
 
     from gageo.models import build_gageo
@@ -134,6 +144,11 @@ def plain_case(batch: int = 8, steps: int = 6, rounds: int = 3, bf16: bool = Fal
     t = _alternate(fns, steps, rounds)
     out = {f"{k}_step_s": v for k, v in t.items()}
     out.update({f"{k}_pairs_s": batch / v for k, v in t.items()})
+    # after the timing, so neither disturbs it: FLOPs of one point-prompt step (forward + backward), and the
+    # profile of a few steps over the three prompts
+    out.update({f"{k}_flops": count_flops(lambda fn=fn: fn(0)) for k, fn in fns.items()})
+    if profile:
+        out["profile"] = {k: profile_groups(_cycling(fn)) for k, fn in fns.items()}
     return out
 
 
@@ -516,8 +531,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--bf16", action="store_true", help="also the after-step under CPU bf16 autocast")
     parser.add_argument("--no-lightning", action="store_true", help="skip the Trainer.fit rows")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--no-profile", action="store_true", help="skip the where-the-time-goes table")
     args = parser.parse_args(argv)
+    print_header(args.threads)
     rows = []
+    profiles: dict[str, dict] = {}
 
     def add(case: str, r: dict, variants=("before", "after", "after_bf16")) -> None:
         if "error" in r:
@@ -526,20 +544,29 @@ def main(argv: Sequence[str] | None = None) -> None:
         base = r.get("before_pairs_s")
         for v in variants:
             if f"{v}_pairs_s" in r:
+                got = achieved(r.get(f"{v}_flops"), r[f"{v}_step_s"],
+                               peak_for("bf16" if v.endswith("bf16") else "fp32", args.threads))
                 rows.append({"case": case, "step": v, "step_s": r[f"{v}_step_s"], "pairs_per_s": r[f"{v}_pairs_s"],
                              "ratio": r[f"{v}_pairs_s"] / base if base else None,
-                             "peak_rss_mb": r.get("peak_rss_mb")})
+                             "peak_rss_mb": r.get("peak_rss_mb"), "gflop_per_step": got.get("gflop"),
+                             "achieved_gflops": got.get("achieved_gflops"), "frac_of_peak": got.get("frac_of_peak")})
+        if r.get("profile"):
+            profiles[case] = r["profile"]
 
     for batch in [int(b) for b in args.batches.split(",")]:
         r = run_isolated(plain_case, threads=args.threads, batch=batch, steps=args.steps, rounds=args.rounds,
-                         bf16=args.bf16)
+                         bf16=args.bf16, profile=not args.no_profile)
         add(f"plain step, tiny 112, batch {batch}", r)
     if not args.no_lightning:
         r = run_isolated(lightning_case, threads=args.threads, batch=8)
         add("lightning training_step, tiny 112, batch 8", r)
-    write_table("train_step", rows, ["case", "step", "step_s", "pairs_per_s", "ratio", "peak_rss_mb", "error"],
+    write_table("train_step", rows, ["case", "step", "step_s", "pairs_per_s", "ratio", "peak_rss_mb", "gflop_per_step",
+                                     "achieved_gflops", "frac_of_peak", "error"],
                 f"Tiny GAGeo training step, before / after issue 17, same run ({machine_note()}, "
-                f"{args.threads} threads)")
+                f"{args.threads} threads; frac_of_peak: against the matmul peak of the step's precision)")
+    for i, (case, prof) in enumerate(profiles.items()):
+        write_profile_table(f"train_step_profile{'' if i == 0 else f'_{i}'}", prof, f"Where the step's time goes, {case}",
+                            ratio_to=[("after", "before"), ("after_bf16", "after")])
 
 
 if __name__ == "__main__":

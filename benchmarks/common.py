@@ -94,8 +94,8 @@ def write_table(name: str, rows: list[dict], columns: list[str], title: str) -> 
 
 
 def machine_note() -> str:
-    import platform
-
+    """``<CPU model>, <n> cores, torch <version>`` for table titles (``roofline.print_header`` says more)."""
     import torch
+    from roofline import cpu_model
 
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    return f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"

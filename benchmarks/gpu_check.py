@@ -4,6 +4,9 @@ reporting latency and peak GPU memory, plus one bf16 training step at batch 1 wi
 activation checkpointing. Takes a few minutes on one H100 / H200.
 
     python benchmarks/gpu_check.py                # writes outputs/benchmarks/gpu_check.{md,csv}
+
+The roofline header (``roofline.py``: the host CPU) comes first. Without a CUDA device it says so and
+exits 0 (nothing to measure is not a failure: the tests run it that way).
 """
 
 from __future__ import annotations
@@ -15,6 +18,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import write_table  # noqa: E402
+from roofline import print_header  # noqa: E402
+
+NO_GPU = "no CUDA device on this machine: gpu_check.py measured nothing (it needs an H100 / H200 class GPU)"
 
 
 def _inputs(batch: int, s: int, prompt: str, device):
@@ -38,8 +44,10 @@ def main() -> None:
 
     from gageo.models import build_gageo
 
+    print_header(torch.get_num_threads())
     if not torch.cuda.is_available():
-        sys.exit("gpu_check.py needs a CUDA device")
+        print(NO_GPU, flush=True)
+        return
     device = torch.device("cuda")
     torch.backends.cuda.matmul.allow_tf32 = True
     s = 518

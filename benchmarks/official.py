@@ -93,11 +93,14 @@ def _build(path: str, image_size: int):
 
 
 def official_forward_case(path: str, image_size: int, prompt: str, batch: int = 1, repeats: int = 2,
-                          precision: str = "fp32") -> dict:
-    """Official forward, inference mode, random weights: min wall time over ``repeats`` after one warm-up."""
+                          precision: str = "fp32", count_flops: bool = True, profile: bool = False) -> dict:
+    """Official forward, inference mode, random weights: min wall time over ``repeats`` after one warm-up;
+    with ``count_flops`` the FLOPs of one more call, with ``profile`` its time by op group (``roofline``)."""
     import contextlib
 
     import torch
+    from roofline import count_flops as flops_of
+    from roofline import profile_groups
 
     net = _build(path, image_size).eval()
     g = torch.Generator().manual_seed(0)
@@ -105,15 +108,24 @@ def official_forward_case(path: str, image_size: int, prompt: str, batch: int = 
     sat = torch.rand(batch, 3, image_size, image_size, generator=g)
     kwargs = _official_prompt(prompt, batch, image_size)
     ctx = (torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext())
+
+    def call():
+        return net(front_view=front, satellite_view=sat, **kwargs)
+
     with torch.inference_mode(), ctx:
-        timing = time_call(lambda: net(front_view=front, satellite_view=sat, **kwargs), repeats=repeats, warmup=1)
-    return {"latency_s": timing["min_s"], "params_m": sum(p.numel() for p in net.parameters()) / 1e6}
+        timing = time_call(call, repeats=repeats, warmup=1)
+        flops = flops_of(call) if count_flops else None
+        prof = profile_groups(call) if profile else None
+    return {"latency_s": timing["min_s"], "params_m": sum(p.numel() for p in net.parameters()) / 1e6,
+            "flops": flops, "profile": prof}
 
 
-def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, steps: int = 2) -> dict:
+def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, steps: int = 2,
+                             count_flops: bool = True, profile: bool = False) -> dict:
     """Official forward + DETRCriterion + backward + AdamW step with the release's frozen / trainable split
     (DINOv2 encoder and SAM prompt encoder frozen, mask down-scaling convs frozen, decoder and heads trained;
-    three learning-rate groups), point prompt. Min wall time over ``steps`` after one warm-up step."""
+    three learning-rate groups), point prompt. Min wall time over ``steps`` after one warm-up step; FLOPs and
+    the profile (``roofline``) of one more step each."""
     import torch
 
     net = _build(path, image_size).train()
@@ -151,6 +163,11 @@ def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, s
         loss.backward()
         opt.step()
 
+    from roofline import count_flops as flops_of
+    from roofline import profile_groups
+
     timing = time_call(step, repeats=steps, warmup=1)
+    flops = flops_of(step) if count_flops else None
+    prof = profile_groups(step) if profile else None
     trainable = sum(p.numel() for p in net.parameters() if p.requires_grad)
-    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6}
+    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof}

@@ -350,6 +350,9 @@ def main() -> None:
     parser.add_argument("--no-ops", action="store_true", help="skip the operator tables")
     args = parser.parse_args()
     import torch
+    from roofline import print_header
+
+    print_header(args.threads)
 
     from gageo.models import build_gageo
 
