@@ -19,6 +19,9 @@ The files were just written, so the OS page cache is warm: on a network filesyst
 its latency (the warm-cache rows only ``stat`` each file). Example:
 
     python benchmarks/bench_data_setup.py --records 2000
+    python benchmarks/bench_data_setup.py --smoke          # 8 records, three cases (seconds; the tests)
+
+The roofline header (``roofline.py``: CPU, flags, torch, matmul peak) comes first.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_note, run_isolated, write_table  # noqa: E402
+from roofline import print_header  # noqa: E402
 
 QUERY, RAW, CROP = 518, 1280, 518
 CITIES = ("London", "Moscow", "Newyork", "Paris", "Tokyo")
@@ -146,7 +150,7 @@ def construct(root: str, mode: str, cache: bool, check_threads: int | None, clea
         for split in ("train", "val"):
             t0 = time.perf_counter()
             ds = CMALocDataset(
-                root, split=split, image_size=QUERY, style="crossview", crop_size=CROP, raw_satellite_size=RAW,
+                root, split=split, image_size=QUERY, style="official_train", crop_size=CROP, raw_satellite_size=RAW,
                 image_check=mode, image_check_cache=cache, image_check_threads=check_threads,
             )
             seconds = time.perf_counter() - t0
@@ -178,7 +182,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="image-check threads (default: the dataset's)")
     parser.add_argument("--root", type=Path, default=None, help="data folder (default: a temporary folder)")
     parser.add_argument("--repeats", type=int, default=1, help="builds per case; the fastest is reported")
+    parser.add_argument("--smoke", action="store_true", help="8 records per split, three cases (seconds)")
     args = parser.parse_args()
+    print_header(1)
+    cases = CASES
+    if args.smoke:
+        args.records = 8
+        cases = [c for c in CASES if c[0] in ("none (records only)", "header, cache cold", "header, cache warm")]
 
     temporary = None
     if args.root is None:
@@ -195,14 +205,14 @@ def main() -> None:
 
     threads = args.threads or default_threads()
     rows = []
-    for name, mode, cache, clear, legacy_rle in CASES:
+    for name, mode, cache, clear, legacy_rle in cases:
         result = run_isolated(
             construct, threads=1, timeout_s=1800, root=str(root), mode=mode, cache=cache,
             check_threads=1 if legacy_rle else threads,  # the old check ran serially
             clear=clear, legacy_rle=legacy_rle, repeats=args.repeats,
         )
         if "error" in result:
-            rows.append({"case": name, "split": "-", "note": result["error"]})
+            rows.append({"case": name, "split": "-", "error": result["error"]})
             continue
         for split in ("train", "val"):
             r = result[split]
@@ -217,7 +227,8 @@ def main() -> None:
         row.setdefault("note", note.get(row["split"], ""))
     write_table(
         "data_setup", rows,
-        ["case", "split", "records", "opened", "from_cache", "seconds", "image_check_s", "s_per_10k_records", "note"],
+        ["case", "split", "records", "opened", "from_cache", "seconds", "image_check_s", "s_per_10k_records", "note",
+         "error"],
         f"CMA-Loc set-up, {args.records} records per split, {args.format.upper()}, {threads} check threads, "
         f"best of {args.repeats} "
         f"({machine_note()})",

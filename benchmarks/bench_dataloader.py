@@ -6,6 +6,9 @@ once into ``--root``, reused by fingerprint), else a CMA-Loc-format folder writt
 satellite). Prints one row per (loader, workers); compare with the training step rate. Example:
 
     python benchmarks/bench_dataloader.py --image-size 112 --batch-size 8 --workers 0 2 --batches 30
+    python benchmarks/bench_dataloader.py --smoke   # a small fixture folder, 0 workers, 2 batches (the tests)
+
+The roofline header (``roofline.py``) comes first; the rows also go to ``outputs/benchmarks/dataloader.{md,csv}``.
 """
 
 from __future__ import annotations
@@ -18,8 +21,13 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-def build_folder(root: Path, use_synthcity: bool, image_size: int) -> tuple[Path, str]:
+from common import machine_note, write_table  # noqa: E402
+from roofline import print_header  # noqa: E402
+
+
+def build_folder(root: Path, use_synthcity: bool, image_size: int, smoke: bool = False) -> tuple[Path, str]:
     if use_synthcity:
         try:
             from gageo.synthcity import ensure_dataset
@@ -35,7 +43,8 @@ def build_folder(root: Path, use_synthcity: bool, image_size: int) -> tuple[Path
     if not (folder / "json" / "train_all.json").is_file():
         write_cmaloc_folder(
             folder,
-            records_per_split={"train": 160, "val": 32, "test": 32, "unseen_test": 16},
+            records_per_split=({"train": 8, "val": 4, "test": 4, "unseen_test": 2} if smoke else
+                               {"train": 160, "val": 32, "test": 32, "unseen_test": 16}),
             crop_size=image_size,
             raw_size=round(image_size * 1280 / 518),
             query_sizes=((image_size, image_size),),
@@ -68,8 +77,12 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--style", default="official_test", choices=["official_test", "official_train"])
     parser.add_argument("--no-synthcity", action="store_true", help="use the fixture writer even if SynthCity exists")
+    parser.add_argument("--smoke", action="store_true", help="small fixture folder, 0 workers, 2 batches of 2")
     args = parser.parse_args()
+    if args.smoke:
+        args.no_synthcity, args.workers, args.batches, args.batch_size = True, [0], 2, 2
     torch.set_num_threads(1)
+    print_header(1)
 
     from gageo.data.datamodule import GeoLocDataModule
 
@@ -77,10 +90,11 @@ def main() -> None:
     if args.root is None:
         temporary = tempfile.TemporaryDirectory(prefix="gageo_bench_dl_")
         args.root = Path(temporary.name)
-    folder, source = build_folder(args.root, not args.no_synthcity, args.image_size)
+    folder, source = build_folder(args.root, not args.no_synthcity, args.image_size, args.smoke)
     print(f"# data: {source} at {folder}; S={args.image_size}, batch={args.batch_size}, style={args.style}, "
           f"torch threads=1")
     print(f"{'loader':<12} {'workers':>7} {'samples':>8} {'samples/s':>10} {'ms/batch':>9}")
+    rows = []
     for workers in args.workers:
         dm = GeoLocDataModule(
             folder, image_size=args.image_size, batch_size=args.batch_size, num_workers=workers, style=args.style,
@@ -92,7 +106,11 @@ def main() -> None:
         for name, loader in (("train", dm.train_dataloader()), ("val/" + dm.val_loader_names[0], dm.val_dataloader()[0])):
             rate, count = measure(loader, args.batches)
             print(f"{name:<12} {workers:>7} {count:>8} {rate:>10.1f} {1000 * args.batch_size / rate:>9.1f}")
+            rows.append({"case": name, "workers": workers, "samples": count, "samples_per_s": rate,
+                         "ms_per_batch": 1000 * args.batch_size / rate, "setup_s": setup_s})
         print(f"# set-up (validation of {len(dm.train_dataset)} train records + val): {setup_s:.2f} s")
+    write_table("dataloader", rows, ["case", "workers", "samples", "samples_per_s", "ms_per_batch", "setup_s"],
+                f"Data loader alone, {source}, S={args.image_size}, batch {args.batch_size} ({machine_note()})")
     if temporary is not None:
         temporary.cleanup()
 

@@ -9,6 +9,9 @@ Prints (and writes under ``outputs/benchmarks/``) wall time, CPU time, pairs and
 
     python benchmarks/bench_synthcity.py            # everything (the default dataset takes ~1-3 min)
     python benchmarks/bench_synthcity.py --quick    # skip the full default dataset
+    python benchmarks/bench_synthcity.py --smoke    # one small city, renders at 112 once (seconds; the tests)
+
+The roofline header (``roofline.py``) comes first.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, time_call, write_table  # noqa: E402
+from roofline import print_header  # noqa: E402
 
 
 def _cpu_seconds() -> float:
@@ -47,7 +51,7 @@ def generation_case(name: str, settings) -> dict:
             "note": " ".join(f"{k}={v}" for k, v in stats["pairs"].items() if v)}
 
 
-def render_cases(size: int) -> list[dict]:
+def render_cases(size: int, repeats: int = 5) -> list[dict]:
     import numpy as np
 
     from gageo.synthcity import SynthCitySettings
@@ -64,9 +68,10 @@ def render_cases(size: int) -> list[dict]:
     city = ctx.city
     rows = [{"case": f"city build + satellite render {ctx.sat_cam.size}px", "size": size, "seconds": t_city}]
     for label, cam in (("ground view", g_cam), ("drone view", d_cam)):
-        t = time_call(lambda cam=cam: render_pinhole(cam, city.mesh, city.ground, city.light), repeats=5)["median_s"]
+        t = time_call(lambda cam=cam: render_pinhole(cam, city.mesh, city.ground, city.light), repeats=repeats)["median_s"]
         rows.append({"case": label, "size": size, "seconds": t, "views_per_s": 1 / t})
-    t = time_call(lambda: render_satellite(ctx.sat_cam, city.mesh, city.ground.rgb, city.light), repeats=3)
+    t = time_call(lambda: render_satellite(ctx.sat_cam, city.mesh, city.ground.rgb, city.light),
+                  repeats=max(1, min(3, repeats)))
     rows.append({"case": f"satellite render {ctx.sat_cam.size}px", "size": size, "seconds": t["median_s"]})
     return rows
 
@@ -76,8 +81,19 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="skip the full default dataset")
+    parser.add_argument("--smoke", action="store_true", help="one city of 4 + 4 pairs, renders at 112 once")
     args = parser.parse_args()
+    print_header(1)
     rows = []
+    if args.smoke:
+        rows.append(generation_case("smoke, 1 city, 1 process", SynthCitySettings(
+            cities=1, unseen_cities=0, ground_pairs_per_city=4, drone_pairs_per_city=4, workers=1)))
+        write_table("synthcity_generation", rows, ["case", "size", "pairs", "wall_s", "cpu_s", "pairs_per_s",
+                                                   "pairs_per_cpu_s", "disk_mb", "note"],
+                    f"SynthCity generation ({machine_note()})")
+        write_table("synthcity_render", render_cases(112, repeats=1), ["case", "size", "seconds", "views_per_s"],
+                    f"SynthCity single renders, one process ({machine_note()})")
+        return
     if not args.quick:
         rows.append(generation_case("default laptop dataset", SynthCitySettings()))
     rows.append(generation_case("laptop, 1 city, 1 process", SynthCitySettings(
