@@ -15,7 +15,9 @@ minutes and ~10 GB) the GAGeo forward (batch 1, point prompt, random weights see
 
 Each runtime runs in a fresh process (``common.run_isolated``), so its peak RSS is its own: the ONNX Runtime
 process loads only the ``.onnx`` file (plus torch, for the inputs and the comparison). Time: the median of
-``--repeats`` calls after the warm-up. Differences from eager fp32 on the same fixed inputs: ``box_l1_px``
+``--repeats`` calls after the warm-up, the runtimes **taking turns** call by call in one more process (all of
+them prepared there), so that other jobs on the machine slow each alike (``alone_median_s``: the median in
+the runtime's own process; large is timed only that way, see ``ALONE_ONLY``). Differences from eager fp32 on the same fixed inputs: ``box_l1_px``
 (sum over the 4 box coordinates of |delta|, in pixels of the input), ``mask_iou`` (IoU of the thresholded
 mask with fp32's), ``position_px`` (camera position distance, pixels) and ``rotation_deg`` (geodesic angle
 between the rotation matrices). Then the fastest runtime within the bounds below is printed, per call and
@@ -57,6 +59,8 @@ NATIVE = {"tiny": 112, "small": 224, "large": 518}  # small: DINOv2 ViT-S/14's o
 RUNTIMES = ("eager_fp32", "eager_bf16", "compile", "onnxruntime", "int8_dynamic")
 PROMPT = "point"
 REPEATS = {"tiny": 20, "small": 10, "base": 5, "large": 3}
+# sizes timed only in their own processes: all runtimes of large in one process would need ~5 x 4 GB
+ALONE_ONLY = ("large",)
 # Linear layers left in fp32 by int8_dynamic: the network reads their ``.weight`` tensor itself (its dtype, to
 # cast inputs), which a dynamically quantized Linear no longer has (``weight`` is a method there)
 INT8_KEEP_FP32 = ("backbone.final_proj", "fc_rot")
@@ -101,9 +105,8 @@ def export_case(size: str, image_size: int, path: str) -> dict:
     return {"export_s": time.perf_counter() - t0, "onnx_mb": Path(path).stat().st_size / 2**20}
 
 
-def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_path: str | None = None,
-                 flops: bool = False) -> dict:
-    """One runtime: preparation time, first call, median / min of ``repeats`` calls, the outputs."""
+def _prepare(runtime: str, size: str, image_size: int, onnx_path: str | None):
+    """(call, context manager factory, prepare_s, inputs) of one runtime on the seeded network."""
     import contextlib
     import copy
     import time
@@ -116,7 +119,7 @@ def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_pa
     net = _net(size, image_size)
     wrapper = ExportedGAGeo(net, PROMPT).eval()
     inputs = wrapper.example_inputs(batch=1, seed=0)
-    ctx: contextlib.AbstractContextManager = contextlib.nullcontext()
+    ctx = contextlib.nullcontext
     t0 = time.perf_counter()
     if runtime == "eager_fp32":
         call = lambda: wrapper(*inputs)  # noqa: E731
@@ -124,7 +127,10 @@ def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_pa
         from gageo.utils.precision import cast_for_inference, inference_autocast
 
         cast_for_inference(net, "bf16")
-        ctx = inference_autocast("bf16", "cpu")
+
+        def ctx():
+            return inference_autocast("bf16", "cpu")
+
         call = lambda: wrapper(*inputs)  # noqa: E731
     elif runtime == "compile":
         compiled = torch.compile(wrapper)
@@ -144,7 +150,7 @@ def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_pa
         import numpy as np
         import onnxruntime as ort
 
-        from gageo.export import ONNX_OUTPUT_NAMES, finish_rotation, run_onnx
+        from gageo.export import ONNX_OUTPUT_NAMES, finish_rotation
 
         if onnx_path is None:
             raise ValueError("onnxruntime needs the exported file")
@@ -161,8 +167,21 @@ def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_pa
             return out
     else:
         raise ValueError(f"unknown runtime {runtime!r}; choose from {RUNTIMES}")
-    prepare_s = time.perf_counter() - t0
-    with torch.inference_mode(), ctx:
+    return call, ctx, time.perf_counter() - t0, inputs
+
+
+def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_path: str | None = None,
+                 flops: bool = False) -> dict:
+    """One runtime alone in its process: preparation time, first call, median / min of ``repeats`` calls
+    (``alone_*``), the outputs of the first call."""
+    import time
+
+    import torch
+
+    from gageo.export import run_onnx
+
+    call, ctx, prepare_s, inputs = _prepare(runtime, size, image_size, onnx_path)
+    with torch.inference_mode(), ctx():
         t0 = time.perf_counter()
         first = call()
         first_s = time.perf_counter() - t0
@@ -172,8 +191,33 @@ def runtime_case(runtime: str, size: str, image_size: int, repeats: int, onnx_pa
         first = run_onnx(onnx_path, *inputs)  # what the project's reader returns (its own default session)
     if runtime == "compile":
         prepare_s, first_s = prepare_s + first_s, None  # the first call is the compile
-    return {"prepare_s": prepare_s, "first_call_s": first_s, "median_s": timing["median_s"], "min_s": timing["min_s"],
-            "flops": n_flops, "outputs": _outputs(first)}
+    return {"prepare_s": prepare_s, "first_call_s": first_s, "alone_median_s": timing["median_s"],
+            "alone_min_s": timing["min_s"], "flops": n_flops, "outputs": _outputs(first)}
+
+
+def interleaved_case(size: str, image_size: int, runtimes: list[str], repeats: int,
+                     onnx_path: str | None = None) -> dict:
+    """Every runtime prepared in one process, then timed taking turns call by call (A B C ... A B C ...), so
+    that a machine whose load changes slows each runtime alike: ``{runtime: {"median_s", "min_s"}}``."""
+    import statistics
+    import time
+
+    import torch
+
+    prepared = {rt: _prepare(rt, size, image_size, onnx_path) for rt in runtimes}
+    times: dict[str, list[float]] = {rt: [] for rt in runtimes}
+    with torch.inference_mode():
+        for call, ctx, _, _ in prepared.values():
+            with ctx():
+                call()  # compile happens here
+                call()
+        for _ in range(repeats):
+            for rt, (call, ctx, _, _) in prepared.items():
+                with ctx():
+                    t0 = time.perf_counter()
+                    call()
+                    times[rt].append(time.perf_counter() - t0)
+    return {rt: {"median_s": statistics.median(v), "min_s": min(v)} for rt, v in times.items()}
 
 
 def differences(out: dict, ref: dict, image_size: int) -> dict:
@@ -252,11 +296,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
                     row["export_s"], row["export_rss_mb"] = export.get("export_s"), export.get("peak_rss_mb")
                 if outputs is not None and ref is not None:
                     row.update(differences(outputs, ref, res))
-                got = achieved(flops, row.get("median_s"),
-                               peaks.get(runtime, roof["fp32_gflops"]))
-                row["gflops"] = got.get("achieved_gflops")
-                row["frac_of_peak"] = got.get("frac_of_peak")
                 rows.append(row)
+            timed = [r["runtime"] for r in rows if not r.get("error")]
+            turns: dict = {}
+            if size not in ALONE_ONLY and len(timed) > 1:
+                turns = run_isolated(interleaved_case, threads=args.threads, timeout_s=timeout, size=size,
+                                     image_size=res, runtimes=timed, repeats=repeats,
+                                     onnx_path=str(Path(tmp) / f"{size}.onnx"))
+            for row in rows:
+                t = turns.get(row["runtime"]) or {}
+                row["median_s"] = t.get("median_s", row.get("alone_median_s"))
+                row["min_s"] = t.get("min_s", row.get("alone_min_s"))
+                if "error" in turns and not row.get("error"):
+                    row["note"] = f"turns: {turns['error']}; times of the process alone"
+                got = achieved(flops, row.get("median_s"), peaks.get(row["runtime"], roof["fp32_gflops"]))
+                row["gflops"], row["frac_of_peak"] = got.get("achieved_gflops"), got.get("frac_of_peak")
             base, ref_rss = ref_row.get("median_s"), ref_row.get("peak_rss_mb")
             for row in rows:
                 if base and row.get("median_s"):
@@ -276,9 +330,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
                                 f"for a single call incl. preparation: {once['runtime']} ({once['one_call_s']:.2f} s)")
             else:
                 verdicts.append(f"{size} {res}: no runtime within bounds")
-    columns = ["case", "runtime", "median_s", "min_s", "speedup", "prepare_s", "export_s", "first_call_s",
-               "one_call_s", "peak_rss_mb", "rss_vs_fp32", "box_l1_px", "mask_iou", "position_px", "rotation_deg",
-               "ok", "gflops", "frac_of_peak", "error"]
+    columns = ["case", "runtime", "median_s", "min_s", "speedup", "alone_median_s", "prepare_s", "export_s",
+               "first_call_s", "one_call_s", "peak_rss_mb", "rss_vs_fp32", "box_l1_px", "mask_iou", "position_px",
+               "rotation_deg", "ok", "gflops", "frac_of_peak", "note", "error"]
     write_table("runtimes", all_rows, columns,
                 f"GAGeo inference runtimes, batch 1, {PROMPT} prompt, random weights, {args.threads} threads "
                 f"({machine_note()}); differences against eager_fp32; ok = within bounds ({BOUNDS}); frac_of_peak: "
