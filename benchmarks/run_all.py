@@ -1,8 +1,9 @@
-"""Run every benchmark script in turn; each prints its table and writes Markdown / CSV under
-``outputs/benchmarks/``. Then the tables are concatenated into ``outputs/benchmarks/ALL.md``.
+"""Run every benchmark script in turn; each prints the roofline header and its tables and writes Markdown /
+CSV under ``outputs/benchmarks/`` (``GAGEO_BENCHMARK_DIR``). Then the tables are concatenated into ``ALL.md``
+there. ``SCRIPTS`` is every script of this folder but the helpers (``HELPERS``); the tests check that.
 
     python benchmarks/run_all.py            # everything (the large 518 forward takes a few minutes)
-    python benchmarks/run_all.py --quick    # skip the large 518 cases; data set-up on 500 records
+    python benchmarks/run_all.py --quick    # skip the large 518 cases; data set-up on 500 records; runtimes of tiny
 """
 
 from __future__ import annotations
@@ -14,11 +15,19 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-OUT = HERE.parent / "outputs" / "benchmarks"
+sys.path.insert(0, str(HERE))
+
+from common import OUT_DIR as OUT  # noqa: E402
+
 SCRIPTS = [
-    "bench_matmul.py", "bench_model.py", "bench_train_step.py", "bench_dataloader.py", "bench_data_setup.py",
-    "bench_synthcity.py", "bench_train_large.py", "bench_parallel_jobs.py", "bench_front_door.py",
+    "bench_matmul.py", "bench_model.py", "bench_runtimes.py", "bench_train_step.py", "profile_train_step.py",
+    "bench_dataloader.py", "bench_data_setup.py", "bench_synthcity.py", "bench_train_large.py",
+    "bench_parallel_jobs.py", "bench_front_door.py", "bench_moco_ema.py",
+    "gpu_check.py",  # on a machine without CUDA it says so and exits 0
 ]
+HELPERS = ["common.py", "official.py", "roofline.py", "run_all.py"]  # imported by the scripts, not run alone
+QUICK_ARGS = {"bench_model.py": ["--quick"], "bench_data_setup.py": ["--records", "500"],
+              "bench_runtimes.py": ["--sizes", "tiny"]}
 
 
 def main() -> None:
@@ -27,11 +36,7 @@ def main() -> None:
     args = parser.parse_args()
     failed = []
     for script in SCRIPTS:
-        cmd = [sys.executable, str(HERE / script)]
-        if args.quick and script == "bench_model.py":
-            cmd.append("--quick")
-        if args.quick and script == "bench_data_setup.py":
-            cmd += ["--records", "500"]
+        cmd = [sys.executable, str(HERE / script), *(QUICK_ARGS.get(script, []) if args.quick else [])]
         print(f"\n=== {script} ===", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.call(cmd)
