@@ -28,10 +28,11 @@ from typing import Any
 
 # the flags that decide which matmul kernels oneDNN / the torch CPU kernels can use
 FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile")
-# square matmul size of the peak measurement: large enough to reach the kernel's steady rate on a few
-# cores, small enough that one call is ~10-50 ms, so a few hundred ms give a best-of-several
-PEAK_N = 1024
-PEAK_BUDGET_S = 0.15  # per dtype; the whole header costs ~0.3-0.5 s
+# square matmul sizes of the peak measurement; the peak is the best of them. 1024² alone is not enough: with
+# other jobs sharing the L3 cache, its three 4 MB fp32 matrices ran at 50 GFLOP/s here while 512² ran at ~200
+# and the small model's own Linear layers at ~140 (2026-12-24), so a 1024²-only "peak" read as 2.8x exceeded
+PEAK_SIZES = (512, 1024)
+PEAK_BUDGET_S = 0.08  # per dtype and size; the whole header costs ~0.3-0.5 s
 SAMPLE_S = 0.02  # one timed sample (several matmuls where one is shorter)
 PROFILE_BUDGET_S = 1.0  # profiled calls of a fast model: as many as fit in this (a slow one: one call)
 GROUPS = ("matmul", "attention", "norm", "activation", "copy-cast", "other")
@@ -105,10 +106,16 @@ def bf16_label(flags: Mapping[str, bool | None] | None = None) -> str:
 
 
 @functools.cache
-def matmul_peak(dtype: str = "fp32", threads: int | None = None, n: int = PEAK_N,
+def matmul_peak(dtype: str = "fp32", threads: int | None = None, sizes: tuple[int, ...] = PEAK_SIZES,
                 budget_s: float = PEAK_BUDGET_S) -> float:
-    """GFLOP/s of the best of repeated ``n x n`` matmuls in ``dtype`` ("fp32" | "bf16") for ``budget_s``
-    seconds at ``threads`` torch threads (None: as set), measured once per process."""
+    """GFLOP/s of the best of repeated ``n x n`` matmuls in ``dtype`` ("fp32" | "bf16"), ``budget_s`` seconds
+    per size ``n`` in ``sizes``, at ``threads`` torch threads (None: as set); measured once per process."""
+    if isinstance(sizes, int):
+        sizes = (sizes,)
+    return max(_matmul_rate(dtype, threads, n, budget_s) for n in sizes)
+
+
+def _matmul_rate(dtype: str, threads: int | None, n: int, budget_s: float) -> float:
     import torch
 
     old = torch.get_num_threads()
@@ -173,9 +180,9 @@ def header_lines(threads: int | None = None) -> list[str]:
         cpu_line(),
         f"torch {r['torch']} (CPU capability {r['capability']}, oneDNN {'on' if r['mkldnn'] else 'off'}), "
         f"{r['threads']} threads",
-        f"roofline: fp32 matmul {PEAK_N}² peak {r['fp32_gflops']:.1f} GFLOP/s; bf16 {r['bf16_gflops']:.1f} "
-        f"GFLOP/s ({r['bf16_label']}; {ratio:.2f}x fp32), measured now, best of ~{PEAK_BUDGET_S:.2f} s each "
-        "(other jobs on this machine lower it and the benchmark alike)",
+        f"roofline: fp32 matmul peak {r['fp32_gflops']:.1f} GFLOP/s; bf16 {r['bf16_gflops']:.1f} GFLOP/s "
+        f"({r['bf16_label']}; {ratio:.2f}x fp32), measured now: best of {' and '.join(f'{n}²' for n in PEAK_SIZES)}, "
+        f"~{PEAK_BUDGET_S:.2f} s each (other jobs on this machine lower it and the benchmark alike)",
     ]
 
 

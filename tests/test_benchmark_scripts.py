@@ -79,7 +79,7 @@ def test_roofline_helper_facts():
                 "aten::copy_": "copy-cast", "aten::_to_copy": "copy-cast", "aten::cat": "copy-cast",
                 "aten::add": "other", "aten::mul": "other", "aten::topk": "other"}
     assert {k: roofline.op_group(k) for k in expected} == expected
-    assert roofline.matmul_peak("fp32", 1, 128, 0.01) > 0 and roofline.matmul_peak("bf16", 1, 128, 0.01) > 0
+    assert roofline.matmul_peak("fp32", 1, (64, 128), 0.01) > 0 and roofline.matmul_peak("bf16", 1, 128, 0.01) > 0
     assert roofline.achieved(2e9, 0.5, 8.0) == {"gflop": 2.0, "achieved_gflops": 4.0, "frac_of_peak": 0.5}
     assert roofline.achieved(None, 0.5, 8.0) == {}
 
