@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
 from official import official_dir, official_forward_case  # noqa: E402
-from roofline import achieved, count_flops, print_header, profile_groups, write_profile_table  # noqa: E402
+from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_groups, write_profile_table  # noqa: E402
 
 # resolutions measured per size preset: tiny at its CPU default 112 and at 224, small at 224 (DINOv2 ViT-S/14's
 # own training resolution), large at 224 and at the official 518
@@ -71,9 +71,10 @@ def forward_case(size: str, image_size: int, prompt: str, batch: int = 1, repeat
     with torch.inference_mode(), inference_autocast(precision, "cpu"):
         timing = time_call(lambda: net(inputs), repeats=repeats, warmup=1)
         flops = count_flops_of(lambda: net(inputs)) if count_flops else None
+        rss = peak_rss_mb()
         prof = profile_groups(lambda: net(inputs)) if profile else None
     params = sum(p.numel() for p in net.parameters())
-    return {"latency_s": timing["min_s"], "flops": flops, "params_m": params / 1e6, "profile": prof}
+    return {"latency_s": timing["min_s"], "flops": flops, "params_m": params / 1e6, "profile": prof, "peak_rss_mb": rss}
 
 
 count_flops_of = count_flops  # forward_case's argument count_flops shadows the helper

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
 from official import official_dir, official_train_step_case  # noqa: E402
-from roofline import achieved, count_flops, print_header, profile_groups, write_profile_table  # noqa: E402
+from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_groups, write_profile_table  # noqa: E402
 
 
 def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
@@ -70,9 +70,11 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
 
     timing = time_call(step, repeats=steps, warmup=1)
     flops = count_flops(step)
+    rss = peak_rss_mb()
     prof = profile_groups(step) if profile else None
     trainable = sum(p.numel() for p in net.parameters() if p.requires_grad)
-    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof}
+    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof,
+            "peak_rss_mb": rss}
 
 
 def main() -> None:

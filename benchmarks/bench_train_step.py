@@ -29,7 +29,15 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import machine_note, run_isolated, write_table  # noqa: E402
-from roofline import achieved, count_flops, peak_for, print_header, profile_groups, write_profile_table  # noqa: E402
+from roofline import (  # noqa: E402
+    achieved,
+    count_flops,
+    peak_for,
+    peak_rss_mb,
+    print_header,
+    profile_groups,
+    write_profile_table,
+)
 
 PROMPTS = ("point", "box", "mask")
 
@@ -147,6 +155,7 @@ def plain_case(batch: int = 8, steps: int = 6, rounds: int = 3, bf16: bool = Fal
     # after the timing, so neither disturbs it: FLOPs of one point-prompt step (forward + backward), and the
     # profile of a few steps over the three prompts
     out.update({f"{k}_flops": count_flops(lambda fn=fn: fn(0)) for k, fn in fns.items()})
+    out["peak_rss_mb"] = peak_rss_mb()
     if profile:
         out["profile"] = {k: profile_groups(_cycling(fn)) for k, fn in fns.items()}
     return out

@@ -30,7 +30,8 @@ def _child(fn: Callable[..., dict], kwargs: dict, threads: int, queue: mp.Queue)
 
         torch.set_num_threads(threads)
         result = fn(**kwargs)
-        result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        # a case that profiles itself reports the peak taken before the profiler ran (roofline.peak_rss_mb)
+        result.setdefault("peak_rss_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
         queue.put(("ok", result))
     except BaseException as exc:  # report, never hang the parent
         queue.put(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))

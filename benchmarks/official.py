@@ -100,7 +100,7 @@ def official_forward_case(path: str, image_size: int, prompt: str, batch: int = 
 
     import torch
     from roofline import count_flops as flops_of
-    from roofline import profile_groups
+    from roofline import peak_rss_mb, profile_groups
 
     net = _build(path, image_size).eval()
     g = torch.Generator().manual_seed(0)
@@ -115,9 +115,10 @@ def official_forward_case(path: str, image_size: int, prompt: str, batch: int = 
     with torch.inference_mode(), ctx:
         timing = time_call(call, repeats=repeats, warmup=1)
         flops = flops_of(call) if count_flops else None
+        rss = peak_rss_mb()
         prof = profile_groups(call) if profile else None
     return {"latency_s": timing["min_s"], "params_m": sum(p.numel() for p in net.parameters()) / 1e6,
-            "flops": flops, "profile": prof}
+            "flops": flops, "profile": prof, "peak_rss_mb": rss}
 
 
 def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, steps: int = 2,
@@ -164,10 +165,12 @@ def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, s
         opt.step()
 
     from roofline import count_flops as flops_of
-    from roofline import profile_groups
+    from roofline import peak_rss_mb, profile_groups
 
     timing = time_call(step, repeats=steps, warmup=1)
     flops = flops_of(step) if count_flops else None
+    rss = peak_rss_mb()
     prof = profile_groups(step) if profile else None
     trainable = sum(p.numel() for p in net.parameters() if p.requires_grad)
-    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof}
+    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof,
+            "peak_rss_mb": rss}

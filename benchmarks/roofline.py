@@ -256,6 +256,14 @@ def profile_groups(fn: Callable[[], Any], calls: int | None = None, top: int = 5
     return {"groups": groups, "total_ms": sum(groups.values()), "calls": calls, "top": ops[:top]}
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, MB (take it before ``profile_groups``: the profiler's
+    records would count as the case's memory)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def achieved(flops: float | None, seconds: float | None, peak_gflops: float | None) -> dict[str, float]:
     """``{"gflop", "achieved_gflops", "frac_of_peak"}`` of ``flops`` done in ``seconds`` (empty if unknown)."""
     if not flops or not seconds:
