@@ -30,7 +30,8 @@ def _child(fn: Callable[..., dict], kwargs: dict, threads: int, queue: mp.Queue)
 
         torch.set_num_threads(threads)
         result = fn(**kwargs)
-        result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        # a case that profiles itself reports the peak taken before the profiler ran (roofline.peak_rss_mb)
+        result.setdefault("peak_rss_mb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
         queue.put(("ok", result))
     except BaseException as exc:  # report, never hang the parent
         queue.put(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
@@ -94,8 +95,8 @@ def write_table(name: str, rows: list[dict], columns: list[str], title: str) -> 
 
 
 def machine_note() -> str:
-    import platform
-
+    """``<CPU model>, <n> cores, torch <version>`` for table titles (``roofline.print_header`` says more)."""
     import torch
+    from roofline import cpu_model
 
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    return f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"
