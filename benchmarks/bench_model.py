@@ -32,9 +32,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
+from common import machine_note, run_isolated, time_call, write_profile_table, write_table  # noqa: E402
 from official import official_dir, official_forward_case  # noqa: E402
-from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_groups, write_profile_table  # noqa: E402
+from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_groups  # noqa: E402
 
 # resolutions measured per size preset: tiny at its CPU default 112 and at 224, small at 224 (DINOv2 ViT-S/14's
 # own training resolution), large at 224 and at the official 518

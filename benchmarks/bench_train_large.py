@@ -24,9 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
+from common import machine_note, run_isolated, time_call, write_profile_table, write_table  # noqa: E402
 from official import official_dir, official_train_step_case  # noqa: E402
-from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_groups, write_profile_table  # noqa: E402
+from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_groups  # noqa: E402
 
 
 def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,

@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from common import machine_note, run_isolated, write_table  # noqa: E402
+from common import machine_note, run_isolated, write_profile_table, write_table  # noqa: E402
 from roofline import (  # noqa: E402
     achieved,
     count_flops,
@@ -36,7 +36,6 @@ from roofline import (  # noqa: E402
     peak_rss_mb,
     print_header,
     profile_groups,
-    write_profile_table,
 )
 
 PROMPTS = ("point", "box", "mask")

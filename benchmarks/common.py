@@ -15,7 +15,7 @@ import resource
 import statistics
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -100,3 +100,32 @@ def machine_note() -> str:
     from roofline import cpu_model
 
     return f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"
+
+
+def write_profile_table(name: str, profiles: Mapping[str, Mapping[str, Any] | None], title: str,
+                        ratio_to: Sequence[tuple[str, str]] = ()) -> list[dict]:
+    """Print (and write ``<name>.{md,csv}``) one row per group with ``<column>_ms`` and ``<column>_%`` for
+    each profiled variant, plus ``<a>/<b>`` time ratios for each pair in ``ratio_to``; then each variant's
+    top operators. Variants that are None (not measured) are left out."""
+    from roofline import GROUPS
+
+    profiles = {k: v for k, v in profiles.items() if v and "groups" in v}
+    if not profiles:
+        return []
+    rows = []
+    for group in (*GROUPS, "total"):
+        row: dict[str, Any] = {"case": group}
+        for col, p in profiles.items():
+            ms = p["total_ms"] if group == "total" else p["groups"][group]
+            row[f"{col}_ms"] = ms
+            row[f"{col}_%"] = 100.0 * ms / p["total_ms"] if p["total_ms"] else None
+        for a, b in ratio_to:
+            if a in profiles and b in profiles and row.get(f"{b}_ms"):
+                row[f"{a}/{b}"] = row[f"{a}_ms"] / row[f"{b}_ms"]
+        rows.append(row)
+    columns = ["case"] + [f"{c}_{u}" for c in profiles for u in ("ms", "%")]
+    columns += [f"{a}/{b}" for a, b in ratio_to if a in profiles and b in profiles]
+    write_table(name, rows, columns, title + " (torch.profiler self CPU time per call, by group)")
+    for col, p in profiles.items():
+        print(f"  top ops, {col}: " + "; ".join(f"{op} {ms:.1f} ms" for op, ms in p["top"]), flush=True)
+    return rows

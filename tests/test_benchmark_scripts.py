@@ -172,7 +172,7 @@ def test_official_forward_case_counts_flops_and_profiles(tmp_path):
 
     path = official_dir()
     if path is None:
-        pytest.skip("the official release is not on this machine (GAGEO_OFFICIAL_DIR)")
+        pytest.skip(reason="the official release is not on this machine (GAGEO_OFFICIAL_DIR)")
     r = run_isolated(official_forward_case, threads=1, path=str(path), image_size=56, prompt="point", repeats=1,
                      profile=True)
     assert "error" not in r, r
@@ -217,7 +217,7 @@ def test_gpu_check_without_a_gpu_says_so_and_exits_0(tmp_path):
     import torch
 
     if torch.cuda.is_available():
-        pytest.skip("this machine has a CUDA device: gpu_check.py would measure it (minutes)")
+        pytest.skip(reason="this machine has a CUDA device: gpu_check.py would measure it (minutes)")
     out = _run("gpu_check.py", out=tmp_path)
     assert "no CUDA device on this machine: gpu_check.py measured nothing" in out
     assert not (tmp_path / "gpu_check.csv").exists()
