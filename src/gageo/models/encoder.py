@@ -17,6 +17,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from gageo.models.layers import Block
 
@@ -63,6 +64,9 @@ class DinoV2Encoder(nn.Module):
             for _ in range(depth)
         )
         self.norm = nn.LayerNorm(embed_dim, eps=1e-6)
+        # recompute each block in the backward pass (set by the backbone from ``activation_checkpointing``;
+        # only while autograd records, i.e. when the encoder trains)
+        self.checkpoint_blocks = False
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -98,8 +102,9 @@ class DinoV2Encoder(nn.Module):
         x = torch.cat((self.cls_token.expand(b, -1, -1), x), dim=1)
         x = x + self.interpolate_pos_encoding(h // self.patch_size, w // self.patch_size, x.dtype)
         x = torch.cat((x[:, :1], self.register_tokens.expand(b, -1, -1), x[:, 1:]), dim=1)
+        recompute = self.checkpoint_blocks and torch.is_grad_enabled()
         for block in self.blocks:
-            x = block(x)
+            x = checkpoint(block, x, use_reentrant=False) if recompute else block(x)
         x = self.norm(x)
         return x[:, 1 + self.num_register_tokens :]
 

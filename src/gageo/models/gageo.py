@@ -22,6 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from gageo.models.backbones.base import GeoBackbone
+from gageo.models.checkpointing import normalize_checkpointing
 from gageo.models.heads import (
     BoxHead,
     ContrastiveHead,
@@ -151,8 +152,14 @@ def _check_parts(backbone: GeoBackbone, prompt_encoder: PromptEncoder, box_head:
 def _check_record(settings: Mapping[str, Any], built: Mapping[str, Any]) -> None:
     """The record must describe the parts it comes with (``save_pretrained`` rebuilds from it): a config
     that changed a part directly, or a group that set a part without its setting, is refused here."""
-    wrong = {k: (settings[k], v) for k, v in built.items()
-             if k in settings and (sorted(settings[k]) if k == "supervision_layers" else settings[k]) != v}
+    def recorded(k: str) -> Any:  # the record's value in the form the parts keep
+        if k == "supervision_layers":
+            return sorted(settings[k])
+        if k == "activation_checkpointing":
+            return normalize_checkpointing(settings[k])
+        return settings[k]
+
+    wrong = {k: (settings[k], v) for k, v in built.items() if k in settings and recorded(k) != v}
     if wrong:
         details = ", ".join(f"{k}={a!r} but the parts have {b!r}" for k, (a, b) in wrong.items())
         raise ValueError(f"GAGeo settings disagree with the parts: {details} (in a config, set "

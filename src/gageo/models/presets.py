@@ -72,7 +72,8 @@ SETTINGS: dict[str, tuple[str, Any]] = {
     "official_camera_positions": ("bool", True),
     "official_mask_resize": ("bool", True),
     "official_contrastive_eval_update": ("bool", True),
-    "activation_checkpointing": ("bool", False),
+    # which blocks recompute in the backward: true | false | [pair-layers] | {every: k} (models.checkpointing)
+    "activation_checkpointing": ("bool | str | Sequence[int] | dict", False),
     "decoder_layerscale_init": ("float", 0.01),
     "backbone_kwargs": ("dict | None", None),  # extra arguments of the backbone variant
 }

@@ -38,7 +38,9 @@ net:
     official_camera_positions: true
     official_mask_resize: true
     official_contrastive_eval_update: true
-    # recompute decoder blocks in the backward pass (paper-scale training memory for compute)
+    # blocks that recompute their activations in the backward pass (memory for compute; the official
+    # recipe trains without): false | true (every decoder block, and the encoder's when it trains) |
+    # [pair-layer indices] | {every: k} (pair-layers 0, k, 2k, ...); docs/training_memory.md
     activation_checkpointing: false
     # extra arguments of the backbone variant: in a config, put them on the backbone part instead
     # (+model.net.backbone.<name>=...); this stays null

@@ -41,7 +41,8 @@ the variant's own ``backbone_kwargs``; a config names the class as the ``backbon
 ``encoder_dim``, ``encoder_depth``, ``encoder_heads``, ``embed_dim``, ``depth`` (blocks, two per pair-layer),
 ``num_heads``, ``patch_size``, ``pos_embed_grid``, ``num_object_tokens``, ``num_position_tokens``,
 ``supervision_layers``, ``mask_inject_mode``, ``use_global_attn_mask``, ``layerscale_init``,
-``freeze_encoder``, ``activation_checkpointing``. ``gageo.models.backbones.get_backbone_class(name)`` finds the
+``freeze_encoder``, ``activation_checkpointing`` (which blocks recompute in the backward: ``true`` / ``false``, a
+list of pair-layers or ``{"every": k}``; :mod:`gageo.models.checkpointing`). ``gageo.models.backbones.get_backbone_class(name)`` finds the
 class (the one ``GeoBackbone`` subclass of module ``gageo.models.backbones.<name>``, or its
 ``BACKBONE_CLASS``). A variant may accept extra forward keywords (WorldMirror: ``priors``); the network passes
 ``inputs["priors"]`` through when given.
@@ -52,10 +53,12 @@ The directional keep-mask of the global blocks (:func:`directional_keep_mask`) i
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
+from gageo.models.checkpointing import CheckpointPlan, checkpoint_plan, normalize_checkpointing
 from gageo.models.layers import patch_positions
 
 __all__ = ["GeoBackbone", "directional_keep_mask", "IMAGENET_MEAN", "IMAGENET_STD"]
@@ -113,9 +116,10 @@ class GeoBackbone(nn.Module):
     MASK_INJECT_MODES: tuple[str, ...] = ("global_kv", "global_qkv", "pre_backbone")
     # The variant's name in configs and flat settings (``backbone: pi3``); each subclass sets its own.
     name: str = ""
-    # Recompute each decoder block in the backward pass instead of keeping its activations (constructor
-    # argument; paper-scale training memory for compute).
-    activation_checkpointing: bool = False
+    # which blocks recompute in the backward pass instead of keeping their activations: the canonical form
+    # of the constructor argument (a property; assigning it re-plans, as benchmarks/gpu_check.py does)
+    _checkpointing: bool | list[int] | dict[str, int] = False
+    checkpoint_plan: CheckpointPlan = CheckpointPlan(frozenset(), encoder=False)
 
     embed_dim: int
     encoder_dim: int
@@ -130,7 +134,7 @@ class GeoBackbone(nn.Module):
     def _init_layout(self, *, depth: int, supervision_layers: Sequence[int], mask_inject_mode: str,
                      embed_dim: int, encoder_dim: int, patch_size: int, num_special_tokens: int,
                      num_object_tokens: int, num_position_tokens: int, use_global_attn_mask: bool,
-                     freeze_encoder: bool, activation_checkpointing: bool = False) -> int:
+                     freeze_encoder: bool, activation_checkpointing: Any = False) -> int:
         """Check the layout arguments every variant takes and set the interface attributes; returns the
         number of pair-layers."""
         if depth % 2:
@@ -152,11 +156,25 @@ class GeoBackbone(nn.Module):
         self.mask_inject_mode = mask_inject_mode
         self.use_global_attn_mask = use_global_attn_mask
         self.freeze_encoder = freeze_encoder
-        self.activation_checkpointing = activation_checkpointing
+        self.activation_checkpointing = activation_checkpointing  # checked and planned by the property
         # the supervised pair-layers, each with an ``intermediate_projs`` entry (the heads' network checks
         # that it has one intermediate head pair per layer)
         self.supervision_layers: list[int] = sorted(set(int(layer) for layer in supervision_layers))
         return pairs
+
+    @property
+    def activation_checkpointing(self) -> bool | list[int] | dict[str, int]:
+        """The checkpointing setting in canonical form (``True``, ``False``, sorted pair-layers, ``{"every": k}``)."""
+        return self._checkpointing
+
+    @activation_checkpointing.setter
+    def activation_checkpointing(self, value: Any) -> None:
+        plan = checkpoint_plan(value, self.num_pair_layers)  # refuses a bad value, naming the setting
+        self._checkpointing = normalize_checkpointing(value)
+        self.checkpoint_plan = plan
+        encoder = getattr(self, "encoder", None)
+        if encoder is not None:  # the encoder exists once the variant has built it (_init_task_parts)
+            encoder.checkpoint_blocks = plan.encoder
 
     def _init_task_parts(self, embed_dim: int, supervision_layers: Sequence[int], freeze_encoder: bool) -> None:
         """Task tokens, the width-2C projections and the ImageNet buffers every variant has (created in
@@ -170,6 +188,9 @@ class GeoBackbone(nn.Module):
         self.register_buffer("image_std", torch.tensor(IMAGENET_STD).reshape(1, 3, 1, 1))
         if freeze_encoder:
             self.encoder.requires_grad_(False)
+        # a trainable encoder recomputes its blocks under activation_checkpointing=true; a frozen one runs
+        # under no_grad (encode), where checkpointing is a no-op
+        self.encoder.checkpoint_blocks = self.checkpoint_plan.encoder
 
     def encode(self, query_image: Tensor, reference_image: Tensor) -> dict[str, Tensor]:
         """Encoder patch tokens of both views: ``reference_tokens``, ``query_tokens`` [B,P²,C_enc]; one
@@ -262,10 +283,10 @@ class GeoBackbone(nn.Module):
         intermediates: dict[int, dict[str, Tensor]] = {}
         wanted = set(return_layers)
         last_frame = (ref_view, qry_view)
-        recompute = self.activation_checkpointing and torch.is_grad_enabled()
+        recompute = self.checkpoint_plan.pairs if torch.is_grad_enabled() else frozenset()
         for pair in range(self.num_pair_layers):
             frame_block, global_block = self.block_pair(pair)
-            if recompute:
+            if pair in recompute:
                 frame_block, global_block = _recomputed(frame_block), _recomputed(global_block)
             ref_stream = torch.cat([ref_view, tasks], dim=1)
             qry_stream = torch.cat([qry_view, prompts], dim=1)

@@ -18,7 +18,7 @@ encoder and decoder widths differ, which never happens at the official size).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -55,7 +55,7 @@ class Pi3Backbone(GeoBackbone):
         mlp_ratio: float = 4.0,
         layerscale_init: float = 0.01,
         freeze_encoder: bool = True,
-        activation_checkpointing: bool = False,
+        activation_checkpointing: bool | Sequence[int] | Mapping[str, int] = False,
     ) -> None:
         super().__init__()
         self._init_layout(

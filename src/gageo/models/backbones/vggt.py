@@ -19,7 +19,7 @@ and decoder widths differ), and the constant buffers ``image_mean`` / ``image_st
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -64,7 +64,7 @@ class VGGTBackbone(GeoBackbone):
         layerscale_init: float = 0.01,
         norm_eps: float = 1e-5,
         freeze_encoder: bool = True,
-        activation_checkpointing: bool = False,
+        activation_checkpointing: bool | Sequence[int] | Mapping[str, int] = False,
     ) -> None:
         super().__init__()
         pairs = self._init_layout(

@@ -23,7 +23,7 @@ Weights: ``gageo.weights.load_worldmirror_weights`` (``visual_geometry_transform
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -127,7 +127,7 @@ class WorldMirrorBackbone(VGGTBackbone):
         layerscale_init: float = 0.01,
         norm_eps: float = 1e-5,
         freeze_encoder: bool = True,
-        activation_checkpointing: bool = False,
+        activation_checkpointing: bool | Sequence[int] | Mapping[str, int] = False,
         priors: bool = True,
     ) -> None:
         super().__init__(
