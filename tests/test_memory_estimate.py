@@ -1,0 +1,104 @@
+"""The memory estimator (``gageo.engine.memory_estimate``, ``scripts/estimate_memory.py``) against measurements
+on this CPU: the tiny run (112 px, fp32) is estimated from its reduced-depth builds at batch 1 and compared
+with (a) the saved-activation bytes of the full network at batch 2, measured directly, and (b) the CPU
+allocator's peak of a whole training step (forward + criterion + backward + AdamW step, the optimizer state
+already allocated), measured with the profiler's allocation events.
+
+Tolerances (stated from the measured agreement, with room for allocator noise): activations within 3 %
+(measured 0.5 % to 1 %: the parts are exactly linear in depth and batch; what is left is the few tensors a
+reduced build shares between parts); the step's peak within -5 % / +15 % (measured -0.x % without
+checkpointing, about +7 % with it: the estimate adds one whole recomputed pair-layer to all the
+activations, while the backward recomputes one block at a time after the heads' activations are freed,
+so it errs high on purpose).
+"""
+
+from __future__ import annotations
+
+import hydra
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from gageo.config import compose_config
+from gageo.engine.memory_estimate import (
+    activation_profile,
+    estimate_rank_memory,
+    measure_step_peak,
+    parameter_counts,
+    saved_activation_bytes,
+    synthetic_training_batch,
+)
+from gageo.engine.schedule import build_adamw
+from gageo.models import build_gageo
+
+BATCH = 2
+
+
+@pytest.fixture(scope="module")
+def run():
+    cfg = compose_config("train", [])
+    settings = OmegaConf.to_container(cfg.model.net.settings, resolve=True)
+    criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")
+    profiles = {ck: activation_profile(settings, criterion, checkpointing=ck) for ck in (False, True)}
+    return cfg, settings, profiles
+
+
+def test_parameter_counts_on_the_meta_device():
+    with torch.device("meta"):
+        net = build_gageo("tiny", image_size=112, freeze_encoder=True)
+    counts = parameter_counts(net)
+    assert counts["trainable"] + counts["frozen"] == sum(p.numel() for p in net.parameters())
+    # frozen: the encoder, the SAM2 prompt parts and the MoCo key encoder (an EMA copy, never trained)
+    assert counts["frozen"] == sum(p.numel() for p in net.backbone.encoder.parameters()) + sum(
+        p.numel() for name in net.prompt_encoder.SAM_PARTS for p in getattr(net.prompt_encoder, name).parameters()
+    ) + sum(p.numel() for p in net.contrastive_head.encoder_k.parameters())
+
+
+def test_zero2_and_ddp_static_parts_by_hand():
+    counts = {"trainable": 1000, "frozen": 500, "buffers": 100}
+    profile = type("P", (), {"pair": 0.0, "encoder_block": 0.0, "bytes": lambda self, **_: 0.0})()
+    ds = estimate_rank_memory(counts, {False: profile, True: profile}, strategy="deepspeed", ranks=8, batch=1,
+                              pairs=2, supervised=0, encoder_blocks=1, checkpointed_pairs=0)
+    assert ds["weights"] == 2 * 1600 and ds["optimizer"] == 12 * 1000 / 8
+    assert ds["gradients"] == 6 * 1000 / 8 + 2 * 1000  # bf16 partition + its fp32 copy, one bucket
+    ddp = estimate_rank_memory(counts, {False: profile, True: profile}, strategy="ddp", ranks=8, batch=1,
+                               pairs=2, supervised=0, encoder_blocks=1, checkpointed_pairs=0)
+    assert ddp["weights"] == 4 * 1600 + 2 * 1000 and ddp["optimizer"] == 8000 and ddp["gradients"] == 8000
+    assert ddp["total"] == 4 * 1600 + 2000 + 8000 + 4000 + 4000  # no activations: the .grad tensors set the peak
+
+
+@pytest.mark.parametrize("checkpointing", [False, True, [0, 2]])
+def test_predicted_activations_and_step_peak_match_the_cpu(run, checkpointing):
+    cfg, settings, profiles = run
+    torch.manual_seed(0)
+    net = build_gageo(**{**settings, "activation_checkpointing": checkpointing}).train()
+    criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")
+    criterion.bind_network(net)
+    batch = synthetic_training_batch(BATCH, settings["image_size"], "mask")
+    plan = net.backbone.checkpoint_plan
+    est = estimate_rank_memory(parameter_counts(net), profiles, strategy="single", ranks=1, batch=BATCH,
+                               pairs=net.backbone.num_pair_layers, supervised=len(settings["supervision_layers"]),
+                               encoder_blocks=settings["encoder_depth"], checkpointed_pairs=len(plan.pairs),
+                               checkpoint_encoder=plan.encoder, mixed_precision=False)
+    saved = saved_activation_bytes(net, criterion, batch)
+    assert abs(est["activations"] / saved - 1) < 0.03, (est["activations"], saved)
+
+    opt = build_adamw(net, cfg.model.optimizer)
+
+    def step():
+        loss = criterion(net(dict(batch)), batch)["loss"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    step()  # allocates the AdamW state
+    opt.zero_grad(set_to_none=True)
+    held = [*net.parameters(), *net.buffers(),
+            *(v for state in opt.state.values() for v in state.values() if torch.is_tensor(v) and v.ndim)]
+    live = sum(t.untyped_storage().nbytes() for t in held)
+    # what the step starts with is the estimate's weights and AdamW state (measured: 1.3 % apart, not
+    # yet explained: storages larger than their parameters' elements, or buffers the count leaves out)
+    assert abs(live / (est["weights"] + est["optimizer"]) - 1) < 0.02, (live, est)
+    peak = measure_step_peak(step, live)
+    ratio = est["total"] / peak
+    assert 0.95 < ratio < 1.15, (est, peak)
