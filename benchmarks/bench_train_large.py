@@ -3,8 +3,9 @@
 Forward + criterion + backward + AdamW step with the paper's frozen / trainable split (DINOv2 encoder and
 the SAM prompt encoder's frozen parts frozen; decoder, task tokens and heads trained in the three official
 learning-rate groups), point prompt, contrastive head on, deep supervision at pair-layers 4 / 11 / 17, fp32.
-gageo runs with and without activation checkpointing (``activation_checkpointing=true`` recomputes the
-decoder blocks in the backward pass). Each case runs in its own process: time is the minimum of
+gageo runs with and without activation checkpointing (``true`` recomputes every decoder block in the
+backward pass, ``{every:2}`` every other pair-layer) and with torch's fused AdamW; each row also gives the
+step's phases (forward + criterion, backward, optimizer step; minimum of ``--steps`` each). Each case runs in its own process: time is the minimum of
 ``--steps`` steps after one warm-up step; memory is the process's peak RSS (weights, AdamW state and
 activations together). The official column needs the release (``GAGEO_OFFICIAL_DIR`` or
 ``../shared/official``); without it only gageo's rows are printed. The roofline header (``roofline.py``)
@@ -30,8 +31,8 @@ from roofline import achieved, count_flops, peak_rss_mb, print_header, profile_g
 
 
 def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
-                          activation_checkpointing: bool = False, size: str = "large",
-                          profile: bool = False) -> dict:
+                          activation_checkpointing: str = "false", size: str = "large",
+                          profile: bool = False, fused: bool = False) -> dict:
     import hydra
     import torch
 
@@ -40,14 +41,14 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
     # the paper-scale network and criterion, built from the same config as `scale=paper` at 224 px
     # (`size=tiny` for the smoke run: the same code path on a small network)
     cfg = compose_config("train", ["scale=paper", f"size={size}", f"data.image_size={image_size}",
-                                   f"model.net.settings.activation_checkpointing={str(activation_checkpointing).lower()}"])
+                                   f"model.net.settings.activation_checkpointing={activation_checkpointing}",
+                                   f"model.optimizer.fused={str(fused).lower()}"])
     torch.manual_seed(0)
     net = hydra.utils.instantiate(cfg.model.net, _convert_="partial").train()
     criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")
-    lrs = cfg.model.optimizer
-    groups = [{"params": [p for p in params if p.requires_grad], "lr": float(lrs[f"lr_{name}"])}
-              for name, params in net.param_groups().items()]
-    opt = torch.optim.AdamW([g for g in groups if g["params"]], weight_decay=float(lrs.weight_decay))
+    from gageo.engine.schedule import build_adamw
+
+    opt = build_adamw(net, cfg.model.optimizer)
     s = image_size
     g = torch.Generator().manual_seed(0)
     mask = torch.zeros(batch, 1, s, s)
@@ -69,11 +70,27 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
         opt.step()
 
     timing = time_call(step, repeats=steps, warmup=1)
+    # the same step split into its phases (minimum of `steps` each, after the warm-up above)
+    import time as _time
+
+    phases: dict[str, float] = {"forward_s": float("inf"), "backward_s": float("inf"), "optimizer_s": float("inf")}
+    for _ in range(steps):
+        t0 = _time.perf_counter()
+        loss = criterion(net(batch_dict), batch_dict)["loss"]
+        t1 = _time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        t2 = _time.perf_counter()
+        opt.step()
+        t3 = _time.perf_counter()
+        del loss
+        for key, dt in (("forward_s", t1 - t0), ("backward_s", t2 - t1), ("optimizer_s", t3 - t2)):
+            phases[key] = min(phases[key], dt)
     flops = count_flops(step)
     rss = peak_rss_mb()
     prof = profile_groups(step) if profile else None
     trainable = sum(p.numel() for p in net.parameters() if p.requires_grad)
-    return {"step_s": timing["min_s"], "trainable_m": trainable / 1e6, "flops": flops, "profile": prof,
+    return {"step_s": timing["min_s"], **phases, "trainable_m": trainable / 1e6, "flops": flops, "profile": prof,
             "peak_rss_mb": rss}
 
 
@@ -86,10 +103,10 @@ def main() -> None:
     parser.add_argument("--no-profile", action="store_true", help="skip the where-the-time-goes table")
     parser.add_argument("--no-checkpointing-row", action="store_true", help="skip the activation-checkpointing row")
     parser.add_argument("--smoke", action="store_true",
-                        help="size tiny at 112 px, one step, no official, no checkpointing row (seconds)")
+                        help="size tiny at 112 px, one step, no official (seconds a row)")
     args = parser.parse_args()
     if args.smoke:
-        args.size, args.steps, args.no_checkpointing_row = "tiny", 1, True
+        args.size, args.steps = "tiny", 1
     args.image_size = args.image_size or (112 if args.smoke else 224)
     roof = print_header(args.threads)
     peak = roof["fp32_gflops"]
@@ -105,11 +122,18 @@ def main() -> None:
         rows.append({"case": "official", **off, "gflop_per_step": got.get("gflop"),
                      "frac_of_matmul": got.get("frac_of_peak")})
         profiles["official"] = off.get("profile")
-    for ckpt in (False,) if args.no_checkpointing_row else (False, True):
+    # (activation_checkpointing, fused AdamW): the default first; the smoke run keeps one row of each kind
+    cases = [("false", False), ("false", True)]
+    if not args.no_checkpointing_row:
+        cases += [("true", False), ("{every:2}", False)]
+    for ckpt, fused in cases:
         r = run_isolated(gageo_train_step_case, threads=args.threads, timeout_s=3600, image_size=args.image_size,
-                         steps=args.steps, activation_checkpointing=ckpt, size=args.size, profile=profile and not ckpt)
+                         steps=args.steps, activation_checkpointing=ckpt, size=args.size,
+                         profile=profile and ckpt == "false" and not fused, fused=fused)
         got = achieved(r.get("flops"), r.get("step_s"), peak)
-        row = {"case": f"gageo{' + activation checkpointing' if ckpt else ''}", **r,
+        label = "gageo" + ("" if ckpt == "false" else f" + checkpointing {ckpt}") + (" + fused AdamW" if fused else "")
+        ckpt = ckpt != "false" or fused  # rows beyond the default one
+        row = {"case": label, **r,
                "gflop_per_step": got.get("gflop"), "frac_of_matmul": got.get("frac_of_peak")}
         if off and "step_s" in off and "step_s" in r:
             row["time_vs_official"] = r["step_s"] / off["step_s"]
@@ -120,7 +144,7 @@ def main() -> None:
             profiles["gageo"] = r.get("profile")
         rows.append(row)
     write_table("train_step_large", rows,
-                ["case", "trainable_m", "step_s", "peak_rss_mb", "time_vs_official", "memory_vs_official",
+                ["case", "trainable_m", "step_s", "forward_s", "backward_s", "optimizer_s", "peak_rss_mb", "time_vs_official", "memory_vs_official",
                  "gflop_per_step", "gflop_vs_official", "frac_of_matmul", "error"],
                 f"{args.size} training step, {args.image_size}², batch 1, fp32, {args.threads} threads, paper split "
                 f"({machine_note()}; fp32 matmul peak {peak:.1f} GFLOP/s)"

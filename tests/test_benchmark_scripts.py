@@ -128,8 +128,11 @@ def test_bench_train_large_smoke(tmp_path):
     _run("bench_train_large.py", "--smoke", "--threads", "1", out=tmp_path)
     rows = _table(tmp_path, "train_step_large")
     _no_errors(rows)
-    assert [r["case"] for r in rows] == ["gageo"]
+    assert [r["case"] for r in rows] == ["gageo", "gageo + fused AdamW", "gageo + checkpointing true",
+                                         "gageo + checkpointing {every:2}"]
     assert float(rows[0]["step_s"]) > 0 and float(rows[0]["gflop_per_step"]) > 0 and float(rows[0]["frac_of_matmul"]) > 0
+    for row in rows:  # the phases of every row: forward + criterion, backward, optimizer step
+        assert all(float(row[k]) > 0 for k in ("forward_s", "backward_s", "optimizer_s")), row
     _profile_ok(tmp_path, "train_step_large_profile", ["gageo"])
 
 
