@@ -2,7 +2,9 @@
 
 ``register_resolvers()`` adds the resolvers the configs use (``${gageo_run_name:NAME}``: a checked run-folder name;
 ``${gageo_device_count:DEVICES}``: processes per node; ``${gageo_new_dir:PATH}``: a run or sweep folder of its
-own, created atomically, ``PATH`` or ``PATH_1``, ``PATH_2``, ... when another run took it first). Nothing registers them as a side effect of an import
+own, created atomically, ``PATH`` or ``PATH_1``, ``PATH_2``, ... when another run took it first;
+``${gageo_synthcity_dir:DATA_DIR,VERSION}``: the default folder of a SynthCity dataset version, so that each
+version has its own). Nothing registers them as a side effect of an import
 elsewhere: the entry points (``gageo.cli.*``, whose module bodies a launcher's worker also runs when it
 unpickles the task function), ``compose_config`` and the engine's jobs call it, and it is idempotent.
 ``compose_config("train", ["backbone=vggt"], output_dir=tmp)`` returns the composed config with the
@@ -78,15 +80,25 @@ def new_dir(base: str) -> str:
     raise FileExistsError(f"{base}: no free run folder name left (_1 .. _99999 exist)")
 
 
+def synthcity_dir(data_dir: str, version: object) -> str:
+    """``DATA_DIR/synthcity`` for SynthCity dataset version 1 (the folder it always had), ``DATA_DIR/synthcity_vN``
+    for version N >= 2 (``gageo.synthcity.settings.default_folder``)."""
+    from gageo.synthcity.settings import default_folder  # lazy: composing a config needs no generator
+
+    return f"{data_dir}/{default_folder(version)}"
+
+
 def register_resolvers() -> None:
-    """Register (idempotent) ``gageo_run_name`` (``run_name``), ``gageo_device_count`` (``device_count``) and
-    ``gageo_new_dir`` (``new_dir``)."""
+    """Register (idempotent) ``gageo_run_name`` (``run_name``), ``gageo_device_count`` (``device_count``),
+    ``gageo_new_dir`` (``new_dir``) and ``gageo_synthcity_dir`` (``synthcity_dir``)."""
     if not OmegaConf.has_resolver("gageo_run_name"):
         OmegaConf.register_new_resolver("gageo_run_name", run_name)
     if not OmegaConf.has_resolver("gageo_device_count"):
         OmegaConf.register_new_resolver("gageo_device_count", device_count)
     if not OmegaConf.has_resolver("gageo_new_dir"):
         OmegaConf.register_new_resolver("gageo_new_dir", new_dir, use_cache=True)
+    if not OmegaConf.has_resolver("gageo_synthcity_dir"):
+        OmegaConf.register_new_resolver("gageo_synthcity_dir", synthcity_dir)
 
 
 def compose_config(config_name: str = "train", overrides: Sequence[str] = (),

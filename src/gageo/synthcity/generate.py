@@ -11,7 +11,7 @@ Output under ``root``::
     triplets/{seen,unseen}_triplets.json   ground -> drone triplets (University-1652 style; paths from root)
     geo/                            with ``geotiff``: city orthophoto GeoTIFFs, footprints, map-frame records
                                     (``gageo.synthcity.geotiff``)
-    synthcity.json                  manifest: settings, fingerprint, statistics, ``complete`` flag, and
+    synthcity.json                  manifest: dataset version (only from 2 on), settings, fingerprint, statistics, ``complete`` flag, and
                                     ``files``: what the generation wrote (``gageo.synthcity.owned_files``),
                                     the only files a later regeneration removes
 
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from gageo.synthcity.geotiff import write_geo_records
-from gageo.synthcity.manifest import MANIFEST, SPLIT_FILES, read_manifest, write_json
+from gageo.synthcity.manifest import MANIFEST, SPLIT_FILES, manifest_version, read_manifest, write_json
 from gageo.synthcity.owned_files import owned_file_list, remove_owned_files
 from gageo.synthcity.settings import GENERATOR_VERSION, SynthCitySettings
 from gageo.synthcity.units import SETUPS, run_unit
@@ -84,7 +84,9 @@ def generate(root: str | os.PathLike, settings: SynthCitySettings | Mapping[str,
     root = Path(root)
     _clear_previous(root)
     root.mkdir(parents=True, exist_ok=True)
-    manifest = {"generator": GENERATOR_VERSION, "fingerprint": settings.fingerprint(),
+    # version 1 writes no version key: its manifest keeps the bytes it had before versions existed
+    manifest = {"version": settings.version} if settings.version != 1 else {}
+    manifest |= {"generator": GENERATOR_VERSION, "fingerprint": settings.fingerprint(),
                 "settings": settings.recorded_dict(),  # bytes: no worker count, no default-valued later extras
                 "complete": False, "files": {}}  # an interrupted run lists nothing: its files are never removed
     write_json(root / MANIFEST, manifest)
@@ -215,13 +217,31 @@ def ensure_dataset(root: str | os.PathLike, settings: SynthCitySettings | Mappin
     """Return ``root`` holding the SynthCity dataset for ``settings``, generating it only when needed.
 
     An existing output whose manifest is complete and whose fingerprint matches is reused as is (a quick
-    check of one JSON file); a previous SynthCity output with other settings is replaced.
+    check of one JSON file); a previous SynthCity output with other settings of the same dataset version is
+    replaced. One of another version is refused (``ValueError`` naming the manifest and both versions):
+    versions are kept side by side in their own folders (the config's default root depends on the
+    version) rather than replaced by a switch of ``data.synthcity.version``; ``generate`` (the command
+    line's ``force=true``) replaces it on purpose.
     """
     settings = SynthCitySettings.from_any(settings)
     root = Path(root)
     if is_complete(root, settings):
         return root
     with _lock(root):
+        _refuse_other_version(root, settings)
         if not is_complete(root, settings):   # another process may have finished it meanwhile
             generate(root, settings, progress=progress)
     return root
+
+
+def _refuse_other_version(root: Path, settings: SynthCitySettings) -> None:
+    manifest = read_manifest(root)
+    if not isinstance(manifest, dict):
+        return
+    found = manifest_version(manifest, root / MANIFEST)
+    if found != settings.version:
+        raise ValueError(
+            f"{root / MANIFEST}: this folder holds SynthCity version {found}, but version {settings.version} is "
+            f"configured (data.synthcity.version={settings.version}); point data.root at another folder (each "
+            f"version has its own default one), or replace it on purpose with `python -m gageo.synthcity "
+            f"generate out={root} version={settings.version} force=true`")

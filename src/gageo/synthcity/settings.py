@@ -4,7 +4,11 @@ Every field that changes the generated files enters the fingerprint (a SHA-256 o
 the settings plus the generator version), so ``ensure_dataset`` can tell whether a folder already holds
 the requested dataset. ``workers`` only changes how fast the same bytes are produced and is left out.
 The defaults are the laptop preset (112 px queries and crops, 280 px raw satellite tiles); the paper-like
-preset (518 / 518 / 1280) is ``SynthCitySettings.paper_like()``. World units are metres.
+preset (518 / 518 / 1280) is ``SynthCitySettings.paper_like()``. World units are metres. ``version`` is the
+dataset version (``DATASET_VERSIONS``): 1 is the original city, written bit for bit as before (its
+fingerprint and manifest do not mention the version); 2 adds the symmetry-breaking cues of
+``gageo.synthcity.city`` (a colour per façade side, a roof trim, an off-centre roof structure with its
+shadow, a door with its doorstep) to the same layout, so that a building's heading shows in both views.
 """
 
 from __future__ import annotations
@@ -20,9 +24,11 @@ from typing import Any
 GENERATOR_VERSION = "synthcity-6"
 
 _NOT_IN_FINGERPRINT = ("workers",)
-# Added after synthcity-6 and only adding files: left out of the fingerprint and the manifest at their
-# default, so that every dataset written before keeps its fingerprint and its manifest's bytes.
-_RECORDED_UNLESS_DEFAULT = {"geotiff": False}
+# Dataset versions this code writes and reads; what each adds is in the module docstring.
+DATASET_VERSIONS = (1, 2)
+# Added after synthcity-6: left out of the fingerprint and the manifest at their default, so that every
+# dataset written before keeps its fingerprint and its manifest's bytes.
+_RECORDED_UNLESS_DEFAULT = {"geotiff": False, "version": 1}
 RAW_TO_CROP = 2.5   # default raw-tile / crop side ratio (the paper: 1280 / 518 = 2.47)
 
 
@@ -30,6 +36,8 @@ RAW_TO_CROP = 2.5   # default raw-tile / crop side ratio (the paper: 1280 / 518 
 class SynthCitySettings:
     """What to generate. All lengths in metres, angles in degrees, image sizes in pixels (square)."""
 
+    # dataset version (DATASET_VERSIONS): 1 = the original city, 2 = with symmetry-breaking cues
+    version: int = 1
     seed: int = 0
     # cities: `cities` seen cities feed train / val / test, `unseen_cities` other cities feed unseen_test
     cities: int = 8
@@ -119,6 +127,8 @@ class SynthCitySettings:
 
     def validate(self) -> None:
         problems = []
+        if self.version not in DATASET_VERSIONS:
+            problems.append(f"version must be one of {list(DATASET_VERSIONS)}, got {self.version!r}")
         if self.crop_size > self.raw_size:
             problems.append(f"crop_size ({self.crop_size}) must not exceed raw_size ({self.raw_size})")
         if self.tile_extent_m > self.city_size_m:
@@ -154,6 +164,18 @@ class SynthCitySettings:
         return dataclasses.replace(self, **changes)
 
 
+def default_folder(version: Any) -> str:
+    """The folder name a dataset version is generated into by default (under the data folder): ``synthcity``
+    for version 1 (as before versions existed), ``synthcity_v<N>`` for the others, so versions sit side by side."""
+    try:
+        number = int(version)
+    except (TypeError, ValueError):
+        number = None
+    if number not in DATASET_VERSIONS or isinstance(version, bool) or str(number) != str(version).strip():
+        raise ValueError(f"data.synthcity.version={version!r}: SynthCity dataset versions are {list(DATASET_VERSIONS)}")
+    return "synthcity" if number == 1 else f"synthcity_v{number}"
+
+
 def _to_bool(key: str, value: Any) -> bool:
     if isinstance(value, bool):
         return value
@@ -164,4 +186,4 @@ def _to_bool(key: str, value: Any) -> bool:
     raise ValueError(f"SynthCity setting {key!r} must be a boolean, got {value!r}")
 
 
-__all__ = ["GENERATOR_VERSION", "SynthCitySettings"]
+__all__ = ["DATASET_VERSIONS", "GENERATOR_VERSION", "SynthCitySettings", "default_folder"]

@@ -1,7 +1,8 @@
-# SynthCity (embedded default): generated on first use into ${paths.data_dir}/synthcity in the CMA-Loc
-# layout and reused afterwards (settings fingerprint). Same reader as real CMA-Loc.
+# SynthCity (embedded default): generated on first use into ${paths.data_dir}/synthcity (dataset version 1)
+# or ${paths.data_dir}/synthcity_v2 (version 2) in the CMA-Loc layout and reused afterwards (settings
+# fingerprint). Same reader as real CMA-Loc.
 _target_: gageo.data.datamodule.GeoLocDataModule
-root: ${paths.data_dir}/synthcity
+root: ${gageo_synthcity_dir:${paths.data_dir},${oc.select:data.synthcity.version,1}}
 image_size: 112
 batch_size: 8
 eval_batch_size: 16
@@ -39,6 +40,11 @@ triplets: null
 triplet_root: null
 # generator settings (gageo.synthcity.SynthCitySettings); the query / crop size follow the model
 synthcity:
+  # dataset version: 1 = the original city (bit for bit as before) | 2 = with symmetry-breaking cues (a colour
+  # per facade side with a roof trim to match, an off-centre roof structure and its shadow, a door and its
+  # doorstep), so that a building's heading shows in both views (docs/synthcity.md). A folder of the other
+  # version is refused, never replaced: each version has its own default root
+  version: 1
   seed: 0
   query_size: ${data.image_size}
   crop_size: ${data.image_size}
