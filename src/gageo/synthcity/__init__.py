@@ -6,7 +6,9 @@ cameras (``camera``, which also fixes the rotation convention); ``annotate`` tur
 into COCO RLE masks, boxes and points; ``context`` renders a city's satellite image and draws its spatial
 split, ``units`` samples and writes the views of one city x setup, and ``generate`` runs the units into
 the official CMA-Loc layout and schema plus ground -> drone triplets, seeded and fingerprinted so that
-``ensure_dataset`` reuses an existing output; ``preview`` draws a contact sheet. ``python -m
+``ensure_dataset`` reuses an existing output; ``preview`` draws a contact sheet; ``symmetry`` measures
+how often a building's satellite image leaves its heading undetermined (dataset version 2's cues are in
+``city``; ``settings`` documents the versions). ``python -m
 gageo.synthcity`` is the command line.
 """
 
