@@ -80,6 +80,10 @@ def test_a_folder_of_another_version_is_refused_by_ensure_and_replaced_only_on_p
     before = _digest(root)
     with pytest.raises(ValueError, match=r"holds SynthCity version 1, but version 2 is configured"):
         ensure_dataset(root, SynthCitySettings(**TINY, version=2), progress=False)
+    from gageo.synthcity.__main__ import main
+
+    with pytest.raises(SystemExit, match=r"holds SynthCity version 1, but version 2 is configured.*force=true"):
+        main(["generate", f"out={root}", "version=2", *(f"{k}={v}" for k, v in TINY.items())])
     assert _digest(root) == before   # nothing removed (other settings of the same version: test_synthcity)
     # generate (force=true) replaces it: exactly the files of the new version remain, all listed
     generate(root, SynthCitySettings(**TINY, version=2), progress=False)

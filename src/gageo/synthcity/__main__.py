@@ -87,7 +87,10 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"synthcity geotiff: {exc}") from exc
         return 0
     if command == "stats":
-        manifest = read_manifest(out)
+        try:
+            manifest = read_manifest(out)
+        except ValueError as exc:   # a dataset version this gageo does not know
+            raise SystemExit(f"synthcity: {exc}") from exc
         if manifest is None:
             raise SystemExit(f"synthcity: no SynthCity manifest in {out}")
         print(json.dumps(manifest.get("stats", {}), indent=1))
@@ -101,7 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     except (TypeError, ValueError) as exc:
         raise SystemExit(f"synthcity: {exc}") from exc
     t0 = time.perf_counter()
-    (generate if force else ensure_dataset)(out, settings)
+    try:
+        (generate if force else ensure_dataset)(out, settings)
+    except ValueError as exc:   # a folder of another or an unknown dataset version
+        raise SystemExit(f"synthcity: {exc}") from exc
     print(f"{out} ({settings.fingerprint()}) ready in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -242,6 +242,6 @@ def _refuse_other_version(root: Path, settings: SynthCitySettings) -> None:
     if found != settings.version:
         raise ValueError(
             f"{root / MANIFEST}: this folder holds SynthCity version {found}, but version {settings.version} is "
-            f"configured (data.synthcity.version={settings.version}); point data.root at another folder (each "
-            f"version has its own default one), or replace it on purpose with `python -m gageo.synthcity "
+            f"configured (data.synthcity.version={settings.version}); choose another folder (data.root=... in a run, "
+            f"out=... on the command line; each version has its own default one), or replace it on purpose with `python -m gageo.synthcity "
             f"generate out={root} version={settings.version} force=true`")
