@@ -1,8 +1,9 @@
 """Command line of SynthCity: ``python -m gageo.synthcity [generate|preview|stats] key=value ...``.
 
 * ``generate`` (default): ``out=<folder>`` plus any ``SynthCitySettings`` field as ``key=value``
-  (``cities=8 seed=0 query_size=518 ...``; ``paper=true`` starts from the paper-like sizes). Existing
-  output with the same settings fingerprint is reused unless ``force=true``.
+  (``cities=8 seed=0 query_size=518 ...``; ``paper=true`` starts from the paper-like sizes; ``version=2``
+  the dataset version with symmetry-breaking cues). Existing output with the same settings fingerprint is
+  reused unless ``force=true``; a folder of another dataset version is refused unless ``force=true``.
 * ``preview``: ``out=<folder> split=test n=12 file=<png>`` writes a contact sheet (default
   ``<out>/preview_<split>.png``).
 * ``stats``: prints the manifest statistics of ``out``.
@@ -86,7 +87,10 @@ def main(argv: list[str] | None = None) -> int:
             raise SystemExit(f"synthcity geotiff: {exc}") from exc
         return 0
     if command == "stats":
-        manifest = read_manifest(out)
+        try:
+            manifest = read_manifest(out)
+        except ValueError as exc:   # a dataset version this gageo does not know
+            raise SystemExit(f"synthcity: {exc}") from exc
         if manifest is None:
             raise SystemExit(f"synthcity: no SynthCity manifest in {out}")
         print(json.dumps(manifest.get("stats", {}), indent=1))
@@ -100,7 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     except (TypeError, ValueError) as exc:
         raise SystemExit(f"synthcity: {exc}") from exc
     t0 = time.perf_counter()
-    (generate if force else ensure_dataset)(out, settings)
+    try:
+        (generate if force else ensure_dataset)(out, settings)
+    except ValueError as exc:   # a folder of another or an unknown dataset version
+        raise SystemExit(f"synthcity: {exc}") from exc
     print(f"{out} ({settings.fingerprint()}) ready in {time.perf_counter() - t0:.1f} s")
     return 0
 
