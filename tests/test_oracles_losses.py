@@ -22,6 +22,7 @@ from gageo.losses.functional import (
     dice_loss,
     dice_loss_layers,
     heatmap_focal_loss,
+    heatmap_focal_loss_layers,
     heatmap_target,
     masked_mean,
     masked_mean_layers,
@@ -479,3 +480,164 @@ def test_infonce_on_hand_set_encoders_and_queue():
     loss_updated = head(ref, qry, ref_mask, qry_mask, update=True)
     assert float(loss_updated.detach()) == pytest.approx(expected, rel=1e-6)
     assert head.queue[:, 0].tolist() == pytest.approx([1 / math.sqrt(2)] * 2) and int(head.queue_ptr) == 1
+
+
+# ------------------------------------------------------------- defaults, layer axes, devices (mutation run)
+def heatmap_focal_by_hand(layers, positions, height, width, sigma=0.05, alpha=2.0, beta=4.0, valid=None):
+    """The log1p-damped CornerNet focal loss of each layer, cell by cell with ``math``: ``layers`` [L][B][H][W]
+    logits, ``positions`` [(x, y)]; the nearest node (rounded half to even, clamped) is the one positive,
+    every other cell a negative weighted (1 - t)^beta with t = exp(-d^2 / (2 sigma^2)); the sum over the valid
+    samples is divided by their positive count (at least 1)."""
+    ys = [r / (height - 1) for r in range(height)]
+    xs = [c / (width - 1) for c in range(width)]
+    valid = [True] * len(positions) if valid is None else valid
+    num_pos = max(sum(valid), 1)
+    out = []
+    for grid in layers:
+        total = 0.0
+        for b, (x, y) in enumerate(positions):
+            if not valid[b]:
+                continue
+            col = min(max(round(x * (width - 1)), 0), width - 1)
+            row = min(max(round(y * (height - 1)), 0), height - 1)
+            for r in range(height):
+                for c in range(width):
+                    p = sigmoid(grid[b][r][c])
+                    if (r, c) == (row, col):
+                        total += math.log(p) * (1 - p) ** alpha
+                    else:
+                        t = math.exp(-((xs[c] - x) ** 2 + (ys[r] - y) ** 2) / (2 * sigma * sigma))
+                        total += math.log(1 - p) * p**alpha * (1 - t) ** beta
+        out.append(math.log1p(-total / num_pos))
+    return out
+
+
+# 2 layers x 2 samples on a 3 x 21 grid (x nodes 0.05 apart, so sigma 0.05 reaches the neighbours); no
+# position sits on a node, so the forced cell is the only one with target 1
+HM_POS = [(0.52, 0.1), (0.13, 0.95)]
+HM_LAYERS = [
+    [[[0.1 * c - 1.0 + 0.5 * r for c in range(21)] for r in range(3)],
+     [[0.6 - 0.07 * c - 0.3 * r for c in range(21)] for r in range(3)]],
+    [[[0.5 - 0.05 * c for c in range(21)] for r in range(3)],
+     [[-2.0 + 0.15 * c + r for c in range(21)] for r in range(3)]],
+]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_heatmap_focal_loss_layers_defaults_and_each_layer_on_its_own(dtype):
+    """The defaults are the official sigma 0.05, alpha 2, beta 4; each layer's loss sums only its own cells
+    (two layers with different logits give their own values); float32 whatever the input dtype."""
+    logits = torch.tensor(HM_LAYERS, dtype=dtype)
+    loss, target, row, col = heatmap_focal_loss_layers(logits, torch.tensor(HM_POS, dtype=dtype))
+    assert loss.dtype == torch.float32 and target.dtype == torch.float32
+    assert loss.tolist() == pytest.approx(heatmap_focal_by_hand(HM_LAYERS, HM_POS, 3, 21), rel=1e-5)
+    assert row.tolist() == [0, 2] and col.tolist() == [10, 3]  # round(0.2), round(1.9); round(10.4), round(2.6)
+
+
+def test_heatmap_focal_loss_passes_alpha_and_beta_and_keeps_the_positive_out_of_the_negatives():
+    """beta = 0 weighs every negative 1, so the positive cell (target 1, (1 - 1)^0 = 1) must not be a
+    negative too; heatmap_focal_loss passes its own alpha and beta through."""
+    grid = [[[0.3, -1.0, 2.0], [1.5, 0.0, -0.5]], [[-0.2, 0.8, 1.1], [0.4, -1.3, 0.9]]]
+    pos = [(0.4, 0.3), (0.9, 0.8)]
+    for alpha, beta in ((1.5, 0.0), (2.0, 2.5), (0.5, 1.0)):
+        loss, _, _, _ = heatmap_focal_loss(torch.tensor(grid), torch.tensor(pos), sigma=0.3, alpha=alpha, beta=beta)
+        expected = heatmap_focal_by_hand([grid], pos, 2, 3, sigma=0.3, alpha=alpha, beta=beta)[0]
+        assert float(loss) == pytest.approx(expected, rel=1e-5), (alpha, beta)
+
+
+def test_heatmap_focal_loss_layers_valid_as_numbers_and_shape_error():
+    """A 0/1 valid mask of float64 numbers masks as the bools do and the loss stays float32."""
+    loss, _, _, _ = heatmap_focal_loss_layers(torch.tensor(HM_LAYERS), torch.tensor(HM_POS),
+                                              valid=torch.tensor([1.0, 0.0], dtype=torch.float64))
+    assert loss.dtype == torch.float32
+    expected = heatmap_focal_by_hand(HM_LAYERS, HM_POS, 3, 21, valid=[True, False])
+    assert loss.tolist() == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match=r"heatmap_logits must be \[L,B,H,W\]; got \(2, 3\)"):
+        heatmap_focal_loss_layers(torch.zeros(2, 3), torch.zeros(2, 2))
+
+
+def test_heatmap_target_clamps_the_nearest_cell_into_the_grid_on_each_side():
+    # 3 rows x 4 columns: x 1.3 -> round(3.9) = 4 -> column 3; y -0.4 -> round(-0.8) = -1 -> row 0
+    target, row, col = heatmap_target(torch.tensor([[1.3, -0.4]], dtype=torch.float64), 3, 4, 0.5)
+    assert (row.tolist(), col.tolist()) == ([0], [3])
+    assert float(target[0, 0, 3]) == 1.0
+    for r, gy in enumerate((0.0, 0.5, 1.0)):
+        for c, gx in enumerate((0.0, 1 / 3, 2 / 3, 1.0)):
+            if (r, c) != (0, 3):
+                value = math.exp(-((gx - 1.3) ** 2 + (gy + 0.4) ** 2) / (2 * 0.25))
+                assert float(target[0, r, c]) == pytest.approx(value, rel=1e-12), (r, c)
+    # 5 rows x 2 columns: y 0.5 -> round(0.5 * 4) = row 2
+    _, row, col = heatmap_target(torch.tensor([[0.2, 0.5]]), 5, 2, 0.1)
+    assert (row.tolist(), col.tolist()) == ([2], [0])
+
+
+def test_heatmap_tensors_follow_the_input_device():
+    """Every tensor is made on the position's / logits' device, never the default one: the same numbers
+    with the default device set to 'meta', and meta inputs (with a CPU valid mask) stay on meta."""
+    logits, pos, valid = torch.tensor(HM_LAYERS), torch.tensor(HM_POS), torch.tensor([True, False])
+    reference = heatmap_focal_loss_layers(logits, pos, valid)
+    with torch.device("meta"):
+        moved = heatmap_focal_loss_layers(logits, pos, valid)
+    for want, got in zip(reference, moved):
+        assert got.device.type == "cpu" and torch.equal(want, got)
+    loss, target, row, col = heatmap_focal_loss_layers(logits.to("meta"), pos.to("meta"), valid)
+    assert {t.device.type for t in (loss, target, row, col)} == {"meta"}
+    assert tuple(loss.shape) == (2,) and tuple(target.shape) == (2, 3, 21)
+
+
+def test_official_default_settings_of_focal_and_dice():
+    xs, ts = [-2.0, 0.0, 1.5, 3.0], [1.0, 0.0, 1.0, 0.0]
+    # alpha 0.25, gamma 2 when not given
+    out = sigmoid_focal_loss(torch.tensor(xs), torch.tensor(ts))
+    assert out.tolist() == pytest.approx([focal(x, t, 0.25, 2.0) for x, t in zip(xs, ts)], rel=1e-5)
+    total = sigmoid_focal_loss_sum(torch.tensor(xs), torch.tensor(ts))
+    assert float(total) == pytest.approx(sum(focal(x, t, 0.25, 2.0) for x, t in zip(xs, ts)), rel=1e-5)
+    # Dice smooth 1 when not given (the inputs of test_dice_loss_by_hand)
+    prob = torch.tensor([[[0.5, 1.0], [0.0, 0.25]], [[0.0, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    target = torch.tensor([[[1.0, 1.0], [0.0, 0.0]], [[0.0, 1.0], [0.0, 0.0]]], dtype=torch.float64)
+    expected = ((1 - 4 / 4.75) + (1 - 1 / 2)) / 2
+    assert float(dice_loss(prob, target)) == pytest.approx(expected, rel=1e-12)
+    assert dice_loss_layers(prob[None], target).tolist() == pytest.approx([expected], rel=1e-12)
+
+
+def test_dice_loss_layers_with_a_target_per_layer():
+    """target [L,B,H,W]: layer l against its own target (sums over pixels only, never over samples)."""
+    prob = torch.tensor([[[[0.5, 1.0]], [[0.25, 0.0]]], [[[1.0, 1.0]], [[0.5, 0.5]]]], dtype=torch.float64)
+    target = torch.tensor([[[[1.0, 0.0]], [[1.0, 1.0]]], [[[0.0, 1.0]], [[0.0, 0.0]]]], dtype=torch.float64)
+    # layer 0: s0 (2*0.5 + 1)/(1.5 + 1 + 1), s1 (2*0.25 + 1)/(0.25 + 2 + 1); layer 1: s0 (2 + 1)/(2 + 1 + 1),
+    # s1 1/(1 + 0 + 1)
+    l0 = ((1 - 2 / 3.5) + (1 - 1.5 / 3.25)) / 2
+    l1 = ((1 - 3 / 4) + (1 - 1 / 2)) / 2
+    assert dice_loss_layers(prob, target, 1.0).tolist() == pytest.approx([l0, l1], rel=1e-12)
+
+
+def test_masked_means_one_valid_sample_leading_axes_and_devices():
+    layers = torch.tensor([[1.0, 2.0, 4.0], [3.0, 5.0, 9.0]])
+    assert masked_mean_layers(layers, torch.tensor([False, True, False])).tolist() == [2.0, 5.0]
+    assert float(masked_mean(layers[1], torch.tensor([False, False, True]))) == 9.0
+    # any leading axes: the mean is over the last (sample) axis
+    stacked = torch.stack([layers, 2 * layers])  # [2, 2, 3]
+    assert masked_mean_layers(stacked, torch.tensor([True, False, True])).tolist() == [[2.5, 6.0], [5.0, 12.0]]
+    assert masked_mean_layers(stacked, None).flatten().tolist() == pytest.approx([7 / 3, 17 / 3, 14 / 3, 34 / 3])
+    # a valid mask on another device (CPU) than the values (meta) is moved to the values
+    valid = torch.tensor([True, False, True])
+    assert masked_mean(layers[0].to("meta"), valid).device.type == "meta"
+    assert masked_mean_layers(layers.to("meta"), valid).device.type == "meta"
+
+
+def test_rotation_geodesic_angle_passes_its_eps():
+    eye = torch.eye(3, dtype=torch.float64)[None]
+    assert float(rotation_geodesic_angle(eye, eye, eps=1e-3)) == pytest.approx(math.acos(1 - 1e-3), rel=1e-12)
+    assert float(rotation_geodesic_angle(eye, eye)) == pytest.approx(math.acos(1 - 1e-7), rel=1e-9)
+
+
+def test_target_mask_at_the_prediction_size_is_thresholded_not_resampled():
+    """Same size: the mask is only thresholded (> 0.5), so a saturated +inf pixel stays foreground and a NaN
+    pixel stays background without touching its neighbours (resampling would spread NaN)."""
+    mask = torch.tensor([[[[float("inf"), 0.75, 0.0], [0.25, float("nan"), 1.0]]]])
+    assert resize_target_mask(mask, (2, 3)).tolist() == [[[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]]
+
+
+def test_scipy_assignment_returns_int64_indices():
+    matched = HungarianMatcher.scipy_assignment(torch.tensor([[float("inf"), 2.0, 1.0], [0.5, float("inf"), 3.0]]))
+    assert matched.dtype == torch.int64 and matched.tolist() == [2, 0]
