@@ -223,6 +223,12 @@ def test_summarize_samples_by_hand():
     assert overall["model_me"] == pytest.approx(HAND_OVERALL["me"])
     assert summary["task/ground"]["pos_err_px"] == pytest.approx(5.0) and summary["task/ground"]["count"] == 2
     assert "rotation_error_deg" not in summary["size/medium"]  # D alone, without rotation GT
+    # the task x size cells: A alone (drone, small), D alone (ground, medium)
+    drone_small, ground_medium = summary["task×size/drone/small"], summary["task×size/ground/medium"]
+    assert (drone_small["count"], drone_small["det_miou"], drone_small["det_avg_acc"]) == (1, 0.5, 0.1)
+    assert drone_small["rotation_error_deg"] == pytest.approx(ROT_FLOOR) and drone_small["pos_err_px"] == 4.0
+    assert (ground_medium["count"], ground_medium["det_acc75"], ground_medium["model_aae"]) == (1, 1.0, 32.0)
+    assert ground_medium["pos_err_px"] == 5.0 and "rotation_error_deg" not in ground_medium
 
 
 # ---------------------------------------------------------------------------------------------- several queries
@@ -273,6 +279,27 @@ def test_update_samples_and_reset():
     assert metric.compute()["count"] == 0
 
 
+def test_update_samples_takes_groups_and_pose_like_update():
+    """The hand case given in the official evaluator's terms (pixel GT boxes, probabilities, clipped
+    camera) with its groups and pose: every reported value, per group too, is that of ``update``."""
+    outputs, batch = hand_case()
+    by_batch = GeoLocMetrics(S)
+    by_batch.update(outputs, batch)
+    by_samples = GeoLocMetrics(S)
+    by_samples.update_samples(
+        outputs["pred_boxes"][:, 0].numpy(), np.array([[0, 0, 8, 8]] * 3 + [[4, 4, 12, 12]], np.float32),
+        torch.sigmoid(outputs["mask_logits"][:, 0]).numpy(), batch["target_mask"][:, 0].numpy(),
+        groups=batch["meta"], pred_rotation=outputs["rotation_matrix"].numpy(), gt_rotation=batch["rotation"].numpy(),
+        has_rotation=batch["has_rotation"].numpy(), pred_position=outputs["position"].numpy(),
+        gt_position=np.clip(batch["camera_position"].numpy(), 0, 1), has_pose=batch["has_pose"].numpy())
+    expected, got = by_batch.compute(), by_samples.compute()
+    assert got["rot_err"] == pytest.approx(HAND_OVERALL["rot_err"]) and got["pos_err"] == pytest.approx(17 / 3)
+    assert got["size/medium/count"] == 1 and got["task×size/ground/small/count"] == 1
+    assert set(got) == set(expected)
+    for key, value in expected.items():
+        assert got[key] == value or (math.isnan(value) and math.isnan(got[key])), key
+
+
 def test_bf16_outputs_give_the_float32_values_and_sizes_are_checked_separately():
     outputs, batch = hand_case()
     reference = GeoLocMetrics(image_size=S)
@@ -289,3 +316,126 @@ def test_bf16_outputs_give_the_float32_values_and_sizes_are_checked_separately()
         GeoLocMetrics(image_size=S).update({**outputs, "mask_logits": outputs["mask_logits"][..., :8]}, batch)
     with pytest.raises(ValueError, match="S x S masks"):
         GeoLocMetrics(image_size=S).update(outputs, {**batch, "target_mask": batch["target_mask"][..., :8, :]})
+
+
+def _halves():
+    """The hand case as two batches (A, B and C, D), for the accumulation tests."""
+    outputs, batch = hand_case()
+    parts = []
+    for index in (slice(0, 2), slice(2, 4)):
+        part_batch = {k: v[index] for k, v in batch.items() if k != "meta"}
+        part_batch["meta"] = {k: v[index] for k, v in batch["meta"].items()}
+        parts.append(({k: v[index] for k, v in outputs.items()}, part_batch))
+    return parts
+
+
+def _same(got: dict, expected: dict) -> None:
+    assert set(got) == set(expected)
+    for key, value in expected.items():
+        assert got[key] == pytest.approx(value, rel=1e-12) or (math.isnan(value) and math.isnan(got[key])), key
+
+
+def test_updates_accumulate_and_merged_states_add_up():
+    """Two updates give the one-batch result (the states add); two metrics merged as a DDP sync would
+    (torchmetrics ``merge_state`` applies each state's reduction: a sum) give it too. The states keep
+    float64 sums and int64 counts (exact counts at any data-set size)."""
+    outputs, batch = hand_case()
+    whole = GeoLocMetrics(S)
+    whole.update(outputs, batch)
+    expected = whole.compute()
+    assert whole.sums.dtype == torch.float64 and whole.counts.dtype == torch.int64
+    (out_a, batch_a), (out_b, batch_b) = _halves()
+    twice = GeoLocMetrics(S)
+    twice.update(out_a, batch_a)
+    twice.update(out_b, batch_b)
+    _same(twice.compute(), expected)
+    first, second = GeoLocMetrics(S), GeoLocMetrics(S)
+    first.update(out_a, batch_a)
+    second.update(out_b, batch_b)
+    first.merge_state(second)
+    assert first.counts.dtype == torch.int64 and first.counts.shape == whole.counts.shape
+    _same(first.compute(), expected)
+    assert expected["count"] == 4 and expected["acc50"] == HAND_OVERALL["acc50"]
+
+
+def test_pose_is_evaluated_only_when_both_sides_have_it():
+    """A rotation / position in the outputs without its ground truth in the batch (or the reverse) is not
+    evaluated: NaN, no error."""
+    outputs, batch = hand_case()
+    no_gt = {k: v for k, v in batch.items() if k not in ("rotation", "camera_position")}
+    metric = GeoLocMetrics(S)
+    metric.update(outputs, no_gt)
+    result = metric.compute()
+    assert math.isnan(result["rot_err"]) and math.isnan(result["pos_err"]) and result["count"] == 4
+    no_pred = GeoLocMetrics(S)
+    no_pred.update({k: v for k, v in outputs.items() if k not in ("rotation_matrix", "position")}, batch)
+    result = no_pred.compute()
+    assert math.isnan(result["rot_err"]) and math.isnan(result["pos_err"])
+    assert result["box_miou"] == HAND_OVERALL["box_miou"]
+
+
+def test_camera_is_clipped_to_the_tile_from_below_too():
+    """GT camera (-0.5, 0.5) is clipped to (0, 0.5): against a prediction (0.25, 0.5) that is 0.25 S."""
+    outputs, batch = hand_case()
+    outputs["position"] = torch.tensor([[0.25, 0.5]] * 4)
+    batch["camera_position"] = torch.tensor([[-0.5, 0.5]] * 4)
+    batch["has_pose"] = torch.tensor([True, False, False, False])
+    metric = GeoLocMetrics(S, group_keys=())
+    metric.update(outputs, batch)
+    assert metric.compute()["pos_err"] == 0.25 * S
+
+
+def test_pose_given_as_none_to_update_samples_is_not_evaluated():
+    outputs, batch = hand_case()
+    metric = GeoLocMetrics(S, group_keys=())
+    metric.update_samples(
+        outputs["pred_boxes"][:, 0].numpy(), np.array([[0, 0, 8, 8]] * 3 + [[4, 4, 12, 12]], np.float32),
+        torch.sigmoid(outputs["mask_logits"][:, 0]).numpy(), batch["target_mask"][:, 0].numpy(),
+        pred_rotation=None, gt_rotation=None, has_rotation=None,
+        pred_position=outputs["position"].numpy(), gt_position=np.clip(batch["camera_position"].numpy(), 0, 1),
+        has_pose=None)
+    result = metric.compute()
+    assert math.isnan(result["rot_err"]) and result["count"] == 4
+    # no has_pose: all four samples count; C: (0.9, 0.9) vs (0, 0) is 0.9 sqrt(2) S in float32
+    c_error = float(np.linalg.norm(np.float32([0.9, 0.9])) * S)
+    assert result["pos_err"] == pytest.approx((4.0 + 8.0 + c_error + 5.0) / 4, rel=1e-9)
+
+
+def test_groups_compare_labels_exactly_and_a_missing_label_is_no_group():
+    """Labels are compared as exact strings: "small\\x00" (a NUL-padded string) is not "small"; a missing
+    label (None) is in no group, not even one named "None"."""
+    outputs, batch = hand_case()
+    metric = GeoLocMetrics(S, group_keys=("size_category",), group_values={"size_category": ("small", "None")})
+    (out_a, batch_a), (out_b, batch_b) = _halves()
+    batch_a["meta"] = {"size_category": ["small", "small\x00"]}
+    batch_b["meta"] = {"size_category": [None, "small"]}
+    metric.update(out_a, batch_a)
+    metric.update(out_b, batch_b)
+    result = metric.compute()
+    assert result["size/small/count"] == 2 and result["count"] == 4 and "size/None/count" not in result
+    assert result["size/small/box_miou"] == (0.5 + 1.0) / 2  # A and D
+
+
+def test_custom_cross_groups_are_named_after_their_keys():
+    outputs, batch = hand_case()
+    metric = GeoLocMetrics(S, group_keys=("weather", "time"), cross_groups=(("weather", "time"),),
+                           group_values={"weather": ("rain", "sun"), "time": ("day", "night")})
+    batch["meta"] = {"weather": ["sun", "sun", "rain", "sun"], "time": ["day", "night", "day", "day"]}
+    metric.update(outputs, batch)
+    result = metric.compute()
+    assert result["weather×time/sun/day/count"] == 2 and result["weather×time/rain/day/count"] == 1
+    assert result["weather×time/sun/day/box_miou"] == (0.5 + 1.0) / 2 and result["time/night/acc75"] == 1.0
+    assert "weather×time/rain/night/count" not in result
+
+
+def test_a_metric_without_pose_ground_truth_computes_without_warnings():
+    """No sample with a rotation / position GT: those means are NaN, said without numpy's 0 / 0 warning."""
+    import warnings
+
+    outputs, batch = hand_case()
+    metric = GeoLocMetrics(S)
+    metric.update({k: v for k, v in outputs.items() if k not in ("rotation_matrix", "position")}, batch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = metric.compute()
+    assert math.isnan(result["rot_err"]) and math.isnan(result["task/drone/pos_err"])

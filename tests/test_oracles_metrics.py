@@ -304,3 +304,114 @@ def test_summary_groups_and_pose_means_by_hand():
     assert summary["task/drone"]["pos_err_px"] == 32.0 and summary["task/ground"]["det_acc50"] == 1.0
     assert summary["task/ground"]["det_acc75"] == 0.0 and summary["task/drone"]["count"] == 2
     assert "rotation_error_deg" not in summary["overall"]
+
+
+def test_summary_labels_compare_as_python_values():
+    """A label matches a group value by Python ``==``, as the official ``r[key] == value``: an integer label
+    1 (a record file that stored a number) is not the group "1", whatever the other labels are."""
+    pred, gt = iou_exactly(0.5)
+    pred2, gt2 = iou_exactly(1.0)
+    values = per_sample_metrics(np.concatenate([pred, pred2, pred2]), np.concatenate([gt, gt2, gt2]),
+                                np.zeros((3, 4, 4)), np.zeros((3, 4, 4)), 64)
+    group_values = {"task_type": ("drone",), "size_category": ("1", "2"), "shape_category": ()}
+    summary = summarize_samples(values, {"task_type": ["drone"] * 3, "size_category": [1, "1", "2"]}, group_values)
+    assert list(summary) == ["overall", "task/drone", "size/1", "size/2", "task×size/drone/1", "task×size/drone/2"]
+    assert summary["size/1"]["count"] == 1 and summary["size/1"]["det_miou"] == 1.0
+    assert summary["task×size/drone/2"]["count"] == 1 and summary["overall"]["count"] == 3
+
+
+# ------------------------------------------------------------------------- input precision and dtypes
+def test_masks_of_any_dtype_count_pixels_not_values():
+    """``mask_metrics`` takes any mask whose non-zero pixels are foreground: uint8 0 / 255 masks (as read
+    from a PNG) give the values of the boolean masks, not sums of 255s."""
+    pred = np.zeros((1, 4, 4), np.uint8)
+    gt = np.zeros((1, 4, 4), np.uint8)
+    pred[0, 0, :2] = 255   # 2 px
+    gt[0, 0, :] = 255      # 4 px, 2 shared
+    out = mask_metrics(pred, gt)
+    assert (out["mask_iou"][0], out["mask_dice"][0], out["mask_aae"][0]) == (0.5, 2 * 2 / 6, 2.0)
+    assert out["mask_me"][0] == 1.0  # centroids (0.5, 0) and (1.5, 0)
+    both = mask_metrics(pred.astype(bool), gt.astype(bool))
+    assert all(both[k].tolist() == out[k].tolist() for k in out)
+
+
+def test_single_pixel_masks():
+    """Union and total of one pixel: the shared pixel gives IoU = Dice = 1; one pixel against an empty
+    mask gives 0 and the diagonal."""
+    one = np.zeros((2, 4, 4), bool)
+    one[:, 1, 2] = True
+    empty_gt = one.copy()
+    empty_gt[1] = False
+    out = mask_metrics(one, empty_gt)
+    assert out["mask_iou"].tolist() == [1.0, 0.0] and out["mask_dice"].tolist() == [1.0, 0.0]
+    assert out["mask_aae"].tolist() == [0.0, 1.0] and out["mask_me"].tolist() == [0.0, math.hypot(4, 4)]
+
+
+def test_float64_rotation_inputs_are_rounded_to_float32_first():
+    """A float64 prediction Rz(1e-3) against the identity: the official rule rounds it to float32
+    (cos 1e-3 = 1 - 5e-7 becomes 1 - 8 x 2^-24) before the product and trace: 0.05600 deg, not the
+    float64 0.05730."""
+    got = rotation_error_deg(rz(1e-3)[None], np.eye(3)[None])[0]
+    assert got == pytest.approx(official_angle(1e-3), abs=1e-9)
+    assert abs(got - math.degrees(1e-3)) > 1e-3
+    c32 = f32(math.cos(1e-3))
+    assert got == pytest.approx(math.degrees(math.acos(((c32 + c32) + 1.0 - 1.0) / 2.0)), abs=1e-9)
+
+
+def test_float64_positions_are_rounded_to_float32_first():
+    """0.1 + 1e-9 and 0.1 are the same float32: the official position error is exactly 0 (float64 would
+    leave 5e-7 px); likewise with the float64 value on the GT side."""
+    near = np.array([[0.1 + 1e-9, 0.2]])
+    exact = np.array([[0.1, 0.2]])
+    assert position_error_px(near, exact, 518).tolist() == [0.0]
+    assert position_error_px(exact, near, 518).tolist() == [0.0]
+
+
+def test_pose_needs_both_prediction_and_ground_truth():
+    pred, gt = iou_exactly(1.0)
+    out = per_sample_metrics(pred, gt, EMPTY, EMPTY, 64, pred_rotation=np.eye(3)[None], pred_position=np.zeros((1, 2)))
+    assert np.isnan(out["rot_err_deg"]).all() and np.isnan(out["pos_err_px"]).all()
+    out = per_sample_metrics(pred, gt, EMPTY, EMPTY, 64, gt_rotation=np.eye(3)[None], gt_position=np.zeros((1, 2)))
+    assert np.isnan(out["rot_err_deg"]).all() and np.isnan(out["pos_err_px"]).all()
+
+
+def test_pose_flags_may_be_integers_columns_or_absent():
+    """Flags 1 / 0 (an integer tensor) and [N, 1] columns select like booleans; no rotation flag means
+    every sample counts."""
+    pred, gt = iou_exactly(1.0)
+    pred, gt = np.repeat(pred, 3, 0), np.repeat(gt, 3, 0)
+    masks = np.zeros((3, 4, 4), np.float32)
+    pose = {"pred_rotation": np.stack([np.eye(3)] * 3), "gt_rotation": np.stack([rz(math.pi / 2)] * 3),
+            "pred_position": np.zeros((3, 2)), "gt_position": np.array([[0.75, 0.0], [0.0, 0.25], [0.0, 0.5]])}
+    quarter = pytest.approx(90.0, abs=1e-4)
+    every = per_sample_metrics(pred, gt, masks, masks, 64, **pose)
+    assert every["rot_err_deg"].tolist() == [quarter] * 3 and every["pos_err_px"].tolist() == [48.0, 16.0, 32.0]
+    for rot_flags, pos_flags in ((np.array([0, 1, 1]), np.array([1, 1, 0])),
+                                 (np.array([[False], [True], [True]]), np.array([[True], [True], [False]]))):
+        out = per_sample_metrics(pred, gt, masks, masks, 64, has_rotation=rot_flags, has_pose=pos_flags, **pose)
+        assert math.isnan(out["rot_err_deg"][0]) and out["rot_err_deg"][1:].tolist() == [quarter] * 2
+        assert out["pos_err_px"][:2].tolist() == [48.0, 16.0] and math.isnan(out["pos_err_px"][2])
+
+
+def test_numpy_inputs_keep_integer_and_bool_dtypes():
+    """Only reduced-precision floats are widened (to float32): integers stay exact (2^24 + 1 is not a
+    float32), booleans stay booleans, float64 stays float64."""
+    from gageo.metrics.geoloc import _numpy
+
+    big = _numpy(torch.tensor([2**24 + 1]))
+    assert big.dtype == np.int64 and big.tolist() == [2**24 + 1]
+    assert _numpy(torch.tensor([True, False])).dtype == np.bool_
+    assert _numpy(torch.tensor([0.1], dtype=torch.float64)).tolist() == [0.1]
+    half = _numpy(torch.tensor([0.1], dtype=torch.bfloat16))
+    assert half.dtype == np.float32 and half.tolist() == [f32(0.10009765625)]
+    assert _numpy([1, 2]).tolist() == [1, 2]
+
+
+def test_geoloc_argument_messages():
+    metric = GeoLocMetrics(image_size=4)
+    ok_out = {"pred_boxes": torch.full((1, 1, 4), 0.5), "mask_logits": torch.zeros(1, 1, 4, 4)}
+    ok_batch = {"target_box": torch.tensor([[0.5, 0.5, 0.5, 0.5]]), "target_mask": torch.zeros(1, 1, 4, 4)}
+    with pytest.raises(TypeError, match=r"^GeoLocMetrics\.update takes \(outputs, batch\); use update_samples"):
+        metric.update(ok_out, None)
+    with pytest.raises(ValueError, match=r"mask_logits \[B,Q,H,W\]; got \(1, 1, 4\) and \(1, 4, 4\)"):
+        metric.update({**ok_out, "mask_logits": torch.zeros(1, 4, 4)}, ok_batch)

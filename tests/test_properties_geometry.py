@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import math
+import struct
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -255,6 +256,204 @@ def test_rotation_per_style():
                                euler(0, 45, 0), atol=1e-6)
     np.testing.assert_allclose(test_style._rotation(record((0, 0, 1, 1), None, (8, 8), yaw=30.0, pitch=60.0, roll=5.0)).numpy(),
                                euler(30, 60, 5), atol=1e-6)
+
+
+def draws(seed, *ranges):
+    """The offsets a window takes from ``torch.Generator().manual_seed(seed)``: one uniform integer draw
+    ``torch.randint(lo, hi + 1)`` per axis whose range is not empty, x first (an axis that needs the
+    fallback takes no draw)."""
+    generator = torch.Generator().manual_seed(seed)
+    return [int(torch.randint(lo, hi + 1, (1,), generator=generator)) for lo, hi in ranges]
+
+
+def window(style, box, camera, seed, raw=300, crop=100, **kwargs):
+    geo = Geometry(style, "random", 100, crop_size=crop, **kwargs)
+    return list(geo.crop_window(record(box, camera, (raw, raw)), torch.Generator().manual_seed(seed)))
+
+
+SEEDS = range(6)
+
+
+def test_training_window_ranges_by_hand():
+    """Raw 300 x 300, crop 100: the integer offset range per axis is [max(0, ceil(hi) - 100),
+    min(200, floor(lo))] over the union of box and camera; the draw is uniform over it."""
+    for seed in SEEDS:
+        # camera x 100.000001: 101 - 100 = 1 for the test style (float64 camera); the training style reads
+        # the camera in float32 (100.0): 0. y: box 20..30 and camera 5: [0, 5]
+        assert window("official_test", (20, 20, 10, 10), (100.000001, 5.0), seed) == draws(seed, (1, 20), (0, 5))
+        assert window("official_train", (20, 20, 10, 10), (100.000001, 5.0), seed) == draws(seed, (0, 20), (0, 5))
+        # the test style clips the camera (-5, -5) to the image: both axes [0, 0]
+        assert window("official_test", (10, 10, 10, 10), (-5.0, -5.0), seed) == [0, 0]
+        # a box filling a window on both axes: the window is the box, in either style
+        for style in ("official_train", "official_test"):
+            assert window(style, (0, 0, 100, 100), (50, 50), seed) == [0, 0]
+            assert window(style, (100, 100, 100, 100), None, seed) == [100, 100]
+        # no camera: x has the single offset 0 (still one draw), y is [0, 20]
+        assert window("official_test", (0, 20, 10, 10), None, seed) == draws(seed, (0, 0), (0, 20))
+
+
+def test_training_window_fallbacks_by_hand():
+    """Where no window holds box and camera on an axis: the window centred on their union, truncated
+    in float32 (training style) or rounded (test style), clamped to [0, W - crop]."""
+    for seed in SEEDS:
+        # box x 10..20, camera x 191.2: centre - 50 = 50.6 (float32 50.599998): 50 truncated, 51 rounded;
+        # y (box 40..50, camera 45) takes the only draw, [0, 40]
+        assert window("official_train", (10, 40, 10, 10), (191.2, 45.0), seed) == [50, *draws(seed, (0, 40))]
+        assert window("official_test", (10, 40, 10, 10), (191.2, 45.0), seed) == [51, *draws(seed, (0, 40))]
+        # box x 9.99999999 is 10.0 in float32: (10 + 190) / 2 - 50 = 50 exactly (49.999999995 in float64)
+        assert window("official_train", (9.99999999, 40, 10, 10), (190.0, 45.0), seed) == [50, *draws(seed, (0, 40))]
+        # a box from x -20 to 30: the training style keeps -20, needs the fallback (-45, clamped to 0) and
+        # takes no x draw; the test style clips it to 0..30, whose single offset 0 takes a draw
+        assert window("official_train", (-20, 40, 50, 10), None, seed) == [0, *draws(seed, (0, 40))]
+        assert window("official_test", (-20, 40, 50, 10), None, seed) == draws(seed, (0, 0), (0, 40))
+        # box x 0..100.9: no offset fits (1 > 0); the centre 0.45 rounds to 0
+        assert window("official_test", (0, 0, 100.9, 10), None, seed) == [0, 0]
+        # no camera in the record, default_centre: the raw centre (150, 150) joins the box 20..30; the union
+        # 20..150 is wider than the crop: centred at 85 - 50 = 35 on both axes, in either style
+        for style in ("official_train", "official_test"):
+            assert window(style, (20, 20, 10, 10), None, seed, missing_camera="default_centre",
+                          raw_satellite_size=300) == [35, 35]
+
+
+def test_training_window_box_is_read_in_float32():
+    """Box x 1000.00003 is 1000.0 in float32: inside the window it starts at 1000 - x0 exactly (the
+    float64 value would leave 3e-5), so cx = (1000 - x0 + 25) / 100."""
+    geo = Geometry("official_train", "random", 100, crop_size=100)
+    rec = record((1000.00003, 40.0, 50, 10), None, (2000, 2000))
+    for seed in SEEDS:
+        x0, y0 = geo.crop_window(rec, torch.Generator().manual_seed(seed))
+        target, _, offset = geo._reference_geometry(rec, torch.Generator().manual_seed(seed))
+        assert offset == (x0, y0) and 951 <= x0 <= 1000
+        assert target.tolist() == [_f32((1025 - x0) / 100), _f32((45 - y0) / 100), _f32(0.5), _f32(0.1)]
+
+
+def test_camera_position_precision_dtype_and_clip_by_hand():
+    """The camera is read in float32 and every step stays float32 (the official loaders' numpy
+    arithmetic): position = f32(f32(c * f32(S / W)) / S) for a pre-cropped reference, and
+    f32(f32((c - x0) * f32(S / crop)) / S) in a training window (values where the float64 steps would
+    round differently). Only the test style clips the position to [0, 1]."""
+    rec = record((10, 10, 20, 20), (2.2, 1.3), (333, 517))
+    geo = Geometry("official_train", "none", 112)
+    assert geo._camera_px(rec).dtype == np.float32
+    position = geo._reference_geometry(rec, None)[1]
+    expected = [_f32(_f32(_f32(2.2) * _f32(112 / 333)) / 112), _f32(_f32(_f32(1.3) * _f32(112 / 517)) / 112)]
+    assert position.dtype == np.float32 and position.tolist() == expected
+    assert expected != [_f32(_f32(2.2) * (112 / 333) / 112), _f32(_f32(1.3) * (112 / 517) / 112)]
+    # a training window of 150 px at S = 100, pinned to (100, 100) by a box that fills it
+    crop = Geometry("official_train", "random", 100, crop_size=150)
+    rec = record((100, 100, 150, 150), (101.3, 103.0), (400, 400))
+    target, position, offset = crop._reference_geometry(rec, torch.Generator().manual_seed(0))
+    scale = _f32(100 / 150)
+    expected = [_f32(_f32((_f32(101.3) - 100) * scale) / 100), _f32(_f32((_f32(103.0) - 100) * scale) / 100)]
+    assert offset == (100, 100) and position.dtype == np.float32 and position.tolist() == expected
+    assert expected != [_f32((_f32(101.3) - 100) * scale / 100), _f32((_f32(103.0) - 100) * scale / 100)]
+    assert target.tolist() == [0.5, 0.5, 1.0, 1.0]
+    # pre-cropped 200 x 100 at S = 100, camera (250, 50): (125, 50) px, position (1.25, 0.5); the test style
+    # clips it to (1, 0.5)
+    rec = record((10, 10, 20, 20), (250.0, 50.0), (200, 100))
+    for style, expected in (("official_train", [1.25, 0.5]), ("official_test", [1.0, 0.5])):
+        position = Geometry(style, "none", 100)._reference_geometry(rec, None)[1]
+        assert position.dtype == np.float32 and position.tolist() == expected
+    centre = Geometry("official_test", "none", 56, missing_camera="default_centre", raw_satellite_size=280)
+    assert centre._camera_px(record((10, 10, 20, 20), None, (280, 280))).dtype == np.float32
+    unknown = Geometry("official_test", "none", 56, missing_camera="unsupervised")
+    assert unknown._reference_geometry(record((10, 10, 20, 20), None, (280, 280)), None)[1].dtype == np.float32
+
+
+def test_identity_rotation_is_float32_under_any_default_dtype():
+    """A record without yaw gets the float32 identity, like every other rotation (which numpy builds in
+    float32), also when torch's default dtype is float64, so a batch never mixes dtypes."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        eye = Geometry("official_test", "none", 56)._rotation(record((0, 0, 1, 1), None, (8, 8), yaw=None))
+        turned = Geometry("official_test", "none", 56)._rotation(record((0, 0, 1, 1), None, (8, 8), yaw=30.0))
+    finally:
+        torch.set_default_dtype(previous)
+    assert eye.dtype == torch.float32 and turned.dtype == torch.float32
+    assert eye.tolist() == [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+
+
+def _f32(x: float) -> float:
+    """``x`` rounded to the nearest float32 (plain Python)."""
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def test_query_prompt_scaling_precision_per_style():
+    """A 333 x 517 query at S = 112 (sx = 112/333, sy = 112/517, alternating x / y): the training style
+    multiplies the float32 values by the float64 factors and rounds once (the official
+    ``_resize_mono``); the test style multiplies in float32 by the float32 factors (``EvalDataset``:
+    float32 scalar times Python float). Values chosen where the two differ: x 44.4, y 37.3 and y 44.4
+    (x 101.7 rounds the same both ways)."""
+    values = np.array([44.4, 37.3, 101.7, 44.4])
+    sx, sy = 112 / 333, 112 / 517
+    factors = [sx, sy, sx, sy]
+    train = Geometry("official_train", "none", 112)._scale(values, sx, sy)
+    test = Geometry("official_test", "none", 112)._scale(values, sx, sy)
+    # float32 x float32 is exact in float64, so rounding it once is numpy's float32 product
+    expected_train = [_f32(_f32(v) * f) for v, f in zip(values, factors)]
+    expected_test = [_f32(_f32(v) * _f32(f)) for v, f in zip(values, factors)]
+    assert train.dtype == np.float32 and test.dtype == np.float32 and train.shape == test.shape == (4,)
+    assert train.tolist() == expected_train and test.tolist() == expected_test
+    assert [a != b for a, b in zip(expected_train, expected_test)] == [True, True, False, True]
+    point = Geometry("official_test", "none", 112)._scale(np.array([333.0, 517.0]), sx, sy)
+    assert point.tolist() == [112.0, 112.0]  # the far corner maps to S on both axes
+
+
+def test_image_sizes_are_read_from_the_header_once(tmp_path):
+    """A record without sizes reads (width, height) from the image files under data_root and keeps them;
+    a record with sizes never opens a file (here none exists)."""
+    from dataclasses import replace
+
+    from PIL import Image
+
+    Image.new("RGB", (7, 5)).save(tmp_path / "q.png")
+    Image.new("RGB", (9, 11)).save(tmp_path / "r.png")
+    geo = Geometry("official_test", "none", 56)
+    geo.data_root = tmp_path
+    rec = replace(record((0, 0, 1, 1), None, None), query_file="q.png", reference_file="r.png", query_size=None)
+    assert geo.query_size(rec) == (7, 5) and rec.query_size == (7, 5)
+    assert geo.reference_size(rec) == (9, 11) and rec.reference_size == (9, 11)
+    (tmp_path / "q.png").unlink()
+    (tmp_path / "r.png").unlink()
+    assert geo.query_size(rec) == (7, 5) and geo.reference_size(rec) == (9, 11)
+    given_sizes = replace(record((0, 0, 1, 1), None, (30, 40)), query_file="gone.png", reference_file="gone.png")
+    assert geo.query_size(given_sizes) == (64, 64) and geo.reference_size(given_sizes) == (30, 40)
+
+
+class CheckedGeometry(Geometry):
+    """Records which records went through the dataset's late checks."""
+
+    def _late_checks(self, rec):
+        self.checked.append(rec.index)
+
+
+def test_target_box_of_a_sample_by_hand():
+    """``target_box(index)`` is the normalised cxcywh box of record ``index`` after its late checks.
+    Pre-cropped 200 x 100 reference at S = 100: box (20, 10, 50, 40) px scales by (0.5, 1) to
+    (10, 10, 25, 40), centre (22.5, 30): (0.225, 0.3, 0.25, 0.4) in float32. A training window: raw 300,
+    crop 100 = S, box (100, 100, 20, 20) with the camera inside it: the box at (100 - x0, 100 - y0) in the
+    window of the given generator."""
+    from dataclasses import replace
+
+    geo = CheckedGeometry("official_test", "none", 100)
+    geo.checked = []
+    geo.records = [record((0, 0, 5, 5), None, (200, 100)),
+                   replace(record((20, 10, 50, 40), None, (200, 100)), index=1)]
+    box = geo.target_box(1)
+    assert box.dtype == torch.float32 and geo.checked == [1]
+    assert box.tolist() == [_f32(0.225), _f32(0.3), _f32(0.25), _f32(0.4)]
+    train = CheckedGeometry("official_train", "random", 100, crop_size=100)
+    train.checked = []
+    train.records = [record((0, 0, 5, 5), None, (300, 300)),
+                     replace(record((100, 100, 20, 20), (110, 110), (300, 300)), index=1)]
+    boxes = set()
+    for seed in range(4):
+        x0, y0 = train.crop_window(train.records[1], torch.Generator().manual_seed(seed))
+        got = train.target_box(1, torch.Generator().manual_seed(seed))
+        assert got.tolist() == [_f32((110 - x0) / 100), _f32((110 - y0) / 100), _f32(0.2), _f32(0.2)]
+        boxes.add(tuple(got.tolist()))
+    assert len(boxes) > 1 and train.checked == [1, 1, 1, 1]
 
 
 # --------------------------------------------------------------------------------- CMA-Loc record fallbacks

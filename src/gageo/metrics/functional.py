@@ -45,16 +45,17 @@ def mask_metrics(pred_mask: np.ndarray, gt_mask: np.ndarray) -> dict[str, np.nda
     union = np.logical_or(pred, gt).sum((1, 2))
     n_pred, n_gt = pred.sum((1, 2)), gt.sum((1, 2))
     total = n_pred + n_gt
-    iou = np.where(union == 0, 1.0, inter.astype(np.float64) / np.maximum(union, 1).astype(np.float64))
-    dice = np.where(total == 0, 1.0, 2.0 * inter.astype(np.float64) / np.maximum(total, 1).astype(np.float64))
-    aae = np.abs(n_pred.astype(np.int64) - n_gt.astype(np.int64)).astype(np.float64)
-    cols, rows = np.arange(width, dtype=np.int64), np.arange(height, dtype=np.int64)
+    # The counts are int64 (numpy sums booleans in the default integer); their true quotients are float64.
+    iou = np.where(union == 0, 1.0, inter / np.maximum(union, 1))
+    dice = np.where(total == 0, 1.0, 2.0 * inter / np.maximum(total, 1))
+    aae = np.abs(n_pred - n_gt).astype(np.float64)
+    cols, rows = np.arange(width), np.arange(height)
 
     def centroid(mask: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # Integer index sums are exact, so sum / count equals numpy's mean of the index arrays.
         safe = np.maximum(count, 1)
-        x = (mask.sum(1, dtype=np.int64) @ cols) / safe
-        y = (mask.sum(2, dtype=np.int64) @ rows) / safe
+        x = (mask.sum(1) @ cols) / safe
+        y = (mask.sum(2) @ rows) / safe
         return x, y
 
     (px, py), (gx, gy) = centroid(pred, n_pred), centroid(gt, n_gt)

@@ -145,7 +145,6 @@ class GeoLocMetrics(Metric):
         if pred_boxes.dim() != 3 or mask_logits.dim() != 4:
             raise ValueError(f"pred_boxes must be [B,Q,4] and mask_logits [B,Q,H,W]; got "
                              f"{tuple(pred_boxes.shape)} and {tuple(mask_logits.shape)}")
-        num = pred_boxes.shape[0]
         best = select_best(outputs)  # official: the most confident query (the inference pipeline's choice too)
         prob = torch.sigmoid(best.mask_logits.float())
         target_mask = batch["target_mask"]
@@ -157,15 +156,16 @@ class GeoLocMetrics(Metric):
                 f"{tuple(mask_logits.shape)} and batch['target_mask'] {tuple(batch['target_mask'].shape)}"
             )
         gt_xyxy = cxcywh_norm_to_xyxy_px(_numpy(batch["target_box"]), self.image_size)
+        # Without a has_rotation / has_pose flag every sample counts (per_sample_metrics reads None so).
         pose: dict = {}
         if "rotation_matrix" in outputs and "rotation" in batch:
             pose["pred_rotation"] = _numpy(outputs["rotation_matrix"])
             pose["gt_rotation"] = _numpy(batch["rotation"])
-            pose["has_rotation"] = _numpy(batch.get("has_rotation", np.ones(num, bool))).astype(bool)
+            pose["has_rotation"] = batch.get("has_rotation")
         if "position" in outputs and "camera_position" in batch:
             pose["pred_position"] = _numpy(outputs["position"])
             pose["gt_position"] = np.clip(_numpy(batch["camera_position"]).astype(np.float32), 0.0, 1.0)
-            pose["has_pose"] = _numpy(batch.get("has_pose", np.ones(num, bool))).astype(bool)
+            pose["has_pose"] = batch.get("has_pose")
         meta = batch.get("meta") or {}
         groups = {k: meta[k] for k in self.group_keys if k in meta}
         self._accumulate(_numpy(best.box_cxcywh), gt_xyxy, _numpy(prob), _numpy(target_mask),
