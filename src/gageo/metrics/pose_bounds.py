@@ -34,14 +34,19 @@ def identity_rotation_errors(rotation: np.ndarray) -> np.ndarray:
     return rotation_error_deg(np.broadcast_to(np.eye(3, dtype=np.float32), rot.shape), rot)
 
 
+def _optical_axis(rotation: np.ndarray) -> np.ndarray:
+    """``R·(0, 0, 1)`` [N,3]: the third column of each rotation, in float64."""
+    return np.asarray(rotation, dtype=np.float64).reshape(-1, 3, 3)[:, :, 2]
+
+
 def heading_of(rotation: np.ndarray) -> np.ndarray:
     """Heading (radians) of each camera's optical axis on the reference ground plane [N]."""
-    axis = np.asarray(rotation, dtype=np.float64).reshape(-1, 3, 3) @ np.array([0.0, 0.0, 1.0])
+    axis = _optical_axis(rotation)
     return np.arctan2(axis[:, 1], axis[:, 0])
 
 
 def _pitch_of(rotation: np.ndarray) -> np.ndarray:
-    axis = np.asarray(rotation, dtype=np.float64).reshape(-1, 3, 3) @ np.array([0.0, 0.0, 1.0])
+    axis = _optical_axis(rotation)
     return np.arctan2(np.hypot(axis[:, 0], axis[:, 1]), axis[:, 2])  # angle of the axis from +z
 
 
