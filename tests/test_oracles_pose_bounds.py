@@ -11,6 +11,7 @@ the script's agreement with ``GeoLocMetrics``.
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 import pytest
@@ -24,6 +25,12 @@ from gageo.metrics.pose_bounds import (
     pose_bounds,
     rotation_from_heading_pitch,
 )
+
+
+def f32(x: float) -> float:
+    """``x`` rounded to the nearest float32 (plain Python)."""
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
 
 ROT_FLOOR = math.degrees(math.acos(1 - 1e-7))  # identical rotations: the official clip at 1 - 1e-7
 # Rz(heading) Ry(90 deg): the optical axis (third column) is (cos h, sin h, 0)
@@ -140,3 +147,78 @@ def test_pose_bounds_needs_samples():
         pose_bounds(np.zeros((0, 2)), np.zeros((0, 4)), np.zeros((0, 3, 3)), 64)
     with pytest.raises(ValueError, match="got 2 cameras, 2 boxes, 1 rotations"):
         pose_bounds(np.zeros((2, 2)), np.zeros((2, 4)), np.zeros((1, 3, 3)), 64)
+
+
+def test_cameras_and_predictions_are_clipped_at_the_left_edge_too():
+    """Heading 0 for both. Camera A (-0.25, 0.5) is clipped to (0, 0.5): offsets (-0.125, 0) from target
+    (0.125, 0.5) and (-0.25, 0) for B (target (0.5, 0.5), camera (0.25, 0.5)); the mean -0.1875 puts A's
+    prediction at -0.0625, clipped to 0 (0 px off), B's 0.0625 tiles (4 px) off."""
+    cams = np.array([[-0.25, 0.5], [0.25, 0.5]])
+    boxes = np.array([[0.125, 0.5, 0.1, 0.1], [0.5, 0.5, 0.1, 0.1]])
+    out = pose_bounds(cams, boxes, np.stack([LOOK_X, LOOK_X]), 64)
+    assert out["pos_given_target"] == pytest.approx(2.0, rel=1e-6)
+    assert out["pos_given_target_heading"] == pytest.approx(2.0, rel=1e-6)
+    assert out["offset_px"] == pytest.approx(0.1875 * 64, rel=1e-9)
+    assert out["pos_tile_centre"] == pytest.approx((32.0 + 16.0) / 2, rel=1e-9)
+
+
+def test_the_better_turn_sign_is_kept_either_way():
+    """Camera 1 (heading 90 deg) sits at (-0.25, 0.1875) from its target: turned by -90 deg that is (0.1875,
+    0.25), camera 0's offset (heading 0). The + sign fits both exactly (0 px, offset 0.3125 S = 20 px); the -
+    sign's offsets cancel (offset 0, each camera 20 px off). The hand case of
+    ``test_pose_bounds_of_two_samples_by_hand`` keeps the - sign."""
+    cams = np.array([[0.6875, 0.75], [0.25, 0.6875]])
+    boxes = np.array([[0.5, 0.5, 0.1, 0.1], [0.5, 0.5, 0.1, 0.1]])
+    out = pose_bounds(cams, boxes, np.stack([LOOK_X, LOOK_Y]), 64)
+    assert out["pos_given_target_heading"] == pytest.approx(0.0, abs=1e-5)
+    assert out["offset_px"] == pytest.approx(20.0, rel=1e-9)
+
+
+def test_cameras_are_read_in_float32_and_boxes_in_float64():
+    """Heading 0, one sample: the offset is exactly camera - target, so offset_px = |camera - target| S with
+    the camera rounded to float32 and the target kept in float64 (also when given as float32: the
+    difference of two float32 values, 0.3 - 0.1, is not a float32)."""
+    look = LOOK_X[None]
+    out = pose_bounds([[0.1, 0.5]], [[0.3, 0.5, 0.1, 0.1]], look, 64)
+    assert out["offset_px"] == pytest.approx((0.3 - f32(0.1)) * 64, rel=1e-13)
+    assert out["offset_px"] != pytest.approx(0.2 * 64, rel=1e-10)
+    out = pose_bounds(np.float32([[0.1, 0.5]]), np.float32([[0.3, 0.5, 0.1, 0.1]]), look.astype(np.float32), 64)
+    assert out["offset_px"] == pytest.approx((f32(0.3) - f32(0.1)) * 64, rel=1e-13)
+    assert out["offset_px"] != pytest.approx(float(np.float32(0.3) - np.float32(0.1)) * 64, rel=1e-10)
+
+
+def test_headings_come_from_the_float32_rotations():
+    """Sample 1 looks along heading 0.3 rad, given in float64: the heading is read from the float32-rounded
+    axis (cos 0.3, sin 0.3), which moves it by ~1e-8 rad and the mean offset in the heading frame with it."""
+    h = 0.3
+    rz = np.array([[math.cos(h), -math.sin(h), 0], [math.sin(h), math.cos(h), 0], [0, 0, 1]])
+    look_h = rz @ np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    heading32 = math.atan2(f32(look_h[1, 2]), f32(look_h[0, 2]))
+    assert abs(heading32 - h) > 1e-9
+    offsets = [(0.1875, 0.25), (0.125, -0.0625)]
+    cams = np.array([[0.6875, 0.75], [0.625, 0.4375]])
+    boxes = np.array([[0.5, 0.5, 0.1, 0.1], [0.5, 0.5, 0.1, 0.1]])
+
+    def turn(v, a):
+        return (math.cos(a) * v[0] - math.sin(a) * v[1], math.sin(a) * v[0] + math.cos(a) * v[1])
+
+    fits = []
+    for sign in (1.0, -1.0):
+        locals_ = [turn(offsets[0], -sign * 0.0), turn(offsets[1], -sign * heading32)]
+        mean = ((locals_[0][0] + locals_[1][0]) / 2, (locals_[0][1] + locals_[1][1]) / 2)
+        error = sum(math.dist(mean, local) for local in locals_) / 2  # turning back keeps distances
+        fits.append((error, math.hypot(*mean) * 64))
+    expected = min(fits)
+    assert abs(fits[0][0] - fits[1][0]) > 0.01  # no near tie
+    out = pose_bounds(cams, boxes, np.stack([LOOK_X, look_h]), 64)
+    assert out["offset_px"] == pytest.approx(expected[1], rel=1e-12)
+    assert out["pos_given_target_heading"] == pytest.approx(expected[0] * 64, rel=1e-5)
+
+
+def test_rotation_from_heading_pitch_evaluates_float32_headings_in_float64():
+    """A float32 heading is widened before cos / sin (numpy's float32 sin and cos may differ from the
+    rounded float64 values, as for 0.5496685 on some builds)."""
+    heading = np.float32([0.5496685])
+    rot = rotation_from_heading_pitch(heading, math.pi / 2)
+    value = float(heading[0])
+    assert rot[0, 0, 1] == -f32(math.sin(value)) and rot[0, 1, 1] == f32(math.cos(value))

@@ -24,7 +24,7 @@ __all__ = ["centre_position_errors", "heading_of", "identity_rotation_errors", "
 
 def centre_position_errors(camera_position: np.ndarray, image_size: int) -> np.ndarray:
     """Per-sample error (px) of the camera predicted at the tile centre; GT clipped to [0, 1] [N]."""
-    cam = np.clip(np.asarray(camera_position, dtype=np.float32).reshape(-1, 2), 0.0, 1.0)
+    cam = np.clip(np.asarray(camera_position, dtype=np.float32), 0.0, 1.0)  # [N,2] or flat: reshaped there
     return position_error_px(np.full_like(cam, 0.5), cam, int(image_size))
 
 
@@ -100,12 +100,10 @@ def pose_bounds(camera_position: np.ndarray, target_box: np.ndarray, rotation: n
     out["pos_given_target"] = float(position_error_px(np.clip(target + offset.mean(0), 0, 1), cam, size).mean())
     # the offset in the heading's frame: the sign of the turn depends on the image's axes (y down in
     # pixels, the heading counter-clockwise in the reference frame), so both are fitted and the better kept
-    best = None
+    fits = []  # (mean error, offset length) per sign; on a tie the first
     for sign in (1.0, -1.0):
         local = _turn(offset, -sign * heading).mean(0)
         pred = np.clip(target + _turn(np.repeat(local[None], n, 0), sign * heading), 0, 1)
-        err = float(position_error_px(pred, cam, size).mean())
-        if best is None or err < best[0]:
-            best = (err, float(np.linalg.norm(local) * size))
-    out["pos_given_target_heading"], out["offset_px"] = best
+        fits.append((float(position_error_px(pred, cam, size).mean()), float(np.linalg.norm(local) * size)))
+    out["pos_given_target_heading"], out["offset_px"] = min(fits, key=lambda fit: fit[0])
     return out
