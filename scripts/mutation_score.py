@@ -50,8 +50,8 @@ TARGETS: dict[str, tuple[str, tuple[str, ...] | None, tuple[str, ...]]] = {
                    ("tests/test_step_oracles.py",)),
     "prediction": ("gageo/inference/prediction.py", ("encode_rle", "heading_from_rotation"),
                    ("tests/test_predictor_postprocess.py",)),
-    "pipeline": ("gageo/inference/pipeline.py", ("FeatureCache.features", "decode_answer"),
-                 ("tests/test_predictor_postprocess.py",)),
+    "pipeline": ("gageo/inference/pipeline.py", ("FeatureCache.features",), ("tests/test_predictor_postprocess.py",)),
+    "decode": ("gageo/inference/decode.py", ("decode_answer",), ("tests/test_predictor_postprocess.py",)),
     "predictor": ("gageo/inference/predictor.py", ("Predictor._decode",), ("tests/test_predictor_postprocess.py",)),
 }
 
