@@ -98,10 +98,11 @@ def window_grid(area: AreaRaster, model_side: int, side_px: int, overlap: float)
 
 
 def windows_near(windows: list[SearchWindow], centre_xy: tuple[float, float], radius_m: float) -> list[SearchWindow]:
-    """The windows whose ground footprint intersects the disc (map coordinates, metres)."""
+    """The windows whose ground footprint intersects the disc (map coordinates, metres): the exact circle,
+    a window whose nearest point is ``radius_m`` away included (not a polygon approximating it)."""
     from shapely.geometry import Point, box
 
     if radius_m <= 0:
         raise ValueError(f"prior radius must be > 0 m, got {radius_m}")
-    disc = Point(float(centre_xy[0]), float(centre_xy[1])).buffer(float(radius_m), quad_segs=32)
-    return [w for w in windows if disc.intersects(box(*w.map_box()))]
+    centre = Point(float(centre_xy[0]), float(centre_xy[1]))
+    return [w for w in windows if box(*w.map_box()).distance(centre) <= float(radius_m)]
