@@ -469,9 +469,7 @@ def test_read_window_offsets_size_and_resampling(tmp_path):
 
 
 def test_read_overview_size_scale_and_resampling(tmp_path):
-    from gageo.search.raster import read_overview
-
-    from gageo.search.raster import open_area
+    from gageo.search.raster import open_area, read_overview
 
     # small: enlarged to 800 px on its long side, nearest (the pixels stay crisp)
     small = np.array([[[0, 200, 0, 200, 0, 200, 0, 200, 0, 200]] * 5] * 3, np.uint8)
