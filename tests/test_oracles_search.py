@@ -240,10 +240,16 @@ def test_pixel_map_transforms_by_hand():
     cols, rows = map_to_pixel(t, xs, ys)
     assert cols == pytest.approx([0, 4, 1.5], abs=1e-9) and rows == pytest.approx([0, 2, 10], abs=1e-9)
     assert apply(t, 4, 2) == (1009.0, 4_999_995.0) and all(type(v) is float for v in apply(t, 4, 2))
-    # float32 pixel coordinates (model outputs) are computed in float64: at UTM northings float32 has 0.5 m steps
-    x32, y32 = pixel_to_map(Affine(0.3, 0.0, 400_000.0, 0.0, -0.3, 5_300_000.0), np.float32([1.0]), np.float32([1.0]))
-    assert x32.dtype == np.float64 and x32[0] == pytest.approx(400_000.3, abs=1e-6)
-    assert y32[0] == pytest.approx(5_299_999.7, abs=1e-6)
+    # float32 pixel coordinates (model outputs) are computed in float64 (float32 products would be off by
+    # ~1e-5 m here, and at UTM northings a float32 sum has 0.5 m steps): each term from the exact float32 value
+    t = Affine(0.3, 0.07, 400_000.0, 0.05, -0.3, 5_300_000.0)
+    cols32, rows32 = np.float32([1234.567, 17.3]), np.float32([987.654, 3.1])
+    x32, y32 = pixel_to_map(t, cols32, rows32)
+    assert x32.dtype == np.float64 and y32.dtype == np.float64
+    for k in range(2):
+        c, r = float(cols32[k]), float(rows32[k])
+        assert x32[k] == pytest.approx(0.3 * c + 0.07 * r + 400_000.0, abs=1e-9)
+        assert y32[k] == pytest.approx(0.05 * c - 0.3 * r + 5_300_000.0, abs=1e-9)
 
 
 def test_area_raster_properties_by_hand():
@@ -496,3 +502,43 @@ def test_the_geo_extra_is_required_by_name(monkeypatch):
     calls = []
     monkeypatch.setattr(raster, "require", lambda extra, feature: calls.append((extra, feature)))
     assert raster._rasterio().__name__ == "rasterio" and calls == [("geo", "area search")]
+
+
+# ------------------------------------------------------------------------------------------- the window grid
+def test_window_side_at_its_bounds_and_the_message_by_hand():
+    from gageo.search.grid import window_side_px
+    from gageo.search.raster import AreaRaster, RasterError
+
+    def area(width, height, pixel_m):
+        return AreaRaster(Path("a.tif"), None, Affine(pixel_m, 0, 0, 0, -pixel_m, 0), width, height, 3, "uint8", 0)
+
+    assert window_side_px(area(4, 4, 0.5), 112, 0.75, window_m=0.5) == 1        # one pixel: still a window
+    assert window_side_px(area(4, 4, 0.5), 112, 0.75, window_m=0.74) == 1       # 1.48 px rounds to 1
+    assert window_side_px(area(300, 400, 0.5), 100, 1.5) == 300                 # exactly the narrow side
+    with pytest.raises(RasterError, match="under one pixel"):
+        window_side_px(area(4, 4, 0.5), 112, 0.75, window_m=0.2)                 # 0.4 px rounds to 0
+    for width, height in ((400, 300), (300, 400)):                               # too big on one side only
+        with pytest.raises(RasterError, match="smaller than one"):
+            window_side_px(area(width, height, 0.5), 350, 0.5)                   # 175 m = 350 px
+    with pytest.raises(RasterError, match=r"^area raster a\.tif is 400 x 300 px of 0\.5 m \(200 x 150 m\), smaller "
+                                          r"than one search window of 388\.5 m = 777 px \(the model's 518 px input "
+                                          r"at 0\.75 m/px\); give a larger area or a smaller window_m$"):
+        window_side_px(area(400, 300, 0.5), 518, 0.75)
+
+
+def test_window_transforms_scale_every_term_of_the_rasters_affine():
+    """model pixel (x, y) -> raster pixel (col_off + x k, row_off + y k), k = side / S, through the raster's
+    whole affine: the rotation / shear terms scale too (a pure function of the transform it is given)."""
+    from gageo.search.grid import window_grid
+    from gageo.search.raster import AreaRaster, apply
+
+    t = Affine(0.5, 0.1, 1000.0, 0.2, -0.5, 2000.0)
+    area = AreaRaster(Path("a.tif"), None, t, 30, 20, 3, "uint8", 0)
+    windows = window_grid(area, 8, 16, 0.5)                   # offsets: cols 0, 8, 14; rows 0, 4
+    assert [(w.col_off, w.row_off) for w in windows] == [(0, 0), (8, 0), (14, 0), (0, 4), (8, 4), (14, 4)]
+    assert [(w.grid_row, w.grid_col) for w in windows] == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    for w in windows:
+        assert (w.size_px, w.model_side) == (16, 8) and w.key == (w.col_off, w.row_off, 16, 8)
+        for x, y in ((0, 0), (8, 0), (0, 8), (8, 8), (2.5, 6)):
+            assert apply(w.model_transform, x, y) == pytest.approx(
+                apply(t, w.col_off + 2 * x, w.row_off + 2 * y), abs=1e-9)
