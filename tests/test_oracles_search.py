@@ -296,7 +296,8 @@ def test_open_area_refuses_what_search_cannot_use(tmp_path):
 
     rgb = np.zeros((3, 4, 4), np.uint8)
     cases = {
-        "rot_b": (Affine(0.5, 1.0, 0.0, 0.0, -0.5, 0.0), r"rot_b\.tif: the transform .* is not north-up"),
+        "rot_b": (Affine(0.5, 1.0, 0.0, 0.0, -0.5, 0.0),
+                  r"rot_b\.tif: the transform \(0\.5, 1\.0, 0\.0, 0\.0, -0\.5, 0\.0\) is not north-up"),
         "rot_d": (Affine(0.5, 0.0, 0.0, 1.0, -0.5, 0.0), r"rot_d\.tif: the transform .* is not north-up"),
         "west": (Affine(-0.5, 0.0, 0.0, 0.0, -0.5, 0.0), r"is not north-up \(rotation or flipped axes\); warp it"),
         "south_up": (Affine(0.5, 0.0, 0.0, 0.0, 0.5, 0.0), r"south_up\.tif: the transform"),
@@ -306,6 +307,20 @@ def test_open_area_refuses_what_search_cannot_use(tmp_path):
     for name, (transform, message) in cases.items():
         with pytest.raises(RasterError, match=message):
             open_area(_tif(tmp_path / f"{name}.tif", rgb, transform))
+    # a zero pixel width (a GeoTIFF cannot store it, a VRT can) is not north-up either
+    source = _tif(tmp_path / "source.tif", rgb[:1])
+    vrt = tmp_path / "zero_width.vrt"
+    vrt.write_text(f"""<VRTDataset rasterXSize="4" rasterYSize="4"><SRS>EPSG:32632</SRS>
+  <GeoTransform>0.0, 0.0, 0.0, 0.0, 0.0, -0.5</GeoTransform>
+  <VRTRasterBand dataType="Byte" band="1"><SimpleSource><SourceFilename relativeToVRT="0">{source}</SourceFilename>
+  <SourceBand>1</SourceBand></SimpleSource></VRTRasterBand></VRTDataset>""")
+    with pytest.raises(RasterError, match=r"zero_width\.vrt: the transform \(0\.0, 0\.0, 0\.0, 0\.0, -0\.5, 0\.0\) is "
+                                          r"not north-up"):
+        open_area(vrt)
+    # square up to 1e-9 of the pixel size, the bound included (2**-30 apart at 2**-30 / 1e-9 m pixels)
+    a = 0.9313225746154785
+    assert abs(a - 0.9313225736841559) == 1e-9 * a
+    assert open_area(_tif(tmp_path / "bound.tif", rgb, Affine(a, 0, 0, 0, -0.9313225736841559, 0))).count == 3
     # square up to float noise relative to the pixel size (100 m pixels, 1e-9 m apart)
     coarse = open_area(_tif(tmp_path / "coarse.tif", rgb, Affine(100.0, 0, 0, 0, -(100.0 + 1e-9), 0)))
     assert coarse.pixel_size_m == 100.0
@@ -358,6 +373,8 @@ def test_value_range_from_the_type_and_a_sample(tmp_path):
     assert _value_range_of(tmp_path, "band2", bands) == (0.0, 255.0)
     bands = np.array([[[0.5, 0.5]], [[0.5, 0.5]], [[0.5, 200.0]]], np.float32)
     assert _value_range_of(tmp_path, "band3", bands) == (0.0, 255.0)
+    bands = np.array([[[0.5, 200.0]], [[0.5, 0.5]], [[0.5, 0.5]]], np.float32)
+    assert _value_range_of(tmp_path, "band1", bands) == (0.0, 255.0)
     grey = np.array([[[0.25, 0.75]]], np.float32)
     assert _value_range_of(tmp_path, "grey", grey) == (0.0, 1.0)
 
@@ -372,6 +389,8 @@ def test_value_range_refusals_and_a_given_range(tmp_path):
                                           r"\[0,10000\] for reflectance x 10000\), or convert the raster to "
                                           r"8-bit first \(gdal_translate -ot Byte -scale low high 0 255\)$"):
         _value_range_of(tmp_path, "over", f32)
+    with pytest.raises(RasterError, match=r"above\.tif: float32 values span \[0, 255\.5\], neither"):
+        _value_range_of(tmp_path, "above", np.array([[[0.0, 255.5]]] * 3, np.float32))
     with pytest.raises(RasterError, match=r"neg\.tif: float32 values span \[-0\.5, 0\.5\]"):
         _value_range_of(tmp_path, "neg", np.array([[[-0.5, 0.5]]] * 3, np.float32))
     with pytest.raises(RasterError, match=r"neg255\.tif: float32 values span \[-1, 200\]"):
@@ -391,32 +410,43 @@ def test_value_range_refusals_and_a_given_range(tmp_path):
             _value_range_of(tmp_path, "bad", f32, given=bad)
 
 
-def test_value_range_samples_at_most_512_px_a_side(tmp_path):
-    """The range comes from a nearest-neighbour sample at most 512 px a side: a 1024 px wide raster is looked
-    at every other column, so values only in the skipped columns do not count."""
+def _sampled(tmp_path, width: int, height: int) -> np.ndarray:
+    """Which pixels of a ``width`` x ``height`` raster a nearest-neighbour sample at most 512 px a side sees
+    (``round(side * 512 / longest)`` px, at least 1): read from a probe raster of unique values."""
     import rasterio
 
+    scale = min(1.0, 512 / max(width, height))
+    shape = (max(1, round(height * scale)), max(1, round(width * scale)))
+    probe = np.arange(width * height, dtype=np.float32).reshape(1, height, width)
+    with rasterio.open(_tif(tmp_path / f"probe{width}x{height}.tif", probe)) as ds:
+        seen = ds.read(1, out_shape=shape, resampling=rasterio.enums.Resampling.nearest).astype(int)
+    mask = np.zeros(width * height, bool)
+    mask[seen.ravel()] = True
+    return mask.reshape(height, width)
+
+
+@pytest.mark.parametrize("width, height", [(1024, 4), (2, 1024)])
+def test_value_range_samples_at_most_512_px_a_side(tmp_path, width, height):
+    """The range comes from a nearest-neighbour sample at most 512 px a side: a raster 1024 px long is looked
+    at every other row / column (a 2 px side at 1 of them), so values only in skipped pixels do not count."""
     from gageo.search.raster import open_area
 
-    row = np.full(1024, 0.5, np.float32)
-    path = _tif(tmp_path / "wide.tif", row.reshape(1, 1, -1).repeat(3, 0))
-    with rasterio.open(path) as ds:                       # which columns the 512 px sample reads
-        seen = ds.read(1, out_shape=(1, 512), resampling=rasterio.enums.Resampling.nearest)
-    assert seen.shape == (1, 512)
-    sampled = np.zeros(1024, bool)
-    probe = np.arange(1024, dtype=np.float32)
-    probe_path = _tif(tmp_path / "probe.tif", probe.reshape(1, 1, -1).repeat(3, 0))
-    with rasterio.open(probe_path) as ds:
-        sampled[ds.read(1, out_shape=(1, 512), resampling=rasterio.enums.Resampling.nearest).astype(int)] = True
-    assert sampled.sum() == 512
-    row[~sampled] = 200.0                                  # out of [0, 1], but never sampled
-    assert open_area(_tif(tmp_path / "hidden.tif", row.reshape(1, 1, -1).repeat(3, 0))).value_range == (0.0, 1.0)
-    row[np.flatnonzero(sampled)[7]] = 200.0                # one sampled column out of [0, 1]
-    assert open_area(_tif(tmp_path / "shown.tif", row.reshape(1, 1, -1).repeat(3, 0))).value_range == (0.0, 255.0)
-    # under 512 px a side every pixel is looked at
-    small = np.full(300, 0.5, np.float32)
-    small[299] = 200.0
-    assert open_area(_tif(tmp_path / "small.tif", small.reshape(1, 1, -1).repeat(3, 0))).value_range == (0.0, 255.0)
+    sampled = _sampled(tmp_path, width, height)
+    assert sampled.sum() == 512 * (2 if width == 1024 else 1)
+    values = np.full((height, width), 0.5, np.float32)
+    values[~sampled] = 200.0                               # out of [0, 1], but never sampled
+    bands = np.stack([values] * 3)
+    assert open_area(_tif(tmp_path / "hidden.tif", bands)).value_range == (0.0, 1.0)
+    bands[1].flat[np.flatnonzero(sampled)[7]] = 200.0     # one sampled pixel of band 2 out of [0, 1]
+    assert open_area(_tif(tmp_path / "shown.tif", bands)).value_range == (0.0, 255.0)
+
+
+def test_value_range_looks_at_every_pixel_under_512_px(tmp_path):
+    from gageo.search.raster import open_area
+
+    small = np.full((3, 2, 300), 0.5, np.float32)
+    small[2, 1, 299] = 200.0
+    assert open_area(_tif(tmp_path / "small.tif", small)).value_range == (0.0, 255.0)
 
 
 def test_values_to_uint8_by_hand(tmp_path):
@@ -444,6 +474,10 @@ def test_values_to_uint8_by_hand(tmp_path):
     u8 = np.array([[[10, 15, 20, 200]]] * 3, np.uint8).repeat(4, 1)
     assert _read(open_area(_tif(tmp_path / "u8r.tif", u8), value_range=[10, 20]))[0, :, 0].tolist() == [0, 128, 255, 255]
     assert _read(open_area(_tif(tmp_path / "u8.tif", u8, nodata=15)))[0, :, 0].tolist() == [10, 0, 20, 200]
+    # a given range that only looks like [0, 255] is scaled: (v - 1) * 255 / 254, v * 255 / 256
+    u8 = np.array([[[1, 129, 255, 0]]] * 3, np.uint8).repeat(4, 1)
+    assert _read(open_area(_tif(tmp_path / "u8a.tif", u8), value_range=[1, 255]))[0, :, 0].tolist() == [0, 129, 255, 0]
+    assert _read(open_area(_tif(tmp_path / "u8b.tif", u8), value_range=[0, 256]))[0, :, 0].tolist() == [1, 128, 254, 0]
     # grey: the one band in all three channels; RGB: the bands in order (RGBA: alpha dropped)
     one = open_area(_tif(tmp_path / "g.tif", np.array([[[3, 4], [5, 6]]], np.uint8)))
     assert _read(one).tolist() == [[[3, 3, 3], [4, 4, 4]], [[5, 5, 5], [6, 6, 6]]]
@@ -494,6 +528,28 @@ def test_read_overview_size_scale_and_resampling(tmp_path):
     assert image.shape == (1, 400, 3) and scale == 0.125
     image, _ = read_overview(open_area(_tif(tmp_path / "small2.tif", small)), min_side=20)
     assert image.shape == (10, 20, 3)
+    tall = np.ascontiguousarray(np.swapaxes(big, 1, 2))                  # 2 px wide, 3200 tall
+    image, scale = read_overview(open_area(_tif(tmp_path / "tall.tif", tall)))
+    assert image.shape == (1600, 1, 3) and scale == 0.5
+    # enlarged by a factor that is not a whole number (800 / 3): still only the raster's own values (nearest)
+    odd = np.array([[[0, 200, 0], [200, 0, 200], [0, 50, 0]]] * 3, np.uint8)
+    image, scale = read_overview(open_area(_tif(tmp_path / "odd.tif", odd)))
+    assert image.shape == (800, 800, 3) and scale == 800 / 3
+    assert set(image[..., 0].ravel().tolist()) == {0, 50, 200}
+
+
+def test_read_overview_bands_and_nodata(tmp_path):
+    from gageo.search.raster import open_area, read_overview
+
+    grey = np.array([[[3, 4], [5, 6]]], np.uint8)
+    image, _ = read_overview(open_area(_tif(tmp_path / "grey.tif", grey)), min_side=2)
+    assert image.tolist() == [[[3, 3, 3], [4, 4, 4]], [[5, 5, 5], [6, 6, 6]]]
+    rgba = np.stack([np.full((2, 2), v, np.uint8) for v in (1, 2, 3, 4)])
+    image, _ = read_overview(open_area(_tif(tmp_path / "rgba.tif", rgba)), min_side=2)
+    assert image.tolist() == [[[1, 2, 3]] * 2] * 2
+    rgb = np.stack([grey[0], grey[0] + 10, grey[0] + 20])
+    image, _ = read_overview(open_area(_tif(tmp_path / "nodata.tif", rgb, nodata=4)), min_side=2)
+    assert image[..., 0].tolist() == [[3, 0], [5, 6]] and image[0, 0].tolist() == [3, 13, 23]
 
 
 def test_the_geo_extra_is_required_by_name(monkeypatch):
