@@ -536,6 +536,11 @@ def test_read_overview_size_scale_and_resampling(tmp_path):
     image, scale = read_overview(open_area(_tif(tmp_path / "odd.tif", odd)))
     assert image.shape == (800, 800, 3) and scale == 800 / 3
     assert set(image[..., 0].ravel().tolist()) == {0, 50, 200}
+    # enlarged by less than 2 (600 -> 800 px): nearest too
+    stripes = np.tile(np.array([0, 200], np.uint8), (3, 3, 300))
+    image, scale = read_overview(open_area(_tif(tmp_path / "stripes.tif", stripes)))
+    assert image.shape == (4, 800, 3) and scale == 800 / 600
+    assert set(image[..., 0].ravel().tolist()) == {0, 200}
 
 
 def test_read_overview_bands_and_nodata(tmp_path):
