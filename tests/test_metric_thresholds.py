@@ -99,7 +99,7 @@ HAND_OVERALL = {
 
 def test_every_reported_metric_of_a_hand_computed_case():
     outputs, batch = hand_case()
-    metric = GeoLocMetrics(image_size=S)
+    metric = GeoLocMetrics(image_size=S, camera_diagnostics=False)  # the official names only
     metric.update(outputs, batch)
     result = metric.compute()
     assert set(k for k in result if "/" not in k) == set(HAND_OVERALL)

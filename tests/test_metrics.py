@@ -21,6 +21,8 @@ from safetensors.numpy import load_file
 from gageo.box_ops import box_iou_px, cxcywh_norm_to_xyxy_px, sanitize_xyxy
 from gageo.metrics import GeoLocMetrics, per_sample_metrics, summarize_samples
 from gageo.metrics.functional import DET_THRESHOLDS
+from gageo.metrics.camera_diagnostics import BOUND_NAMES
+from gageo.metrics.geoloc import DIAGNOSTICS
 
 GROUP_KEYS = ("task_type", "size_category", "shape_category")
 # Official summary key -> our compute() name.
@@ -154,8 +156,14 @@ def test_metric_states_reproduce_the_official_summary(metric_vectors):
     accumulate_official_batches(metric, inputs, groups, spec["eval_batch_size"])
     result = metric.compute()
     assert_matches_summary(result, spec["expected_summary"])
-    assert set(k for k in result if "/" not in k) == {
-        "macc", "acc75", "acc50", "box_miou", "mask_miou", "mdice", "aae", "me", "rot_err", "pos_err", "count"}
+    official = {"macc", "acc75", "acc50", "box_miou", "mask_miou", "mdice", "aae", "me", "rot_err", "pos_err", "count"}
+    diagnostics = set(DIAGNOSTICS) | set(BOUND_NAMES.values())
+    assert set(k for k in result if "/" not in k) == official | diagnostics
+    plain = GeoLocMetrics(spec["img_size"], camera_diagnostics=False)
+    accumulate_official_batches(plain, inputs, groups, spec["eval_batch_size"])
+    plain_result = plain.compute()
+    assert set(k for k in plain_result if "/" not in k) == official
+    assert {k: v for k, v in result.items() if k.rsplit("/", 1)[-1] not in diagnostics} == pytest.approx(plain_result)
     metric.reset()
     accumulate_official_batches(metric, inputs, groups, 5)  # batching does not matter
     assert_matches_summary(metric.compute(), spec["expected_summary"])

@@ -256,7 +256,7 @@ def test_geoloc_update_clips_the_camera_and_thresholds_logits():
     assert "size/small/count" in result and "size/medium/count" not in result
     assert result["task×size/drone/small/count"] == 1
     # no flags in the batch: every sample has pose and rotation
-    metric2 = GeoLocMetrics(image_size=size, group_keys=())
+    metric2 = GeoLocMetrics(image_size=size, group_keys=(), camera_diagnostics=False)  # official names only
     metric2.update(outputs, {k: v for k, v in batch.items() if k not in ("has_pose", "has_rotation", "meta")})
     again = metric2.compute()
     assert again["rot_err"] == pytest.approx(90.0, abs=1e-4) and set(again) == {
