@@ -13,6 +13,8 @@ defaults:
   - deep_supervision: "on"
   - contrastive_head: "on"
   - loss: full
+  # how the camera position is read out and supervised (heatmap_focal: the official recipe)
+  - camera_readout: heatmap_focal
   - trainer: cpu
   - callbacks: default
   - logger: csv

@@ -27,15 +27,19 @@ from torch import Tensor
 
 from gageo.losses.functional import validate_target_boxes
 from gageo.losses.matcher import HungarianMatcher
-from gageo.losses.stages import GROUNDING_TERMS, POSE_TERMS, StagedTerms
+from gageo.losses.stages import GROUNDING_TERMS, POSE_TERMS, READOUT_TERMS, StagedTerms
 
-__all__ = ["DEFAULT_WEIGHTS", "GROUNDING_TERMS", "METRIC_KEYS", "POSE_TERMS", "TERMS", "GAGeoCriterion"]
+__all__ = ["DEFAULT_WEIGHTS", "GROUNDING_TERMS", "METRIC_KEYS", "POSE_TERMS", "READOUT_TERMS", "TERMS",
+           "GAGeoCriterion"]
 
-TERMS: tuple[str, ...] = (*GROUNDING_TERMS, *POSE_TERMS, "loss_contrastive")
-# The official configs/default.yaml weights.
+# the official terms, then the camera read-out options (none of them in the official recipe)
+TERMS: tuple[str, ...] = (*GROUNDING_TERMS, *POSE_TERMS, "loss_contrastive", *READOUT_TERMS)
+# The official configs/default.yaml weights; the read-out options' weights are this project's
+# (conf/camera_readout sets them explicitly).
 DEFAULT_WEIGHTS: dict[str, float] = {
     "loss_bbox": 5.0, "loss_giou": 2.0, "loss_class": 2.0, "loss_mask_bce": 2.0, "loss_mask_dice": 5.0,
     "loss_heatmap": 0.1, "loss_rotation": 0.1, "loss_contrastive": 0.1,
+    "loss_position_l1": 1.0, "loss_position_smooth_l1": 1.0, "loss_heatmap_ce": 0.1,
 }
 # Metric entries of the final predictions (no gradient), official names.
 METRIC_KEYS: tuple[str, ...] = (
@@ -63,6 +67,12 @@ class GAGeoCriterion(StagedTerms):
         matcher_cost_class / _bbox / _giou, focal_alpha / focal_gamma, heatmap_sigma /
         heatmap_focal_alpha / heatmap_focal_beta, dice_smooth, smooth_rotation (1 - cos; False: the angle):
             the terms' settings (official defaults).
+        position_smooth_l1_beta: the smooth-L1 read-out term's beta, in normalised position units.
+
+    The read-out terms (``READOUT_TERMS``, ``conf/camera_readout``) take the official heatmap term's place
+    when listed instead of it: ``loss_position_l1`` / ``loss_position_smooth_l1`` on the network's
+    ``position`` read-out, ``loss_heatmap_ce`` the spatial-softmax cross-entropy of the position logit
+    map on the target cell.
     """
 
     def __init__(
@@ -80,6 +90,7 @@ class GAGeoCriterion(StagedTerms):
         heatmap_focal_beta: float = 4.0,
         dice_smooth: float = 1.0,
         smooth_rotation: bool = True,
+        position_smooth_l1_beta: float = 0.05,
     ):
         super().__init__()
         unknown = sorted({*terms, *(weights or {})} - set(TERMS))
@@ -103,6 +114,9 @@ class GAGeoCriterion(StagedTerms):
         self.heatmap_focal_beta = float(heatmap_focal_beta)
         self.dice_smooth = float(dice_smooth)
         self.smooth_rotation = bool(smooth_rotation)
+        if not position_smooth_l1_beta > 0:
+            raise ValueError(f"position_smooth_l1_beta must be > 0; got {position_smooth_l1_beta}")
+        self.position_smooth_l1_beta = float(position_smooth_l1_beta)
 
     # ------------------------------------------------------------------ which terms run
     def is_active(self, term: str) -> bool:
@@ -136,7 +150,8 @@ class GAGeoCriterion(StagedTerms):
 
     def layer_terms(self, pose: bool) -> tuple[str, ...]:
         """The terms computed at a supervised layer (``pose``: a layer with pose heads, i.e. not the last)."""
-        return tuple(t for t in self.active_terms if t in GROUNDING_TERMS or (pose and t in POSE_TERMS))
+        return tuple(t for t in self.active_terms
+                     if t in GROUNDING_TERMS or (pose and (t in POSE_TERMS or t in READOUT_TERMS)))
 
     def bind_network(self, net: Any) -> None:
         """Tie a list of ``supervision_weights`` to the network's supervised layers (layer -> weight from

@@ -187,3 +187,48 @@ def masked_mean_layers(values: Tensor, valid: Tensor | None) -> Tensor:
     valid = valid.to(values.device)
     total = torch.where(valid, values, torch.zeros_like(values)).sum(-1)
     return total / valid.sum().clamp_min(1).to(values.dtype)
+
+
+# ---------------------------------------------------------------------------------- camera read-out options
+# Position terms other than the official focal heatmap (``conf/camera_readout``; docs/camera_readout.md).
+# Positions are normalised (x, y) in [0, 1]; the ground truth is clipped to [0, 1] as the metrics clip it,
+# so a loss never asks for a position the metric would not score as exact.
+
+
+def position_l1_loss_layers(position: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
+    """L1 distance |dx| + |dy| of the read-out position per layer: ``position`` [L,B,2], ``target`` [B,2]
+    -> [L], the mean over the ``valid`` samples (a connected zero when none is)."""
+    error = (position.float() - target.float().clamp(0.0, 1.0)).abs().sum(-1)  # [L,B]
+    return masked_mean_layers(error, valid)
+
+
+def position_smooth_l1_loss_layers(position: Tensor, target: Tensor, valid: Tensor | None = None,
+                                   beta: float = 0.05) -> Tensor:
+    """Smooth L1 (Huber / beta, as ``torch.nn.functional.smooth_l1_loss``) of the read-out position per
+    coordinate, summed over (x, y): [L,B,2] and [B,2] -> [L], the mean over the ``valid`` samples."""
+    position = position.float()
+    target = target.float().clamp(0.0, 1.0).expand_as(position)
+    error = F.smooth_l1_loss(position, target, reduction="none", beta=float(beta)).sum(-1)  # [L,B]
+    return masked_mean_layers(error, valid)
+
+
+def heatmap_target_cell(position: Tensor, height: int, width: int) -> tuple[Tensor, Tensor]:
+    """(row [B], col [B]) of the position-map cell nearest to ``position`` [B,2] on the ``linspace(0, 1, n)``
+    grid (the cell that :func:`heatmap_target` forces to 1)."""
+    col = torch.round(position[:, 0].float() * (width - 1)).long().clamp_(0, width - 1)
+    row = torch.round(position[:, 1].float() * (height - 1)).long().clamp_(0, height - 1)
+    return row, col
+
+
+def heatmap_cross_entropy_layers(logits: Tensor, position: Tensor, valid: Tensor | None = None) -> Tensor:
+    """Spatial-softmax cross-entropy: the position logit map [L,B,H,W] as one softmax over its H·W cells,
+    against the cell of ``position`` [B,2] (:func:`heatmap_target_cell`) -> [L], the mean over ``valid``."""
+    logits = logits.float()
+    if logits.dim() != 4:
+        raise ValueError(f"heatmap_logits must be [L,B,H,W]; got {tuple(logits.shape)}")
+    n_layers, batch, height, width = logits.shape
+    row, col = heatmap_target_cell(position, height, width)
+    cell = (row * width + col).to(logits.device)
+    log_prob = torch.log_softmax(logits.reshape(n_layers, batch, height * width), dim=-1)
+    nll = -log_prob.gather(-1, cell.view(1, batch, 1).expand(n_layers, batch, 1)).squeeze(-1)  # [L,B]
+    return masked_mean_layers(nll, valid)

@@ -20,9 +20,12 @@ from torch import Tensor, nn
 from gageo.box_ops import box_cxcywh_to_xyxy, box_iou_and_giou
 from gageo.losses.functional import (
     dice_loss_layers,
+    heatmap_cross_entropy_layers,
     heatmap_focal_loss_layers,
     masked_mean,
     masked_mean_layers,
+    position_l1_loss_layers,
+    position_smooth_l1_loss_layers,
     resize_target_mask,
     rotation_cosine,
     sanitize_class_logits,
@@ -31,10 +34,15 @@ from gageo.losses.functional import (
 )
 from gageo.losses.matcher import HungarianMatcher
 
-__all__ = ["GROUNDING_TERMS", "POSE_TERMS", "StagedTerms"]
+__all__ = ["GROUNDING_TERMS", "POSE_TERMS", "READOUT_TERMS", "StagedTerms"]
 
 GROUNDING_TERMS: tuple[str, ...] = ("loss_bbox", "loss_giou", "loss_class", "loss_mask_bce", "loss_mask_dice")
 POSE_TERMS: tuple[str, ...] = ("loss_heatmap", "loss_rotation")
+# The camera-position read-out options besides the official focal heatmap (conf/camera_readout): L1 /
+# smooth L1 on the network's position read-out (``position``: the soft-argmax, or the geometric read-out
+# when the camera head predicts a distance), spatial-softmax cross-entropy on the target cell. Supervised
+# wherever the pose terms are (the final outputs and every supervised layer with pose heads).
+READOUT_TERMS: tuple[str, ...] = ("loss_position_l1", "loss_position_smooth_l1", "loss_heatmap_ce")
 
 
 class StagedTerms(nn.Module):
@@ -48,6 +56,7 @@ class StagedTerms(nn.Module):
     heatmap_focal_beta: float
     dice_smooth: float
     smooth_rotation: bool
+    position_smooth_l1_beta: float
 
     def _check_stage(self, stage: dict, batch: Mapping, cache: dict) -> None:
         """Validate one stage's inputs (raising what the per-stage computation would) and record what it needs."""
@@ -84,6 +93,7 @@ class StagedTerms(nn.Module):
             if logits.dim() != 3:
                 raise ValueError(f"heatmap_logits must be [B,H,W]; got {tuple(logits.shape)}")
             stage["heatmap"] = True
+        stage["readout"] = self._check_readout(stage, batch, cache)
         if "loss_rotation" in terms or (with_metrics and "rotation_matrix" in preds and "rotation" in batch):
             if "rotation_matrix" not in preds:
                 raise KeyError(f"{where} has no 'rotation_matrix', needed by the rotation term")
@@ -108,6 +118,8 @@ class StagedTerms(nn.Module):
             self._heatmap_terms(stages, group, batch, cache, found)
         for group in _groups(stages, "rotation", lambda st: (st["preds"]["rotation_matrix"],)):
             self._rotation_terms(stages, group, batch, cache, found)
+        for group in _groups(stages, "readout", lambda st: (st["preds"]["position"], st["preds"]["heatmap_logits"])):
+            self._readout_terms(stages, group, batch, cache, found)
         # every stage's entries in the order the per-stage computation produced them
         return [{k: f[k] for k in _ENTRY_ORDER if k in f} for f in found]
 
@@ -208,6 +220,48 @@ class StagedTerms(nn.Module):
                         error = (preds["position"].float() - target_pos).norm(dim=-1)
                         out["pos_error"] = masked_mean(error, valid).detach()
 
+    def _check_readout(self, stage: dict, batch: Mapping, cache: dict) -> bool:
+        """Whether the stage has a read-out term (``READOUT_TERMS``); checks its inputs (named errors)."""
+        preds, terms, where = stage["preds"], stage["terms"], stage["where"]
+        wanted = [t for t in terms if t in READOUT_TERMS]
+        if not wanted:
+            return False
+        for key in ("position", "heatmap_logits"):
+            if key not in preds:
+                raise KeyError(f"{where} has no {key!r}, needed by the read-out term(s) {wanted}")
+        if "camera_position" not in batch:
+            raise KeyError(f"batch has no 'camera_position', needed by the read-out term(s) {wanted}")
+        position, logits = preds["position"], preds["heatmap_logits"]
+        if position.dim() != 2 or position.shape[-1] != 2:
+            raise ValueError(f"{where}['position'] must be [B,2]; got {tuple(position.shape)}")
+        if logits.dim() != 3:
+            raise ValueError(f"heatmap_logits must be [B,H,W]; got {tuple(logits.shape)}")
+        if "has_pose" not in cache:
+            cache["has_pose"] = _flag(batch, "has_pose", position)
+        return True
+
+    def _readout_terms(self, stages, group, batch, cache, found) -> None:
+        needs = set().union(*(stages[i]["terms"] for i in group))
+        target = batch["camera_position"]
+        valid = cache["has_pose"]
+        values: dict[str, Tensor] = {}
+        if needs & {"loss_position_l1", "loss_position_smooth_l1"}:
+            position = _stack([stages[i]["preds"]["position"] for i in group])  # [L,B,2]
+            target_pos = target.to(position.device, torch.float32)
+            if "loss_position_l1" in needs:
+                values["loss_position_l1"] = position_l1_loss_layers(position, target_pos, valid)
+            if "loss_position_smooth_l1" in needs:
+                values["loss_position_smooth_l1"] = position_smooth_l1_loss_layers(
+                    position, target_pos, valid, self.position_smooth_l1_beta)
+        if "loss_heatmap_ce" in needs:
+            logits = _stack([stages[i]["preds"]["heatmap_logits"] for i in group])  # [L,B,P,P]
+            values["loss_heatmap_ce"] = heatmap_cross_entropy_layers(
+                logits, target.to(logits.device, torch.float32), valid)
+        for j, i in enumerate(group):
+            for term, value in values.items():
+                if term in stages[i]["terms"]:
+                    found[i][term] = value[j]
+
     def _rotation_terms(self, stages, group, batch, cache, found) -> None:
         # float32 (the official pose matrices are float32 without autocast); under autocast the product
         # below is bf16, as officially
@@ -243,6 +297,7 @@ _ENTRY_ORDER: tuple[str, ...] = (
     "loss_bbox", "loss_giou", "bbox_iou", "bbox_giou", "bbox_center_l1", "bbox_size_l1", "bbox_pred_w_mean",
     "bbox_pred_h_mean", "bbox_tgt_w_mean", "bbox_tgt_h_mean", "loss_class", "loss_mask_bce", "loss_mask_dice",
     "mask_iou", "loss_heatmap", "heatmap_center_prob", "pos_error", "loss_rotation", "rotation_error_deg",
+    *READOUT_TERMS,
 )
 
 

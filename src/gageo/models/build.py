@@ -62,7 +62,7 @@ def build_gageo(size: str = "tiny", backbone: str = "pi3", image_size: int = 112
     parts["heatmap_head"] = HeatmapHead(feature)
     parts["camera_head"] = Pi3CameraHead(
         feature, width, s["camera_heads"] or max(1, width // 64), s["camera_out_dim"], s["camera_depth"],
-        official_positions=s["official_camera_positions"],
+        official_positions=s["official_camera_positions"], distance_output=s["camera_distance"],
     )
     parts["contrastive_head"] = ContrastiveHead(
         feature, s["contrastive_proj_dim"], s["contrastive_queue_size"], s["contrastive_momentum"],

@@ -30,6 +30,7 @@ from gageo.models.heads import (
     MaskHead,
     Pi3CameraHead,
 )
+from gageo.models.heads.camera import geometric_camera_position
 from gageo.models.io import PROMPT_TYPES, AuxOutputs, NetInputs, NetOutputs, canonical_prompt_type
 from gageo.models.prompt_encoder import PromptEncoder
 
@@ -232,6 +233,7 @@ class GAGeo(nn.Module):
                 "freeze_encoder": backbone.freeze_encoder, "freeze_prompt_encoder": prompt_encoder.freeze_sam_parts,
                 "activation_checkpointing": backbone.activation_checkpointing,
                 "official_prompt_rope": official_prompt_rope, "official_camera_positions": camera_head.official_positions,
+                "camera_distance": camera_head.distance_output,
                 "official_mask_resize": not prompt_encoder.mask_resize_antialias,
                 "official_contrastive_eval_update": official_contrastive_eval_update,
             })
@@ -337,6 +339,22 @@ class GAGeo(nn.Module):
             out.update(self.camera_head(views[0], views[1], num_special=self.backbone.num_special_tokens))
         return out
 
+    @staticmethod
+    def _geometric_readout(entry: dict) -> None:
+        """With a distance output (the geometric read-out), ``position`` becomes the camera placed behind
+        the most confident query's box centre, opposite the predicted heading; the heatmap's soft-argmax
+        stays as ``soft_argmax_position``. Without one, nothing changes."""
+        if "camera_distance" not in entry:
+            return
+        boxes = entry["pred_boxes"]  # [B,Q,4] normalised cxcywh
+        if boxes.shape[1] == 1:
+            centre = boxes[:, 0, :2]
+        else:  # the query the evaluation reads (gageo.postprocess: the highest objectness)
+            best = entry["class_logits"][..., 0].argmax(dim=1)
+            centre = boxes[torch.arange(boxes.shape[0], device=boxes.device), best, :2]
+        entry["soft_argmax_position"] = entry["position"]
+        entry["position"] = geometric_camera_position(centre, entry["rotation_matrix"], entry["camera_distance"])
+
     def _box_and_mask(self, box_head: BoxHead, mask_head: MaskHead, task: Tensor, reference: Tensor) -> dict:
         objects = task[:, : self.num_object_tokens]
         out = box_head(objects)
@@ -359,6 +377,7 @@ class GAGeo(nn.Module):
         out = self._box_and_mask(self.bbox_head, self.mask_head, task, reference)
         views = (bb["features_with_special"][:, 0], bb["features_with_special"][:, 1])
         out.update(self._position_and_camera(task, reference, query, views))
+        self._geometric_readout(out)
         out.update(reference_features=reference, query_features=query, task_features=task, sparse_embeddings=sparse)
 
         if return_aux:
@@ -374,6 +393,7 @@ class GAGeo(nn.Module):
                     inter_views = (inter["reference_view"], inter["query_view"]) if "query_view" in inter else None
                     entry.update(self._position_and_camera(inter["task_tokens"], inter["reference_patches"],
                                                            inter["query_patches"], inter_views))
+                    self._geometric_readout(entry)
                 aux.append(entry)
             out["aux_outputs"] = aux
 

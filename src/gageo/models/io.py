@@ -60,6 +60,8 @@ class AuxOutputs(TypedDict, total=False):
     heatmap_logits: Tensor
     heatmap: Tensor
     position: Tensor
+    soft_argmax_position: Tensor
+    camera_distance: Tensor
     rotation_matrix: Tensor
     yaw: Tensor
     pitch: Tensor
@@ -77,6 +79,10 @@ class NetOutputs(TypedDict, total=False):
     heatmap_logits: Tensor  # [B,P,P]
     heatmap: Tensor  # [B,S,S]
     position: Tensor  # [B,2] normalised (x, y) of the query camera in the reference
+    # geometric read-out only (camera head with distance_output): the heatmap's soft-argmax, and the
+    # ground distance camera -> target in tile sides; ``position`` is then the geometric one
+    soft_argmax_position: Tensor  # [B,2]
+    camera_distance: Tensor  # [B]
     rotation_matrix: Tensor  # [B,3,3]
     yaw: Tensor  # [B] radians (ZYX)
     pitch: Tensor

@@ -55,6 +55,7 @@ SETTINGS: dict[str, tuple[str, Any]] = {
     "camera_out_dim": ("int", 512),
     "camera_depth": ("int", 5),
     "camera_heads": ("int | None", None),  # None: C // 64
+    "camera_distance": ("bool", False),    # the camera head's distance output (geometric read-out)
     "sam_embed_dim": ("int | None", 256),  # None: no SAM width, no prompt projections
     "mask_in_chans": ("int", 16),
     "mask_inject_mode": ("str", "global_kv"),  # global_kv | global_qkv | pre_backbone

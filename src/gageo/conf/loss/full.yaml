@@ -5,8 +5,9 @@
 # terms at the layers the network supervises (the deep_supervision group) with one weight per layer.
 # The other loss options inherit from this file and list fewer terms.
 _target_: gageo.losses.GAGeoCriterion
-terms: [loss_bbox, loss_giou, loss_class, loss_mask_bce, loss_mask_dice, loss_heatmap, loss_rotation,
-        loss_contrastive]
+# the camera-position term is the camera_readout group's choice (default loss_heatmap, the official one)
+terms: [loss_bbox, loss_giou, loss_class, loss_mask_bce, loss_mask_dice,
+        "${oc.select:camera_readout.position_term,loss_heatmap}", loss_rotation, loss_contrastive]
 weights:
   loss_bbox: 5.0
   loss_giou: 2.0
@@ -27,3 +28,5 @@ heatmap_sigma: 0.05
 heatmap_focal_alpha: 2.0
 heatmap_focal_beta: 4.0
 smooth_rotation: true
+# beta of the smooth-L1 read-out term (camera_readout=soft_argmax_smooth_l1), in normalised position units
+position_smooth_l1_beta: 0.05

@@ -23,6 +23,9 @@ net:
     mask_inject_mode: global_kv
     # the directional keep-mask that isolates prompts from the reference stream in global blocks
     use_global_attn_mask: true
+    # the camera head's distance-to-target output and the geometric position read-out built on it (the
+    # camera_readout group sets it: geometric); false: the official head, no extra output
+    camera_distance: false
     # the MoCo contrastive head (the contrastive_head group sets it, with the head)
     contrastive: true
     contrastive_momentum: 0.999

@@ -88,6 +88,7 @@ camera_head:
   out_dim: ${..settings.camera_out_dim}
   depth: ${..settings.camera_depth}
   official_positions: ${..settings.official_camera_positions}
+  distance_output: ${..settings.camera_distance}
 
 contrastive_head:
   _target_: gageo.models.heads.ContrastiveHead

@@ -7,11 +7,17 @@ more_mlps.{0,2}, fc_t, fc_rot}``) so π³'s pretrained camera weights load stric
 (R_refᵀ·R_query), "yaw", "pitch", "roll" [B] radians (ZYX: R = Rz(yaw)·Ry(pitch)·Rx(roll))}``.
 Each view goes separately through the transformer decoder (RoPE on the patch grid) and the camera head;
 the 9-D rotation is row-normalised and projected onto SO(3) by SVD in float32.
+
+With ``distance_output`` (the geometric camera read-out, ``conf/camera_readout/geometric.yaml``; off in
+the official head) a small MLP on the decoded query-view tokens also predicts ``camera_distance`` [B], the
+ground distance from the camera to the target in tile sides (softplus: positive), and
+:func:`geometric_camera_position` places the camera from it, the target box centre and the heading.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 
 import torch
 import torch.nn.functional as F
@@ -19,7 +25,12 @@ from torch import Tensor, nn
 
 from gageo.models.layers import Block, RoPE2D, patch_positions
 
-__all__ = ["CameraDecoder", "Pi3CameraHead", "CameraRegressor", "svd_orthogonalize", "rotation_to_euler_zyx"]
+__all__ = ["CameraDecoder", "Pi3CameraHead", "CameraRegressor", "geometric_camera_position", "svd_orthogonalize",
+           "rotation_to_euler_zyx"]
+
+# the distance output starts near a typical camera-to-target ground distance (0.2 tile sides):
+# softplus(bias) = 0.2, so the first steps do not throw the camera off the tile
+INITIAL_DISTANCE = 0.2
 
 
 def _no_autocast(t: Tensor) -> contextlib.AbstractContextManager:
@@ -42,6 +53,35 @@ def rotation_to_euler_zyx(r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     pitch = -torch.asin(r[..., 2, 0].clamp(-1.0, 1.0))
     roll = torch.atan2(r[..., 2, 1], r[..., 2, 2])
     return yaw, pitch, roll
+
+
+def geometric_camera_position(target_centre: Tensor, rotation: Tensor, distance: Tensor, eps: float = 1e-6) -> Tensor:
+    """The camera placed from the target: ``target_centre`` [B,2] (normalised image x, y), the relative
+    rotation [B,3,3] (the query camera in the reference camera's frame: x image-right, y image-down, as
+    SynthCity and CMA-Loc define it) and the ground distance [B] (tile sides) -> [B,2] normalised.
+
+    The camera looks at the target: it stands ``distance`` behind the target centre along the optical
+    axis' direction on the ground, ``R·(0, 0, 1)`` projected on the image plane (x, y) and normalised (the
+    heading; defined at every pitch but straight down). float32, autocast off."""
+    with _no_autocast(rotation):
+        axis = rotation.float()[..., :2, 2]  # [B,2]: the optical axis' image-plane part
+        direction = axis / axis.norm(dim=-1, keepdim=True).clamp_min(eps)
+        return target_centre.float() - distance.float()[..., None] * direction
+
+
+class DistanceHead(nn.Module):
+    """Ground distance camera -> target (tile sides) from the decoded query-view tokens: mean over the
+    patches, Linear + ReLU + Linear, softplus (positive)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1))
+        with torch.no_grad():
+            self.mlp[2].bias.fill_(math.log(math.expm1(INITIAL_DISTANCE)))
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        """tokens [B,P²,dim] -> distance [B] float32."""
+        return F.softplus(self.mlp(tokens.mean(dim=1)).float()).squeeze(-1)
 
 
 class CameraDecoder(nn.Module):
@@ -117,17 +157,21 @@ class Pi3CameraHead(nn.Module):
     only; False is π³'s own layout (offset 1). RoPE is relative, so a uniform shift alone changes nothing
     beyond rounding: what differs is that π³ also feeds its ``num_special`` register tokens at position
     (0, 0) through the decoder (pass ``num_special`` > 0 with features that include them; only the patch
-    tokens reach the regressor).
+    tokens reach the regressor). ``distance_output`` adds ``distance_head`` (:class:`DistanceHead`) and the
+    ``camera_distance`` output; without it the head is the official one, parameter for parameter.
     """
 
     def __init__(self, in_dim: int, dim: int, num_heads: int, out_dim: int = 512, depth: int = 5,
-                 rope_base: float = 100.0, official_positions: bool = True) -> None:
+                 rope_base: float = 100.0, official_positions: bool = True, distance_output: bool = False) -> None:
         super().__init__()
         self.rope = RoPE2D(rope_base)
         self.official_positions = official_positions
         self.position_offset = 0 if official_positions else 1
         self.camera_decoder = CameraDecoder(in_dim, dim, num_heads, out_dim, depth, rope=self.rope)
         self.camera_head = CameraRegressor(out_dim)
+        self.distance_output = bool(distance_output)
+        if self.distance_output:
+            self.distance_head = DistanceHead(out_dim)
 
     def forward(self, reference_features: Tensor, query_features: Tensor, num_special: int = 0) -> dict[str, Tensor]:
         """Features [B,num_special+P²,D_in] of both views -> relative rotation and Euler angles."""
@@ -144,4 +188,7 @@ class Pi3CameraHead(nn.Module):
         with _no_autocast(rotation):
             relative = r_ref.transpose(-1, -2) @ r_query
             yaw, pitch, roll = rotation_to_euler_zyx(relative)
-        return {"rotation_matrix": relative, "yaw": yaw, "pitch": pitch, "roll": roll}
+        out = {"rotation_matrix": relative, "yaw": yaw, "pitch": pitch, "roll": roll}
+        if self.distance_output:
+            out["camera_distance"] = self.distance_head(decoded[b:, num_special:])
+        return out
