@@ -2,7 +2,8 @@
 prompt) turned into ``gageo.metrics.results.ResultsTable`` and written as ``results.{md,csv,json}``. What
 the data left out (records skipped by ``data.on_bad_record=skip``, unknown record fields) heads the
 Markdown and is stored under ``data`` in the JSON, so a table never hides that it was computed on less.
-The sweep report that reads these files back is ``gageo.metrics.sweep_report``."""
+After the paper's tables the Markdown (and the printed tables) carry the camera diagnostics (``CAMERA_TABLES``)
+where the rows hold them. The sweep report that reads these files back is ``gageo.metrics.sweep_report``."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from gageo.metrics.results import RESULTS_STEM, ResultsTable
+from gageo.metrics.results import CAMERA_TABLES, PAPER_TABLES, RESULTS_STEM, ResultsTable
 
 
 def data_notes(data_report: Mapping[str, Any] | None) -> list[str]:
@@ -32,6 +33,15 @@ def data_notes(data_report: Mapping[str, Any] | None) -> list[str]:
     return notes
 
 
+TABLE_TITLES = {"camera_position": "Camera position diagnostics", "camera_rotation": "Camera rotation diagnostics"}
+
+
+def _has_columns(table: ResultsTable, layout: str) -> bool:
+    """Whether any row holds a metric of ``layout`` beyond the official pose columns."""
+    keys = {key for key, _, _, _ in ResultsTable._columns(layout)} - {"pos_err", "rot_err"}
+    return any(keys & set(row.metrics) for row in table.rows)
+
+
 def write_tables(rows: Sequence[dict[str, Any]], out_dir: str | Path, title: str | None = None,
                  show: bool = True, data_report: Mapping[str, Any] | None = None) -> dict[str, Path]:
     """Write Markdown (paper layouts), CSV (long) and JSON (every metric) into ``out_dir``; print them."""
@@ -42,12 +52,15 @@ def write_tables(rows: Sequence[dict[str, Any]], out_dir: str | Path, title: str
     notes = data_notes(data_report)
     if notes:
         header += "\n".join(notes) + "\n\n"
-    paths["md"].write_text(header + table.to_markdown(), encoding="utf-8")
+    # the paper's tables, then the camera diagnostics where the rows have them (docs/metrics.md)
+    camera = [name for name in CAMERA_TABLES if _has_columns(table, name)]
+    diagnostics = "".join(f"\n### {TABLE_TITLES[name]}\n\n" + table.to_markdown(name) for name in camera)
+    paths["md"].write_text(header + table.to_markdown() + diagnostics, encoding="utf-8")
     table.to_csv(paths["csv"])
     payload = json.loads(table.to_json())
     if data_report:
         payload["data"] = dict(data_report)
     paths["json"].write_text(json.dumps(payload, indent=2, ensure_ascii=False), encoding="utf-8")
     if show:
-        table.print(title=title)
+        table.print(layouts=(*PAPER_TABLES, *camera), title=title)
     return paths

@@ -35,6 +35,21 @@ LAYOUTS: dict[str, tuple[tuple[str, str, bool, int], ...]] = {
 }
 LAYOUTS["all"] = LAYOUTS["detection"] + LAYOUTS["segmentation"] + LAYOUTS["pose"]
 PAPER_TABLES = ("detection", "segmentation", "pose")
+# The camera diagnostics (gageo.metrics.camera_diagnostics) beside the official pose columns: the model's
+# read-outs, the trivial predictors and the oracles of pose_bounds, the heatmap's cell accuracy and
+# calibration, the rotation split. Not part of "all" (the paper's columns); tables.write_tables adds them.
+LAYOUTS["camera_position"] = (
+    ("pos_err", "PosErr px", False, 1), ("pos_err_argmax", "argmax px", False, 1),
+    ("pos_err_centre", "centre px", False, 1), ("pos_err_given_target", "oracle target px", False, 1),
+    ("pos_err_given_target_heading", "oracle target+heading px", False, 1), ("cell_acc", "cell %", True, 1),
+    ("cell_acc1", "±1 cell %", True, 1), ("peak_prob", "peak p %", True, 1), ("true_cell_prob", "true-cell p %", True, 1),
+)
+LAYOUTS["camera_rotation"] = (
+    ("rot_err", "RotErr°", False, 2), ("rot_err_identity", "identity°", False, 1),
+    ("rot_err_best_constant", "best one°", False, 1), ("rot_err_given_heading", "oracle heading°", False, 1),
+    ("rot_within15", "≤15° %", True, 1), ("rot_near90", "~90° %", True, 1), ("rot_near180", "~180° %", True, 1),
+)
+CAMERA_TABLES = ("camera_position", "camera_rotation")
 SETUP_TITLES = {"d2s": "D→S", "g2s": "G→S", "g2d": "G→D"}
 SETUP_ORDER = ("d2s", "g2s", "g2d")
 KEY_FIELDS = ("model", "split", "setup", "prompt")

@@ -7,8 +7,12 @@ appends one row per loader to ``<dirpath>/learning_curve.csv``; it then redraws
 error (degrees), one line per loader, with the training and validation losses in a sixth panel. The pose panels
 also show, dashed, what the trivial predictors score on the same validation samples (camera at the tile
 centre, identity rotation; the official per-sample rules, ``gageo.metrics.functional``), so a curve that
-does not leave its dashed line is an output the run did not learn. The rows are part of the callback's
-checkpoint state: a resumed run continues its curve.
+does not leave its dashed line is an output the run did not learn. A third row draws the camera
+diagnostics the metrics log (``gageo.metrics.camera_diagnostics``): the position read-outs (soft-argmax,
+argmax of the map) against the tile centre and the oracle given target + heading, the heatmap's cell
+accuracy and calibration (peak / true-cell probability), and the rotation split (within 15 deg, near a
+90 / 180 deg heading confusion); the rotation panel adds the best single rotation, dash-dotted. The rows
+are part of the callback's checkpoint state: a resumed run continues its curve.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import torch
 
 from gageo.metrics.pose_bounds import centre_position_errors, identity_rotation_errors
 
-__all__ = ["LearningCurveCallback", "CURVE_COLUMNS", "plot_learning_curve"]
+__all__ = ["LearningCurveCallback", "CURVE_COLUMNS", "DIAGNOSTIC_COLUMNS", "learning_curve_figure", "plot_learning_curve"]
 
 # validation metrics drawn, in panel order: (logged name, panel title, as percent)
 PANELS: tuple[tuple[str, str, bool], ...] = (
@@ -37,9 +41,26 @@ PANELS: tuple[tuple[str, str, bool], ...] = (
 )
 # the trivial predictor drawn dashed in a pose panel: metric -> CSV column
 TRIVIAL = {"pos_err": "tile_centre_pos_err", "rot_err": "identity_rot_err"}
+# the camera diagnostics read from the logged validation metrics (GeoLocMetrics, camera_diagnostics=True)
+DIAGNOSTIC_COLUMNS: tuple[str, ...] = (
+    "pos_err_argmax", "pos_err_given_target_heading", "cell_acc", "cell_acc1", "peak_prob", "true_cell_prob",
+    "rot_err_best_constant", "rot_err_given_heading", "rot_within15", "rot_near90", "rot_near180",
+)
+# the diagnostics row of panels: (title, as percent, [(column, line style, label)])
+DIAGNOSTIC_PANELS: tuple[tuple[str, bool, tuple[tuple[str, str, str], ...]], ...] = (
+    ("camera position read-outs (px)", False, (
+        ("pos_err", "o-", "soft-argmax"), ("pos_err_argmax", "s:", "argmax"),
+        ("tile_centre_pos_err", "--", "tile centre"), ("pos_err_given_target_heading", "-.", "oracle target+heading"))),
+    ("position heatmap (%)", True, (
+        ("cell_acc", "o-", "argmax cell = target"), ("cell_acc1", "s--", "within 1 cell"),
+        ("peak_prob", "^:", "peak prob"), ("true_cell_prob", "v-.", "true-cell prob"))),
+    ("rotation split (%)", True, (
+        ("rot_within15", "o-", "within 15°"), ("rot_near90", "s--", "near 90° confusion"),
+        ("rot_near180", "^:", "near 180° confusion"))),
+)
 CURVE_COLUMNS: tuple[str, ...] = (
     "step", "epoch", "loader", "acc50", "box_miou", "mask_miou", "pos_err", "rot_err",
-    "tile_centre_pos_err", "identity_rot_err", "val_loss", "train_loss",
+    "tile_centre_pos_err", "identity_rot_err", "val_loss", "train_loss", *DIAGNOSTIC_COLUMNS,
 )
 
 
@@ -118,6 +139,8 @@ class LearningCurveCallback(pl.Callback):
                 row[name] = _float(metrics.get(f"val/{tag}/{name}"))
             row["tile_centre_pos_err"] = pos_sum / pos_n if pos_n else float("nan")
             row["identity_rot_err"] = rot_sum / rot_n if rot_n else float("nan")
+            for name in DIAGNOSTIC_COLUMNS:
+                row[name] = _float(metrics.get(f"val/{tag}/{name}"))
             row["val_loss"] = _float(metrics.get("val/loss"))
             row["train_loss"] = train_loss
             self.rows = [r for r in self.rows if not (r["step"] == step and r["loader"] == loader.name)]
@@ -153,11 +176,19 @@ def read_curve_csv(path: str | Path) -> list[dict[str, Any]]:
 
 
 def plot_learning_curve(rows: Sequence[Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
-    """Draw the six panels of ``rows`` (``learning_curve.csv``'s) into a PNG at ``path``."""
+    """Draw the nine panels of ``rows`` (``learning_curve.csv``'s) into a PNG at ``path``."""
+    path = Path(path)
+    learning_curve_figure(rows, title).savefig(path)
+    return path
+
+
+def learning_curve_figure(rows: Sequence[Mapping[str, Any]], title: str | None = None):
+    """The matplotlib ``Figure`` of :func:`plot_learning_curve` (3 x 3 panels; a line only for a series
+    with a finite value)."""
     from matplotlib.figure import Figure  # no pyplot: no global figure state, no GUI backend
 
-    fig = Figure(figsize=(15, 8.5), dpi=100)
-    axes = fig.subplots(2, 3).ravel()
+    fig = Figure(figsize=(15, 12.5), dpi=100)
+    axes = fig.subplots(3, 3).ravel()
     loaders = sorted({r["loader"] for r in rows})
     colours = {name: f"C{i}" for i, name in enumerate(loaders)}
     for ax, (metric, label, percent) in zip(axes, PANELS):
@@ -172,6 +203,10 @@ def plot_learning_curve(rows: Sequence[Mapping[str, Any]], path: str | Path, tit
                 if any(math.isfinite(v) for v in level):
                     ax.plot(steps, level, "--", color=colours[name], alpha=0.6,
                             label=f"{name}: {'tile centre' if metric == 'pos_err' else 'identity'}")
+            if metric == "rot_err":
+                level = [_float(r.get("rot_err_best_constant")) for r in mine]
+                if any(math.isfinite(v) for v in level):
+                    ax.plot(steps, level, "-.", color=colours[name], alpha=0.6, label=f"{name}: best one rotation")
         ax.set_title(label)
         ax.set_xlabel("optimizer step")
         ax.grid(alpha=0.3)
@@ -185,9 +220,20 @@ def plot_learning_curve(rows: Sequence[Mapping[str, Any]], path: str | Path, tit
     ax.set_xlabel("optimizer step")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
+    for ax, (label, percent, lines) in zip(axes[len(PANELS) + 1:], DIAGNOSTIC_PANELS):
+        for name in loaders:
+            mine = sorted((r for r in rows if r["loader"] == name), key=lambda r: r["step"])
+            steps = [r["step"] for r in mine]
+            for column, style, what in lines:
+                values = [_float(r.get(column)) * (100.0 if percent else 1.0) for r in mine]
+                if any(math.isfinite(v) for v in values):
+                    ax.plot(steps, values, style, ms=3, color=colours[name], label=f"{name}: {what}")
+        ax.set_title(label)
+        ax.set_xlabel("optimizer step")
+        ax.grid(alpha=0.3)
+        if ax.get_lines():  # a run without camera outputs leaves the panel empty
+            ax.legend(fontsize=6)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    return path
+    return fig
