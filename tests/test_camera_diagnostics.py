@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -189,3 +190,38 @@ def test_results_tables_carry_the_diagnostics(tmp_path):
     official = {k: v for k, v in values.items() if k in ("acc50", "pos_err", "rot_err", "count")}
     text = write_tables([{**rows[0], "metrics": official}], tmp_path, show=False)["md"].read_text(encoding="utf-8")
     assert "Camera position diagnostics" not in text
+
+
+def _ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world_size)
+    try:
+        outputs, batch = camera_batch()
+        if rank == 1:  # this rank keeps no bound sample (no pose GT anywhere): it gathers an empty state
+            batch = {**batch, "has_pose": torch.zeros(4, dtype=torch.bool)}
+        metric = GeoLocMetrics(S, group_keys=())
+        metric.update(outputs, batch)
+        (Path(out_dir) / f"rank{rank}.json").write_text(json.dumps(metric.compute()))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_the_split_bounds_sync_across_ranks_when_one_kept_nothing(tmp_path):
+    import torch.distributed as dist
+    import torch.multiprocessing as mp
+
+    from helpers.tiny import free_port
+
+    if not dist.is_available() or not dist.is_gloo_available():
+        pytest.skip(reason="torch.distributed with gloo is not available")
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
+    outputs, batch = camera_batch()
+    single = GeoLocMetrics(S, group_keys=())
+    single.update(outputs, batch)
+    single.update(outputs, {**batch, "has_pose": torch.zeros(4, dtype=torch.bool)})
+    expected = single.compute()
+    for rank in (0, 1):
+        synced = json.loads((tmp_path / f"rank{rank}.json").read_text())
+        assert synced == pytest.approx(expected, rel=1e-12, nan_ok=True), rank

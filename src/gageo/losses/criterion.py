@@ -29,18 +29,21 @@ from gageo.losses.functional import validate_target_boxes
 from gageo.losses.matcher import HungarianMatcher
 from gageo.losses.stages import GROUNDING_TERMS, POSE_TERMS, READOUT_TERMS, StagedTerms
 
-__all__ = ["DEFAULT_WEIGHTS", "GROUNDING_TERMS", "METRIC_KEYS", "POSE_TERMS", "READOUT_TERMS", "TERMS",
-           "GAGeoCriterion"]
+__all__ = ["ALL_TERMS", "DEFAULT_WEIGHTS", "GROUNDING_TERMS", "METRIC_KEYS", "POSE_TERMS", "READOUT_TERMS",
+           "READOUT_WEIGHTS", "TERMS", "GAGeoCriterion"]
 
-# the official terms, then the camera read-out options (none of them in the official recipe)
-TERMS: tuple[str, ...] = (*GROUNDING_TERMS, *POSE_TERMS, "loss_contrastive", *READOUT_TERMS)
-# The official configs/default.yaml weights; the read-out options' weights are this project's
-# (conf/camera_readout sets them explicitly).
+# the official terms (the default: the paper's full objective)
+TERMS: tuple[str, ...] = (*GROUNDING_TERMS, *POSE_TERMS, "loss_contrastive")
+# every term a criterion may list: the official ones, then the camera read-out options (conf/camera_readout)
+ALL_TERMS: tuple[str, ...] = (*TERMS, *READOUT_TERMS)
+# The official configs/default.yaml weights.
 DEFAULT_WEIGHTS: dict[str, float] = {
     "loss_bbox": 5.0, "loss_giou": 2.0, "loss_class": 2.0, "loss_mask_bce": 2.0, "loss_mask_dice": 5.0,
     "loss_heatmap": 0.1, "loss_rotation": 0.1, "loss_contrastive": 0.1,
-    "loss_position_l1": 1.0, "loss_position_smooth_l1": 1.0, "loss_heatmap_ce": 0.1,
 }
+# The read-out options' weights when a criterion lists one without giving its weight (this project's
+# choice, not the paper's; conf/camera_readout sets them explicitly).
+READOUT_WEIGHTS: dict[str, float] = {"loss_position_l1": 1.0, "loss_position_smooth_l1": 1.0, "loss_heatmap_ce": 0.1}
 # Metric entries of the final predictions (no gradient), official names.
 METRIC_KEYS: tuple[str, ...] = (
     "bbox_iou", "bbox_giou", "bbox_center_l1", "bbox_size_l1", "bbox_pred_w_mean", "bbox_pred_h_mean",
@@ -59,8 +62,9 @@ class GAGeoCriterion(StagedTerms):
     to ``loss``.
 
     Args:
-        terms: the terms to compute (names of ``TERMS``; default all of them, the paper's full objective).
-        weights: term -> weight, over ``DEFAULT_WEIGHTS`` (the official values).
+        terms: the terms to compute (names of ``ALL_TERMS``; default ``TERMS``, the paper's full objective).
+        weights: term -> weight, over ``DEFAULT_WEIGHTS`` (the official values) and, for a listed read-out
+            term, ``READOUT_WEIGHTS``.
         supervision_weights: one weight per supervised layer of the network, in increasing layer order
             (tied to its layers by ``bind_network``, which the LitModule calls), or a mapping layer ->
             weight (a layer of the mapping absent from the outputs is skipped).
@@ -93,14 +97,16 @@ class GAGeoCriterion(StagedTerms):
         position_smooth_l1_beta: float = 0.05,
     ):
         super().__init__()
-        unknown = sorted({*terms, *(weights or {})} - set(TERMS))
+        unknown = sorted({*terms, *(weights or {})} - set(ALL_TERMS))
         if unknown:
-            raise ValueError(f"unknown loss term(s) {unknown}; the terms are {list(TERMS)}")
-        self.weights: dict[str, float] = {k: float(v) for k, v in {**DEFAULT_WEIGHTS, **(weights or {})}.items()}
+            raise ValueError(f"unknown loss term(s) {unknown}; the terms are {list(ALL_TERMS)}")
+        readout = {t: w for t, w in READOUT_WEIGHTS.items() if t in set(terms)}
+        self.weights: dict[str, float] = {
+            k: float(v) for k, v in {**DEFAULT_WEIGHTS, **readout, **(weights or {})}.items()}
         negative = {k: v for k, v in self.weights.items() if v < 0}
         if negative:
             raise ValueError(f"loss weights must be >= 0; got {negative}")
-        self.terms: tuple[str, ...] = tuple(t for t in TERMS if t in set(terms))
+        self.terms: tuple[str, ...] = tuple(t for t in ALL_TERMS if t in set(terms))
         if isinstance(supervision_weights, Mapping):
             self.supervision_weights: tuple[float, ...] | dict[int, float] = {
                 int(k): float(v) for k, v in supervision_weights.items()}
@@ -126,7 +132,7 @@ class GAGeoCriterion(StagedTerms):
     @property
     def active_terms(self) -> tuple[str, ...]:
         """The final-stage terms this criterion computes."""
-        return tuple(t for t in TERMS if self.is_active(t))
+        return tuple(t for t in ALL_TERMS if self.is_active(t))
 
     @property
     def uses_contrastive(self) -> bool:
@@ -218,11 +224,11 @@ class GAGeoCriterion(StagedTerms):
     @staticmethod
     def term_of(key: str) -> str | None:
         """The term name of a loss key (``inter_4_loss_bbox`` -> ``loss_bbox``); None for non-loss keys."""
-        if key in TERMS:
+        if key in ALL_TERMS:
             return key
         if key.startswith("inter_"):
             term = key.split("_", 2)[-1]
-            return term if term in TERMS else None
+            return term if term in ALL_TERMS else None
         return None
 
     def weighted_terms(self, losses: Mapping[str, Tensor]) -> dict[str, Tensor]:

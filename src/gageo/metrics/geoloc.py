@@ -265,7 +265,9 @@ class GeoLocMetrics(Metric):
                 centre = np.stack([box[:, 0] + box[:, 2], box[:, 1] + box[:, 3]], 1) / (2.0 * self.image_size)
                 rows = np.concatenate([gt_pos[keep].astype(np.float64), centre,
                                        gt_rot[keep].reshape(-1, 9).astype(np.float64)], axis=1)
-                self.bound_samples.append(torch.from_numpy(rows).to(self.sums.device))
+                # flat float32 (the metrics' precision of these inputs): every rank's tensor is 1-D of the
+                # metric's dtype, as the empty one torchmetrics gathers for a rank that kept none
+                self.bound_samples.append(torch.from_numpy(rows.reshape(-1).astype(np.float32)).to(self.sums.device))
         return out
 
     def _accumulate(self, pred_box_cxcywh, gt_box_xyxy, pred_mask_prob, gt_mask,
