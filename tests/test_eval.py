@@ -30,7 +30,9 @@ def trained(tmp_path_factory):
 
 
 def _rows(path):
-    return {(r["model"], r["split"], r["setup"], r["prompt"]): r["metrics"]
+    # NaN is written as null (ResultsTable.to_json); read it back as NaN, as ResultsTable.from_json does
+    return {(r["model"], r["split"], r["setup"], r["prompt"]):
+            {k: float("nan") if v is None else v for k, v in r["metrics"].items()}
             for r in json.loads(path.read_text())["rows"]}
 
 
@@ -46,11 +48,12 @@ def test_eval_reproduces_the_training_run_metrics(trained, tmp_path):
     metrics = evaluate(cfg)
     for key, value in train_metrics.items():
         if key.startswith("test/"):
-            assert metrics[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+            # nan_ok: a diagnostic the mean-box row has no input for (its heatmap) is NaN in both
+            assert metrics[key] == pytest.approx(value, rel=1e-6, abs=1e-9, nan_ok=True), key
     evaluated, reported = _rows(tmp_path / "results.json"), _rows(run / "results.json")
     assert evaluated.keys() == reported.keys()
     for key, values in reported.items():
-        assert evaluated[key] == pytest.approx(values, rel=1e-6, abs=1e-9), key
+        assert evaluated[key] == pytest.approx(values, rel=1e-6, abs=1e-9, nan_ok=True), key
     for kind in ("md", "csv", "json"):
         assert (tmp_path / f"results.{kind}").is_file()
 
@@ -147,8 +150,10 @@ def test_use_checkpoint_config_false_takes_the_model_from_the_eval_config(traine
                                       output_dir=tmp_path / "plain"))
     reference = evaluate(compose_config("eval", [*EVAL_QUIET, "debug=limit", "trainer.limit_test_batches=1",
                                                  f"ckpt_path={last}"], output_dir=tmp_path / "embedded"))
-    assert _rows(tmp_path / "plain" / "results.json") == _rows(tmp_path / "embedded" / "results.json")
-    assert metrics == pytest.approx(reference)
+    # the stored rows themselves (NaN stored as null, so equal where both have no value)
+    assert (json.loads((tmp_path / "plain" / "results.json").read_text())["rows"]
+            == json.loads((tmp_path / "embedded" / "results.json").read_text())["rows"])
+    assert metrics == pytest.approx(reference, nan_ok=True)
     # a different network in the eval config does not fit the weights: strict loading refuses it
     with pytest.raises(RuntimeError, match="state_dict"):
         evaluate(compose_config("eval", [*EVAL_QUIET, *data, "debug=limit", "task_tokens=obj2",

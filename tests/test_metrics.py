@@ -20,8 +20,8 @@ from safetensors.numpy import load_file
 
 from gageo.box_ops import box_iou_px, cxcywh_norm_to_xyxy_px, sanitize_xyxy
 from gageo.metrics import GeoLocMetrics, per_sample_metrics, summarize_samples
-from gageo.metrics.functional import DET_THRESHOLDS
 from gageo.metrics.camera_diagnostics import BOUND_NAMES
+from gageo.metrics.functional import DET_THRESHOLDS
 from gageo.metrics.geoloc import DIAGNOSTICS
 
 GROUP_KEYS = ("task_type", "size_category", "shape_category")
