@@ -204,3 +204,18 @@ def test_a_training_step_computes_the_readouts_term(readout):
     losses["loss"].backward()
     optimizer.step()
     assert any(not torch.equal(a, p) for a, p in zip(before, net.parameters()))
+
+
+def test_onnx_export_refuses_the_geometric_readout_by_name():
+    """The ONNX graph leaves the rotation's SVD outside (finish_rotation), so a position built from the
+    orthogonalised rotation cannot be in it: refused with the setting named, torch.export stays open."""
+    from gageo.export.core import ExportedGAGeo
+    from gageo.models import build_gageo
+
+    torch.manual_seed(0)
+    net = build_gageo("tiny", image_size=S, camera_distance=True)
+    with pytest.raises(ValueError, match="camera_distance=true"):
+        ExportedGAGeo(net, "point", raw_rotation=True)
+    wrapper = ExportedGAGeo(net, "point")  # the torch.export form keeps the whole forward
+    outputs = dict(zip(wrapper.output_names, wrapper(*wrapper.example_inputs(1)), strict=True))
+    assert outputs["position"].shape == (1, 2)

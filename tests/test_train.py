@@ -73,7 +73,8 @@ def _check_row_values(rows, metrics, cfg):
             metric = GeoLocMetrics(image_size=dm.image_size)
             metric.update(_baseline_oracle(first[name], mean_box, dm.image_size), first[name])
             for key, value in metric.compute().items():
-                assert values[key] == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), (name, key)
+                got = float("nan") if values[key] is None else values[key]  # results.json stores NaN as null
+                assert got == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True), (name, key)
 
 
 def test_training_loss_falls(data_root, tmp_path):

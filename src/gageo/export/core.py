@@ -33,6 +33,13 @@ class ExportedGAGeo(nn.Module):
         super().__init__()
         if prompt_type not in PROMPT_INPUTS:
             raise ValueError(f"prompt_type must be one of {sorted(PROMPT_INPUTS)}, got {prompt_type!r}")
+        camera = getattr(net, "camera_head", None)
+        if raw_rotation and getattr(camera, "distance_output", False):
+            # the geometric position is computed from the orthogonalised rotation, which the ONNX graph
+            # leaves to finish_rotation outside it: its position output would be wrong
+            raise ValueError("ONNX export of a network with the geometric camera read-out (camera_distance=true) "
+                             "is not supported: its position needs the SVD the ONNX graph leaves out; use "
+                             "torch.export (python -m gageo.export format=torch_export) for it")
         self.net = net.eval()
         self.prompt_type = prompt_type
         self.image_size = int(net.image_size)

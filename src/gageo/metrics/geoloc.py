@@ -36,7 +36,6 @@ import numpy as np
 import torch
 from torch import Tensor
 from torchmetrics import Metric
-
 from torchmetrics.utilities import dim_zero_cat
 
 from gageo.box_ops import cxcywh_norm_to_xyxy_px
@@ -236,7 +235,7 @@ class GeoLocMetrics(Metric):
             out["has_rotation"] = _numpy(batch.get("has_rotation", np.ones(num, bool))).astype(bool)
         return out
 
-    def _diagnostics(self, values: Mapping[str, np.ndarray], gt_box_xyxy, pose: Mapping, num: int) -> dict:
+    def _diagnostics(self, gt_box_xyxy, pose: Mapping, num: int) -> dict:
         """The per-sample diagnostics (NaN where a sample has no value) and this batch's bound samples."""
         out = {name: np.full(num, np.nan) for name in DIAGNOSTICS}
         gt_pos, gt_rot = pose.get("gt_position"), pose.get("gt_rotation")
@@ -281,7 +280,7 @@ class GeoLocMetrics(Metric):
         member = self._membership(groups or {}, num)
         present_columns = [np.ones(num, bool), ~np.isnan(values["rot_err_deg"]), ~np.isnan(values["pos_err_px"])]
         if self.camera_diagnostics:
-            values = {**values, **self._diagnostics(values, gt_box_xyxy, {**pose, **diagnostic_inputs}, num)}
+            values = {**values, **self._diagnostics(gt_box_xyxy, {**pose, **diagnostic_inputs}, num)}
             present_columns += [~np.isnan(values["cell_acc"]), ~np.isnan(values["pos_err_centre"]),
                                 ~np.isnan(values["rot_err_identity"])]
         table = np.stack([np.nan_to_num(values[k], nan=0.0) for k in self.sum_fields], axis=1)
