@@ -2,10 +2,12 @@
 ``camera_readout`` option on a tiny SynthCity set, printing each option's own position term on a fixed
 validation batch before and after, and its mean over the first and last training steps (Markdown).
 
-    python scripts/camera_readout_smoke.py [--steps 40] [--root /tmp/synthcity_tiny] [--alone] [overrides ...]
+    python scripts/camera_readout_smoke.py [--steps 40] [--root ...] [--alone] [--overfit] [overrides ...]
 
 ``--alone`` trains on the option's position term only (``model.criterion.terms=[<term>]``): whether the
 term can be lowered by its own gradient, without the grounding terms pulling the shared backbone.
+``--overfit`` trains on the fixed batch itself (the classic wiring check: a term connected to what it
+trains falls on the batch it is fitted to).
 
 Not a result: 40 steps show that a term is wired to what it trains (it falls), nothing about which
 option localises the camera best (that needs the full budget and several seeds; issue 34, item 4).
@@ -25,7 +27,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 READOUTS = ("heatmap_focal", "soft_argmax_l1", "soft_argmax_smooth_l1", "spatial_ce", "geometric")
 
 
-def smoke(readout: str, root: Path, steps: int, overrides: Sequence[str], alone: bool = False) -> dict[str, float]:
+def smoke(readout: str, root: Path, steps: int, overrides: Sequence[str], alone: bool = False,
+          overfit: bool = False) -> dict[str, float]:
     """{"term", "fixed_before", "fixed_after", "train_first", "train_last"} of one read-out option."""
     import torch
 
@@ -57,7 +60,7 @@ def smoke(readout: str, root: Path, steps: int, overrides: Sequence[str], alone:
 
     before, seen = fixed_term(), []
     while len(seen) < steps:
-        for batch in dm.train_dataloader():
+        for batch in ([fixed] * steps if overfit else dm.train_dataloader()):
             losses = criterion(net(lit.net_inputs(batch, "point")), batch)
             optimizer.zero_grad()
             losses["loss"].backward()
@@ -76,6 +79,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--root", type=Path, default=Path("/tmp/synthcity_tiny"))
     parser.add_argument("--readouts", nargs="*", default=list(READOUTS))
     parser.add_argument("--alone", action="store_true", help="train on the position term only")
+    parser.add_argument("--overfit", action="store_true", help="train on the fixed validation batch itself")
     args, overrides = parser.parse_known_args(argv)
     import torch
 
@@ -87,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"| read-out | term | fixed val batch: before | after | train, first {window} steps | last {window} |")
     print("|---|---|---:|---:|---:|---:|")
     for readout in args.readouts:
-        r = smoke(readout, root, args.steps, overrides, alone=args.alone)
+        r = smoke(readout, root, args.steps, overrides, alone=args.alone, overfit=args.overfit)
         print(f"| {readout} | `{r['term']}` | {r['fixed_before']:.4f} | {r['fixed_after']:.4f} | "
               f"{r['train_first']:.4f} | {r['train_last']:.4f} |", flush=True)
 
