@@ -27,16 +27,23 @@ from torch import Tensor
 
 from gageo.losses.functional import validate_target_boxes
 from gageo.losses.matcher import HungarianMatcher
-from gageo.losses.stages import GROUNDING_TERMS, POSE_TERMS, StagedTerms
+from gageo.losses.stages import GROUNDING_TERMS, POSE_TERMS, READOUT_TERMS, StagedTerms
 
-__all__ = ["DEFAULT_WEIGHTS", "GROUNDING_TERMS", "METRIC_KEYS", "POSE_TERMS", "TERMS", "GAGeoCriterion"]
+__all__ = ["ALL_TERMS", "DEFAULT_WEIGHTS", "GROUNDING_TERMS", "METRIC_KEYS", "POSE_TERMS", "READOUT_TERMS",
+           "READOUT_WEIGHTS", "TERMS", "GAGeoCriterion"]
 
+# the official terms (the default: the paper's full objective)
 TERMS: tuple[str, ...] = (*GROUNDING_TERMS, *POSE_TERMS, "loss_contrastive")
+# every term a criterion may list: the official ones, then the camera read-out options (conf/camera_readout)
+ALL_TERMS: tuple[str, ...] = (*TERMS, *READOUT_TERMS)
 # The official configs/default.yaml weights.
 DEFAULT_WEIGHTS: dict[str, float] = {
     "loss_bbox": 5.0, "loss_giou": 2.0, "loss_class": 2.0, "loss_mask_bce": 2.0, "loss_mask_dice": 5.0,
     "loss_heatmap": 0.1, "loss_rotation": 0.1, "loss_contrastive": 0.1,
 }
+# The read-out options' weights when a criterion lists one without giving its weight (this project's
+# choice, not the paper's; conf/camera_readout sets them explicitly).
+READOUT_WEIGHTS: dict[str, float] = {"loss_position_l1": 1.0, "loss_position_smooth_l1": 1.0, "loss_heatmap_ce": 0.1}
 # Metric entries of the final predictions (no gradient), official names.
 METRIC_KEYS: tuple[str, ...] = (
     "bbox_iou", "bbox_giou", "bbox_center_l1", "bbox_size_l1", "bbox_pred_w_mean", "bbox_pred_h_mean",
@@ -55,14 +62,21 @@ class GAGeoCriterion(StagedTerms):
     to ``loss``.
 
     Args:
-        terms: the terms to compute (names of ``TERMS``; default all of them, the paper's full objective).
-        weights: term -> weight, over ``DEFAULT_WEIGHTS`` (the official values).
+        terms: the terms to compute (names of ``ALL_TERMS``; default ``TERMS``, the paper's full objective).
+        weights: term -> weight, over ``DEFAULT_WEIGHTS`` (the official values) and, for a listed read-out
+            term, ``READOUT_WEIGHTS``.
         supervision_weights: one weight per supervised layer of the network, in increasing layer order
             (tied to its layers by ``bind_network``, which the LitModule calls), or a mapping layer ->
             weight (a layer of the mapping absent from the outputs is skipped).
         matcher_cost_class / _bbox / _giou, focal_alpha / focal_gamma, heatmap_sigma /
         heatmap_focal_alpha / heatmap_focal_beta, dice_smooth, smooth_rotation (1 - cos; False: the angle):
             the terms' settings (official defaults).
+        position_smooth_l1_beta: the smooth-L1 read-out term's beta, in normalised position units.
+
+    The read-out terms (``READOUT_TERMS``, ``conf/camera_readout``) take the official heatmap term's place
+    when listed instead of it: ``loss_position_l1`` / ``loss_position_smooth_l1`` on the network's
+    ``position`` read-out, ``loss_heatmap_ce`` the spatial-softmax cross-entropy of the position logit
+    map on the target cell.
     """
 
     def __init__(
@@ -80,16 +94,19 @@ class GAGeoCriterion(StagedTerms):
         heatmap_focal_beta: float = 4.0,
         dice_smooth: float = 1.0,
         smooth_rotation: bool = True,
+        position_smooth_l1_beta: float = 0.05,
     ):
         super().__init__()
-        unknown = sorted({*terms, *(weights or {})} - set(TERMS))
+        unknown = sorted({*terms, *(weights or {})} - set(ALL_TERMS))
         if unknown:
-            raise ValueError(f"unknown loss term(s) {unknown}; the terms are {list(TERMS)}")
-        self.weights: dict[str, float] = {k: float(v) for k, v in {**DEFAULT_WEIGHTS, **(weights or {})}.items()}
+            raise ValueError(f"unknown loss term(s) {unknown}; the terms are {list(ALL_TERMS)}")
+        readout = {t: w for t, w in READOUT_WEIGHTS.items() if t in set(terms)}
+        self.weights: dict[str, float] = {
+            k: float(v) for k, v in {**DEFAULT_WEIGHTS, **readout, **(weights or {})}.items()}
         negative = {k: v for k, v in self.weights.items() if v < 0}
         if negative:
             raise ValueError(f"loss weights must be >= 0; got {negative}")
-        self.terms: tuple[str, ...] = tuple(t for t in TERMS if t in set(terms))
+        self.terms: tuple[str, ...] = tuple(t for t in ALL_TERMS if t in set(terms))
         if isinstance(supervision_weights, Mapping):
             self.supervision_weights: tuple[float, ...] | dict[int, float] = {
                 int(k): float(v) for k, v in supervision_weights.items()}
@@ -103,6 +120,9 @@ class GAGeoCriterion(StagedTerms):
         self.heatmap_focal_beta = float(heatmap_focal_beta)
         self.dice_smooth = float(dice_smooth)
         self.smooth_rotation = bool(smooth_rotation)
+        if not position_smooth_l1_beta > 0:
+            raise ValueError(f"position_smooth_l1_beta must be > 0; got {position_smooth_l1_beta}")
+        self.position_smooth_l1_beta = float(position_smooth_l1_beta)
 
     # ------------------------------------------------------------------ which terms run
     def is_active(self, term: str) -> bool:
@@ -112,7 +132,7 @@ class GAGeoCriterion(StagedTerms):
     @property
     def active_terms(self) -> tuple[str, ...]:
         """The final-stage terms this criterion computes."""
-        return tuple(t for t in TERMS if self.is_active(t))
+        return tuple(t for t in ALL_TERMS if self.is_active(t))
 
     @property
     def uses_contrastive(self) -> bool:
@@ -136,7 +156,8 @@ class GAGeoCriterion(StagedTerms):
 
     def layer_terms(self, pose: bool) -> tuple[str, ...]:
         """The terms computed at a supervised layer (``pose``: a layer with pose heads, i.e. not the last)."""
-        return tuple(t for t in self.active_terms if t in GROUNDING_TERMS or (pose and t in POSE_TERMS))
+        return tuple(t for t in self.active_terms
+                     if t in GROUNDING_TERMS or (pose and (t in POSE_TERMS or t in READOUT_TERMS)))
 
     def bind_network(self, net: Any) -> None:
         """Tie a list of ``supervision_weights`` to the network's supervised layers (layer -> weight from
@@ -203,11 +224,11 @@ class GAGeoCriterion(StagedTerms):
     @staticmethod
     def term_of(key: str) -> str | None:
         """The term name of a loss key (``inter_4_loss_bbox`` -> ``loss_bbox``); None for non-loss keys."""
-        if key in TERMS:
+        if key in ALL_TERMS:
             return key
         if key.startswith("inter_"):
             term = key.split("_", 2)[-1]
-            return term if term in TERMS else None
+            return term if term in ALL_TERMS else None
         return None
 
     def weighted_terms(self, losses: Mapping[str, Tensor]) -> dict[str, Tensor]:
