@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from gageo.losses import TERMS, GAGeoCriterion
+from gageo.losses.criterion import ALL_TERMS
 from gageo.losses.functional import validate_target_boxes
 from gageo.losses.matcher import HungarianMatcher
 
@@ -84,7 +85,7 @@ def test_bad_shapes_counts_and_settings_are_refused_with_the_numbers():
     assert raised(ValueError, GAGeoCriterion(terms=("loss_rotation",)), {**boxes, "rotation_matrix": torch.eye(3).expand(2, 3, 3)},
                   flags) == "batch['has_rotation'] has 3 entries for a batch of 2"
     assert raised(ValueError, GAGeoCriterion, ("loss_bbox", "loss_foo")) == (
-        f"unknown loss term(s) ['loss_foo']; the terms are {list(TERMS)}")
+        f"unknown loss term(s) ['loss_foo']; the terms are {list(ALL_TERMS)}")
     assert raised(ValueError, GAGeoCriterion(supervision_weights=(0.1, 0.3, 0.6)).layer_weights_for, [2, 4]) == (
         "supervision_weights [0.1, 0.3, 0.6] must have one weight per supervised layer of the network [2, 4] "
         "(model.net.settings.supervision_layers; or be a mapping layer -> weight)")
