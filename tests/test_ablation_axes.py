@@ -6,7 +6,8 @@ config is composed with it (tiny network, 56 px), the LitModule is built as the 
 training step (``training_step`` + backward) runs on a tiny synthetic batch. Then the option's effect is
 checked: an entry of ``EFFECTS`` per option (a new option without one fails: "no effect check for option
 X"). ``size`` is checked on the meta device (no memory; small / base / large are too big for a CPU step).
-Also ``data.prompt_draw`` (step | batch). About 15 s on one core.
+Also ``data.prompt_draw`` (step | batch). Every config group is either an axis here or named in ``NOT_AXES``, so
+a new experimental group cannot escape its effect checks. About 20 s on one core.
 """
 
 from __future__ import annotations
@@ -22,10 +23,15 @@ from gageo.engine.run import build_lit_module
 
 S = 56
 GROUPS = config_groups()
-AXES = ("backbone", "prompt", "task_tokens", "deep_supervision", "contrastive_head", "loss", "loss_ablation", "size")
+AXES = ("backbone", "prompt", "task_tokens", "deep_supervision", "contrastive_head", "loss", "loss_ablation",
+        "camera_readout", "size")
+# the groups that are not experimental axes of the model or its training (what runs, where, how it is logged)
+NOT_AXES = {"callbacks", "data", "debug", "experiment", "hydra", "hydra/launcher", "logger", "model", "paths",
+            "scale", "size/backbone", "trainer"}
 TINY = [f"data.image_size={S}", "data.batch_size=2", "print_config=false"]
 GROUNDING = {"loss_bbox", "loss_giou", "loss_class", "loss_mask_bce", "loss_mask_dice"}
 POSE = {"loss_heatmap", "loss_rotation"}
+POSITION_TERMS = {"loss_heatmap", "loss_position_l1", "loss_position_smooth_l1", "loss_heatmap_ce"}
 TINY_LAYERS = (1, 2, 3)  # the tiny preset's supervised layers (pi3)
 
 
@@ -207,6 +213,18 @@ def loss_ablation(terms, supervised):
     return check
 
 
+def camera_readout(term, distance):
+    def check(step: Step):
+        # the read-out's position term replaces the heatmap term; only the geometric one adds a distance
+        assert term in step.loss_terms and not (POSITION_TERMS - {term}) & step.loss_terms, step.loss_terms
+        assert "loss_rotation" in step.loss_terms and step.gets_gradient(step.net.camera_head)
+        assert hasattr(step.net.camera_head, "distance_head") is distance
+        assert ("camera_distance" in step.outputs) is distance
+        if distance:
+            assert step.gets_gradient(step.net.camera_head.distance_head)
+    return check
+
+
 FULL = GROUNDING | POSE | {"loss_contrastive"}
 # option -> (extra overrides, check). Options whose defaults need a companion change say so.
 EFFECTS = {
@@ -223,6 +241,11 @@ EFFECTS = {
                       "deep_supervision": ([], loss_ablation(GROUNDING, True)),
                       "contrastive": ([], loss_ablation(GROUNDING | {"loss_contrastive"}, True)),
                       "full": ([], loss_ablation(FULL, True))},
+    "camera_readout": {"heatmap_focal": ([], camera_readout("loss_heatmap", False)),
+                       "soft_argmax_l1": ([], camera_readout("loss_position_l1", False)),
+                       "soft_argmax_smooth_l1": ([], camera_readout("loss_position_smooth_l1", False)),
+                       "spatial_ce": ([], camera_readout("loss_heatmap_ce", False)),
+                       "geometric": ([], camera_readout("loss_position_l1", True))},
 }
 SIZE_EXPECTED = {"tiny": (96, 8, False), "small": (384, 24, True), "base": (768, 24, True), "large": (1024, 36, True)}
 CASES = [(g, o) for g in AXES if g != "size" for o in GROUPS[g]]
@@ -236,6 +259,13 @@ def test_every_axis_option_has_an_effect_check():
         assert not missing, f"no effect check for option(s) {missing} of group {group!r}: add them to EFFECTS"
         stale = sorted(set(table) - set(GROUPS[group]))
         assert not stale, f"EFFECTS lists option(s) {stale} that conf/{group}/ no longer has"
+
+
+def test_every_config_group_is_an_axis_or_named_as_not_one():
+    """A new experimental group must get effect checks here: one that is neither listed fails."""
+    unknown = sorted(set(GROUPS) - set(AXES) - NOT_AXES)
+    assert not unknown, f"config group(s) {unknown}: add to AXES (with EFFECTS) or to NOT_AXES"
+    assert not set(AXES) & NOT_AXES and not NOT_AXES - set(GROUPS)
 
 
 def _override(group, option):
