@@ -21,7 +21,8 @@ the runtime's own process; large is timed only that way, see ``ALONE_ONLY``). Di
 (sum over the 4 box coordinates of |delta|, in pixels of the input), ``mask_iou`` (IoU of the thresholded
 mask with fp32's), ``position_px`` (camera position distance, pixels) and ``rotation_deg`` (geodesic angle
 between the rotation matrices). Then the fastest runtime within the bounds below is printed, per call and
-for a single call including its preparation. OpenVINO is not measured: it is not installed here (see
+for a single call including its preparation (the bounds and ``differences`` live in
+``gageo.inference.runtime_choice``, where ``precision=auto`` applies them). OpenVINO is not measured: it is not installed here (see
 ``OPENVINO_NOTE``). The roofline header (``roofline.py``) comes first; ``gflops`` is the forward's FLOPs
 (counted on eager fp32) over each runtime's median time.
 
@@ -44,16 +45,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_note, run_isolated, time_call, write_table  # noqa: E402
 from roofline import achieved, count_flops, print_header  # noqa: E402
 
-# ---- the bounds a runtime must stay within to be picked (differences from eager fp32, same inputs, batch 1).
-# They are about what a user sees, not about bit-exactness: a box or a camera position that moves by less
-# than a pixel at the network's input size, and a mask that agrees with fp32's on all but a thin rim, give
-# the same answer on a map; a rotation within half a degree is below the pose labels' own accuracy.
-BOX_L1_PX_MAX = 2.0  # the 4 coordinates together (cx, cy, w, h): half a pixel each
-MASK_IOU_MIN = 0.95  # random weights leave many logits near 0, so a few boundary pixels flip even in bf16
-POSITION_PX_MAX = 1.0
-ROTATION_DEG_MAX = 0.5
-# and it must not need much more memory than eager fp32 (a 2-core laptop-class machine has a few GB)
-RSS_MAX_RATIO = 2.0
+# The bounds a runtime must stay within (differences from eager fp32, same inputs, batch 1) and how the
+# differences are measured are stated once, where precision=auto applies them too
+from gageo.inference.runtime_choice import (  # noqa: E402
+    BOUNDS,
+    BOX_L1_PX_MAX,
+    MASK_IOU_MIN,
+    POSITION_PX_MAX,
+    ROTATION_DEG_MAX,
+    RSS_MAX_RATIO,
+    differences,
+)
+from gageo.inference.runtime_choice import within_bounds as _accuracy_within_bounds  # noqa: E402
 
 NATIVE = {"tiny": 112, "small": 224, "large": 518}  # small: DINOv2 ViT-S/14's own resolution; large: official
 RUNTIMES = ("eager_fp32", "eager_bf16", "compile", "onnxruntime", "int8_dynamic")
@@ -220,34 +223,19 @@ def interleaved_case(size: str, image_size: int, runtimes: list[str], repeats: i
     return {rt: {"median_s": statistics.median(v), "min_s": min(v)} for rt, v in times.items()}
 
 
-def differences(out: dict, ref: dict, image_size: int) -> dict:
-    """The largest differences of ``out`` from ``ref`` (see the module docstring)."""
-    import numpy as np
-
-    box = float((np.abs(out["pred_boxes"] - ref["pred_boxes"]).sum(-1) * image_size).max())
-    a, b = out["mask_logits"] > 0, ref["mask_logits"] > 0
-    union = float(np.logical_or(a, b).sum())
-    iou = float(np.logical_and(a, b).sum()) / union if union else 1.0
-    pos = float((np.linalg.norm(out["position"] - ref["position"], axis=-1) * image_size).max())
-    # geodesic angle from the chord: |R1 - R2|_F = 2 sqrt(2) sin(theta / 2), stable near 0 (arccos of the
-    # trace is not: float32 round-off alone reads as ~0.05 deg there)
-    chord = np.linalg.norm((out["rotation_matrix"].astype(np.float64) - ref["rotation_matrix"]).reshape(-1, 9), axis=-1)
-    rot = float(np.degrees(2 * np.arcsin(np.clip(chord / (2 * np.sqrt(2)), 0.0, 1.0))).max())
-    return {"box_l1_px": box, "mask_iou": iou, "position_px": pos, "rotation_deg": rot}
-
-
 def within_bounds(row: dict, ref_rss: float | None) -> bool:
+    """A row's accuracy within the bounds (``gageo.inference.runtime_choice``) and its peak RSS within
+    ``RSS_MAX_RATIO`` of eager fp32's."""
     if row.get("error") or row.get("median_s") is None or "box_l1_px" not in row:
         return False
-    ok = (row["box_l1_px"] <= BOX_L1_PX_MAX and row["mask_iou"] >= MASK_IOU_MIN
-          and row["position_px"] <= POSITION_PX_MAX and row["rotation_deg"] <= ROTATION_DEG_MAX)
+    ok = _accuracy_within_bounds(row)
     if ref_rss and row.get("peak_rss_mb"):
         ok = ok and row["peak_rss_mb"] <= RSS_MAX_RATIO * ref_rss
     return ok
 
 
-BOUNDS = (f"box <= {BOX_L1_PX_MAX:g} px L1, mask IoU >= {MASK_IOU_MIN:g}, position <= {POSITION_PX_MAX:g} px, "
-          f"rotation <= {ROTATION_DEG_MAX:g} deg, peak RSS <= {RSS_MAX_RATIO:g}x eager fp32")
+__all__ = ["BOUNDS", "BOX_L1_PX_MAX", "MASK_IOU_MIN", "POSITION_PX_MAX", "ROTATION_DEG_MAX", "RSS_MAX_RATIO",
+           "differences", "main", "within_bounds"]
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -25,9 +25,16 @@ net: {}
 allow_pickle: false
 # auto = CUDA when available, else CPU
 device: cpu
-# fp32 | bf16 (bf16 autocast, several times faster on a CPU with AMX / AVX512-BF16; outputs within the
-# tolerance stated in docs/precision.md of fp32)
+# fp32 | bf16 | auto (bf16 autocast, several times faster on a CPU with AMX / AVX512-BF16; outputs within the
+# tolerance stated in docs/precision.md of fp32). auto: time fp32 and, where native, bf16 on fixed inputs at
+# the model's size and take the fastest whose outputs stay within the bounds of
+# gageo/inference/runtime_choice.py; the choice is printed, written to ${output_dir}/runtime_choice.json
+# and cached per machine / torch / network / size / threads, so the calibration runs once
 precision: fp32
+# precision=auto: calibrate again even when the cache has this machine's choice
+runtime_auto_recalibrate: false
+# precision=auto: the JSON file of cached choices (null: $XDG_CACHE_HOME/gageo/runtime_choice.json)
+runtime_auto_cache: null
 
 query: null
 reference: null

@@ -2,7 +2,9 @@
 
 ``run_predict(cfg) -> list[dict]`` loads the checkpoint, predicts either the single pair given by
 ``query`` / ``reference`` / ``prompt.*`` (writing ``result.json``) or every pair of ``pairs`` (writing
-``results.jsonl``), plus overlay and mask PNGs, into ``cfg.output_dir``, and prints a short summary.
+``results.jsonl``), plus overlay and mask PNGs, into ``cfg.output_dir``, and prints a short summary. With
+``precision=auto`` the choice (``gageo.inference.runtime_choice``) is printed in one line and written to
+``runtime_choice.json`` beside the results.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from gageo.inference.errors import PredictInputError
 from gageo.inference.predictor import Predictor
 from gageo.inference.requests import make_request, read_pair_list
+from gageo.inference.runtime_choice import check_precision_choice
 
 __all__ = ["run_predict", "requests_from_config"]
 
@@ -41,7 +44,8 @@ def requests_from_config(cfg: DictConfig) -> tuple[list, bool]:
 
 
 def run_predict(cfg: DictConfig) -> list[dict[str, Any]]:
-    requests, batch_mode = requests_from_config(cfg)  # input errors before the (slow) checkpoint load
+    check_precision_choice(str(cfg.get("precision", "fp32")))  # option and input errors before the slow load
+    requests, batch_mode = requests_from_config(cfg)
     if OmegaConf.is_missing(cfg, "ckpt_path") or not cfg.ckpt_path:
         raise PredictInputError("ckpt_path=... is required: a gageo .ckpt or run folder, a converted folder, or an "
                                 "official GAGeo checkpoint")
@@ -51,9 +55,14 @@ def run_predict(cfg: DictConfig) -> list[dict[str, Any]]:
         cache_features=bool(cfg.get("cache_features", True)), cache_size=int(cfg.get("cache_size", 256)),
         mask_threshold=float(cfg.get("mask_threshold", 0.0)), overlay_height=int(cfg.get("overlay_height", 384)),
         precision=str(cfg.get("precision", "fp32")),
+        runtime_auto_recalibrate=bool(cfg.get("runtime_auto_recalibrate", False)),
+        runtime_auto_cache=cfg.get("runtime_auto_cache") or None,
     )
     out_dir = Path(str(cfg.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
+    if predictor.runtime_choice is not None:
+        print(predictor.runtime_choice.summary())
+        (out_dir / "runtime_choice.json").write_text(json.dumps(predictor.runtime_choice.to_json(), indent=1) + "\n")
     options = dict(write_overlays=bool(cfg.get("overlay", True)), write_masks=bool(cfg.get("save_mask_png", True)),
                    progress=bool(cfg.get("progress", True)) and batch_mode,
                    skip_errors=bool(cfg.get("skip_errors", False)) and batch_mode)

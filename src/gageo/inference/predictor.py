@@ -31,6 +31,7 @@ from gageo.inference.errors import PredictInputError
 from gageo.inference.pipeline import InferencePipeline, PreparedPair
 from gageo.inference.prediction import Prediction, encode_rle
 from gageo.inference.requests import PairRequest, describe, make_request, validate_request
+from gageo.inference.runtime_choice import RuntimeChoice, check_precision_choice, choose_runtime
 from gageo.models.io import NetOutputs
 from gageo.utils.precision import cast_for_inference, check_inference_precision
 from gageo.viz.overlay import result_panel, save_png
@@ -50,17 +51,32 @@ class Predictor:
         cache_size: most images kept in the feature cache (least recently used dropped first).
         mask_threshold: logit threshold of the mask (0 = probability 0.5, the evaluator's rule).
         overlay_height: height in pixels of the overlay panels.
-        precision: ``fp32`` or ``bf16`` (bf16 autocast; the network's Linear / Conv weights are stored in bf16
-            once, in place, see ``gageo.utils.precision``); outputs are float32 either way.
+        precision: ``fp32``, ``bf16`` (bf16 autocast; the network's Linear / Conv weights are stored in bf16
+            once, in place, see ``gageo.utils.precision``) or ``auto`` (the fastest of those within the
+            accuracy bounds on this machine, ``gageo.inference.runtime_choice``; ``runtime_choice`` then says
+            what was picked and why); outputs are float32 either way.
+        runtime_auto_recalibrate: with ``auto``, calibrate again even when the cache has this machine's choice.
+        runtime_auto_cache: with ``auto``, the JSON file of cached choices (default: the user cache,
+            ``runtime_choice.default_cache_file()``).
     """
 
     def __init__(self, net: nn.Module, image_size: int | None = None, device: str | torch.device | None = None,
                  batch_size: int = 4, cache_features: bool = True, cache_size: int = 256,
-                 mask_threshold: float = 0.0, overlay_height: int = 384, precision: str = "fp32") -> None:
+                 mask_threshold: float = 0.0, overlay_height: int = 384, precision: str = "fp32",
+                 runtime_auto_recalibrate: bool = False, runtime_auto_cache: str | Path | None = None) -> None:
         device = torch.device(device) if device is not None else next(net.parameters()).device
+        check_precision_choice(precision)
+        image_size = int(image_size or net.image_size)
+        net = net.to(device).eval()
+        # what precision=auto picked (None for an explicit precision)
+        self.runtime_choice: RuntimeChoice | None = None
+        if precision == "auto":
+            self.runtime_choice = choose_runtime(net, image_size, device, cache_file=runtime_auto_cache,
+                                                 recalibrate=bool(runtime_auto_recalibrate))
+            precision = self.runtime_choice.runtime
         precision = check_inference_precision(precision, device.type)
-        self.pipeline = InferencePipeline(cast_for_inference(net.to(device).eval(), precision),
-                                          int(image_size or net.image_size), device, precision, mask_threshold,
+        self.pipeline = InferencePipeline(cast_for_inference(net, precision), image_size, device, precision,
+                                          mask_threshold,
                                           max(1, int(cache_size)) if cache_features else None)
         self.batch_size = max(1, int(batch_size))
         self.overlay_height = int(overlay_height)
@@ -81,6 +97,11 @@ class Predictor:
     @property
     def net(self) -> nn.Module:
         return self.pipeline.net
+
+    @property
+    def precision(self) -> str:
+        """The precision the network runs in (with ``auto``: the one it picked)."""
+        return self.pipeline.precision
 
     @property
     def image_size(self) -> int:
@@ -131,6 +152,7 @@ class Predictor:
             "query_size": list(it.query.size),
             "reference_size": list(it.reference.size),
             "model_image_size": self.image_size,
+            "precision": self.precision,
             "prompt": {"type": req.prompt_type, req.prompt_type: prompt_json, "model_pixels": prompt_model},
             "box_xyxy": [float(x1), float(y1), float(x2), float(y2)],
             "box_xywh": [float(x1), float(y1), float(x2 - x1), float(y2 - y1)],
