@@ -127,6 +127,8 @@ def test_paper_scale_is_the_official_recipe():
         "focal_gamma": 2.0, "heatmap_sigma": 0.05, "heatmap_focal_alpha": 2.0, "heatmap_focal_beta": 4.0,
         "smooth_rotation": True}
     assert cfg.model.net.settings.camera_distance is False and cfg.model.net.camera_head.distance_output is False
+    # the official heatmap head: plain dot-product logits (the laptop recipe departs: heatmap_logits)
+    assert cfg.model.net.settings.heatmap_logits == "dot" and cfg.model.net.heatmap_head.logits == "dot"
     import hydra
 
     built = hydra.utils.instantiate(cfg.model.criterion)
@@ -135,6 +137,7 @@ def test_paper_scale_is_the_official_recipe():
         net = hydra.utils.instantiate(cfg.model.net, _convert_="partial")
     assert not hasattr(net.camera_head, "distance_head")
     assert not any("distance" in name for name, _ in net.named_parameters())
+    assert net.heatmap_head.logits == "dot" and not any("logit_scale" in name for name, _ in net.named_parameters())
 
 
 # ------------------------------------------------------------------------------------------ training step

@@ -59,7 +59,7 @@ def build_gageo(size: str = "tiny", backbone: str = "pi3", image_size: int = 112
     )
     parts["box_head"] = BoxHead(feature, head_dim)
     parts["mask_head"] = MaskHead(feature, head_dim)
-    parts["heatmap_head"] = HeatmapHead(feature)
+    parts["heatmap_head"] = HeatmapHead(feature, logits=s["heatmap_logits"])
     parts["camera_head"] = Pi3CameraHead(
         feature, width, s["camera_heads"] or max(1, width // 64), s["camera_out_dim"], s["camera_depth"],
         official_positions=s["official_camera_positions"], distance_output=s["camera_distance"],

@@ -241,6 +241,7 @@ class GAGeo(nn.Module):
                 "activation_checkpointing": backbone.activation_checkpointing,
                 "official_prompt_rope": official_prompt_rope, "official_camera_positions": camera_head.official_positions,
                 "camera_distance": camera_head.distance_output,
+                "heatmap_logits": heatmap_head.logits,
                 "official_mask_resize": not prompt_encoder.mask_resize_antialias,
                 "official_contrastive_eval_update": official_contrastive_eval_update,
             })

@@ -56,6 +56,7 @@ SETTINGS: dict[str, tuple[str, Any]] = {
     "camera_depth": ("int", 5),
     "camera_heads": ("int | None", None),  # None: C // 64
     "camera_distance": ("bool", False),    # the camera head's distance output (geometric read-out)
+    "heatmap_logits": ("str", "dot"),      # dot (official) | scaled_dot | cosine (models.heads.heatmap)
     "sam_embed_dim": ("int | None", 256),  # None: no SAM width, no prompt projections
     "mask_in_chans": ("int", 16),
     "mask_inject_mode": ("str", "global_kv"),  # global_kv | global_qkv | pre_backbone

@@ -26,6 +26,10 @@ net:
     # the camera head's distance-to-target output and the geometric position read-out built on it (the
     # camera_readout group sets it: geometric); false: the official head, no extra output
     camera_distance: false
+    # how the heatmap head makes a position logit from the position query and a reference patch: dot (the
+    # official head: their plain dot product) | scaled_dot (over sqrt(width)) | cosine (cosine similarity
+    # times a learnt scale started at 10); docs/camera_readout.md
+    heatmap_logits: dot
     # the MoCo contrastive head (the contrastive_head group sets it, with the head)
     contrastive: true
     contrastive_momentum: 0.999

@@ -81,6 +81,7 @@ mask_head:
 heatmap_head:
   _target_: gageo.models.heads.HeatmapHead
   in_dim: ${..box_head.in_dim}
+  logits: ${..settings.heatmap_logits}
 
 camera_head:
   _target_: gageo.models.heads.Pi3CameraHead
