@@ -142,7 +142,8 @@ def test_frozen_encoders_keep_no_autograd_graph():
     assert frozen.backbone.freeze_encoder and frozen.prompt_encoder.freeze_sam_parts
     for net, keeps in ((frozen, False), (trained, True)):
         saved = []
-        with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.numel()) or t, lambda t: t):
+        with torch.autograd.graph.saved_tensors_hooks(lambda t, saved=saved: saved.append(t.numel()) or t,
+                                                     lambda t: t):
             tokens = net.encode(batch["query_image"], batch["reference_image"])
             sam_dense = net.prompt_encoder.embed_masks(batch["prompt_mask"])
         assert (tokens["query_tokens"].grad_fn is not None) is keeps

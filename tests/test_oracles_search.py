@@ -92,8 +92,11 @@ def test_mask_footprint_simplifies_by_model_pixels():
     default = mask_footprint(mask, T)[0]                               # 0.5 model px = 0.25 m here
     assert default.equals_exact(raw.simplify(0.25, preserve_topology=True), 0)
     assert len(default.exterior.coords) == 11
-    coarse = mask_footprint(mask, T, simplify_px=1.5)[0]               # 0.75 m: down to 3 corners
-    assert len(coarse.exterior.coords) == 4 and coarse.area == pytest.approx(12.5)
+    coarse = mask_footprint(mask, T, simplify_px=1.5)[0]               # 0.75 m
+    # GEOS's topology-preserving simplifier changed in 3.12: 3 corners (area 12.5) from there on, 4 with
+    # the GEOS of shapely 2.0.x; the tolerance reaching it is what is checked, on whichever GEOS is here
+    assert coarse.equals_exact(raw.simplify(0.75, preserve_topology=True), 0)
+    assert len(coarse.exterior.coords) < len(default.exterior.coords)
     # the tolerance is in pixels of the transform: at 2 m pixels 0.5 px = 1 m
     big = Affine(2.0, 0.0, 0.0, 0.0, -2.0, 0.0)
     assert mask_footprint(mask, big)[0].equals_exact(mask_footprint(mask, big, simplify_px=0)[0].simplify(
