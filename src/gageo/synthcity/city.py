@@ -12,25 +12,28 @@ colour, so a building is recognisable across views while neighbours can still lo
 open ground and sidewalks, never over a roof, so a building's satellite mask is its whole footprint.
 Buildings and trees cast shadows (from the city's sun) into the ground raster, which every view shares.
 
-Dataset version 2 adds to every building, from a generator of its own (so the layout, the cameras and the
-sun stay those of version 1), cues that tell its sides apart in both views (``BuildingCues``): each of the
-four sides of the footprint (in the building's own frame) gets its own hue on the façade and on a trim band
-along the roof edge above it; a roof structure stands off the roof's centre, towards one corner, and casts
-its shadow on the roof (and the ground) from the city's sun; one side has a door with a paved doorstep on
-the ground in front of it. The satellite sees the trim colours, the roof structure, its shadow and the
-doorstep; the queries see the façade colours, the trim from above, the roof structure and the door.
+Dataset version 2 adds cues that tell a building's sides apart in both views (``gageo.synthcity.buildings``).
 """
 
 from __future__ import annotations
 
-import colorsys
 import math
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from gageo.synthcity.render import MATERIAL_FACADE, MATERIAL_FLAT, MATERIAL_TREE, GroundMap, Lighting, Mesh
+from gageo.synthcity.buildings import (
+    DOORSTEP_RGB,
+    SHADOW_FACTOR,
+    Building,
+    Tree,
+    building_mesh,
+    draw_cues,
+    rgb_from_hsv,
+    tree_mesh,
+)
+from gageo.synthcity.render import GroundMap, Lighting, Mesh
 
 TREE_ID_BASE = 50_000      # instance ids of trees start here (buildings are 1..N); fits uint16 id images
 _OCC_RES = 0.5             # metres per pixel of the placement raster
@@ -79,60 +82,6 @@ STYLE_ORDER = ("downtown", "oldtown", "suburb", "industrial", "harbour")
 
 
 @dataclass
-class Building:
-    id: int
-    outline: np.ndarray          # [P,2] world xy, counter-clockwise
-    rects: list[np.ndarray]      # non-overlapping convex pieces (each [4,2], ccw) covering the outline
-    height: float
-    facade_rgb: np.ndarray
-    roof_rgb: np.ndarray
-    window_rgb: np.ndarray
-    window_style: int
-    shape: str
-    cues: BuildingCues | None = None   # dataset version 2 only
-
-    @property
-    def centroid(self) -> np.ndarray:
-        areas = np.array([_poly_area(r) for r in self.rects])
-        cents = np.array([r.mean(0) for r in self.rects])
-        return (cents * areas[:, None]).sum(0) / areas.sum()
-
-    @property
-    def area(self) -> float:
-        return float(sum(_poly_area(r) for r in self.rects))
-
-    @property
-    def radius(self) -> float:
-        return float(np.linalg.norm(self.outline - self.centroid, axis=1).max())
-
-
-@dataclass
-class BuildingCues:
-    """The symmetry-breaking cues of one building (dataset version 2), in world coordinates."""
-
-    side_rgb: np.ndarray        # [4,3] façade / trim colour of side k (side k faces local +x turned by k*90 deg)
-    edge_side: np.ndarray       # [P] side of each outline edge (edge i runs from outline[i] to outline[i+1])
-    trim_m: float               # width of the roof trim band
-    roof_box: np.ndarray        # [4,2] ccw footprint of the roof structure
-    roof_box_height: float      # its height above the roof
-    roof_box_rgb: np.ndarray
-    roof_shadow: np.ndarray     # [K,2] convex polygon of its shadow on the roof (K = 0: none)
-    door_edge: int              # outline edge that holds the door
-    door_span: tuple[float, float]   # metres along that edge
-    door_rgb: np.ndarray
-    doorstep: np.ndarray        # [4,2] paved area in front of the door (painted into the ground raster)
-
-
-@dataclass
-class Tree:
-    id: int
-    xy: np.ndarray
-    crown_r: float
-    height: float
-    rgb: np.ndarray
-
-
-@dataclass
 class City:
     name: str
     style: CityStyle
@@ -164,11 +113,6 @@ class City:
         return 0.0
 
 
-def _poly_area(p: np.ndarray) -> float:
-    x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
 def _contrast_roof(roof: np.ndarray, grounds: tuple[np.ndarray, ...], min_diff: float = 0.15) -> np.ndarray:
     """Darken (or lighten) a roof whose colour would vanish into the open ground around it."""
     if min(float(np.abs(roof - g).max()) for g in grounds) >= min_diff:
@@ -180,10 +124,6 @@ def _line_coord(xs: np.ndarray, ys: np.ndarray, normal: np.ndarray, offset: floa
     """|p . normal - offset| on the raster grid (rows = ys, cols = xs), by broadcasting (float32)."""
     d = (np.float32(normal[1]) * ys - np.float32(offset))[:, None] + np.float32(normal[0]) * xs[None, :]
     return d if signed else np.abs(d)
-
-
-def _rgb_from_hsv(h: float, s: float, v: float) -> np.ndarray:
-    return np.array(colorsys.hsv_to_rgb(h % 1.0, min(max(s, 0), 1), min(max(v, 0), 1)), np.float32)
 
 
 def _footprint(shape: str, w: float, d: float, rng: np.random.Generator) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -323,7 +263,7 @@ def build_city(name: str, style: CityStyle, seed_seq: np.random.SeedSequence, si
         hue = float(rng.choice(style.hues)) + rng.normal(0, 0.025)
         sat = rng.uniform(*style.saturation)
         val = rng.uniform(*style.value)
-        facade = _rgb_from_hsv(hue, sat, val)
+        facade = rgb_from_hsv(hue, sat, val)
         # roof colour tied to the facade colour: same hue family, darker, mixed with the style's roof tint
         mix = rng.uniform(0.2, 0.45)
         roof = np.clip((facade * (1 - mix) + np.asarray(style.roof_tint, np.float32) * mix) * rng.uniform(0.8, 0.95)
@@ -356,7 +296,7 @@ def build_city(name: str, style: CityStyle, seed_seq: np.random.SeedSequence, si
         # crowns stay clear of the carriageway (street cameras never stand inside a crown)
         if win.any() or (np.abs(line_n @ xy - line_o) - line_half < 0.9 * r).any():
             continue
-        green = _rgb_from_hsv(rng.uniform(0.22, 0.33), rng.uniform(0.45, 0.7), rng.uniform(0.3, 0.55))
+        green = rgb_from_hsv(rng.uniform(0.22, 0.33), rng.uniform(0.45, 0.7), rng.uniform(0.3, 0.55))
         trees.append(Tree(TREE_ID_BASE + len(trees), xy, float(r), float(r * rng.uniform(1.8, 3.0)), green))
         keep_off[max(row - k, 0):row + k + 1, max(col - k, 0):col + k + 1] = 1
 
@@ -374,7 +314,7 @@ def build_city(name: str, style: CityStyle, seed_seq: np.random.SeedSequence, si
             b.cues = draw_cues(b, cue_rng, reach_xy)
             _fill_poly(doorsteps, b.cues.doorstep, 1, size_m, res)
         # on the ground: painted before the shadows, which darken the doorsteps like the rest of the ground
-        ground_rgb[doorsteps > 0] = _DOORSTEP_RGB
+        ground_rgb[doorsteps > 0] = DOORSTEP_RGB
     for b in buildings:
         for piece in b.rects:
             hull = cv2.convexHull(np.concatenate([piece, piece + reach_xy * b.height]).astype(np.float32))
@@ -387,202 +327,9 @@ def build_city(name: str, style: CityStyle, seed_seq: np.random.SeedSequence, si
         ang = np.linspace(0, 2 * math.pi, 12, endpoint=False)
         crown = t.xy + t.crown_r * np.column_stack([np.cos(ang), np.sin(ang)]) + reach_xy * t.height * 0.6
         _fill_poly(shadow, crown, 1, size_m, res)
-    ground_rgb[shadow > 0] *= _SHADOW_FACTOR
+    ground_rgb[shadow > 0] *= SHADOW_FACTOR
     ground = GroundMap(ground_rgb, (0.0, size_m), res, np.asarray(style.ground_rgb, np.float32))
     mesh = Mesh.concat([building_mesh(b) for b in buildings] + [tree_mesh(t) for t in trees])
     city = City(name, style, size_m, res, angle, lines, ground, buildings, trees, light, mesh)
     city.building_index = {b.id: b for b in buildings}
     return city
-
-
-_DOORSTEP_RGB = np.array([0.8, 0.74, 0.62], np.float32)   # light paving, apart from sidewalks and roads
-_SHADOW_FACTOR = 0.72          # albedo factor of cast shadows (ground raster and roof)
-_LIFT_M = 0.02                 # trim, roof shadow and door stand this far off their surface (depth order)
-
-
-def _inward_normals(outline: np.ndarray) -> np.ndarray:
-    """Unit normals [P,2] of the edges of a ccw outline, pointing into the polygon."""
-    edge = np.roll(outline, -1, axis=0) - outline
-    return np.column_stack([-edge[:, 1], edge[:, 0]]) / np.linalg.norm(edge, axis=1, keepdims=True)
-
-
-def _clip_convex(poly: np.ndarray, clip: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman: the convex polygon ``poly`` [N,2] cut to the ccw convex polygon ``clip`` [M,2]."""
-    out = poly
-    for a, b in zip(clip, np.roll(clip, -1, axis=0)):
-        if len(out) == 0:
-            break
-        edge = b - a
-        side = edge[0] * (out[:, 1] - a[1]) - edge[1] * (out[:, 0] - a[0])   # >= 0: inside (left of a->b)
-        kept = []
-        for i in range(len(out)):
-            j = (i + 1) % len(out)
-            if side[i] >= 0:
-                kept.append(out[i])
-            if (side[i] >= 0) != (side[j] >= 0):
-                t = side[i] / (side[i] - side[j])
-                kept.append(out[i] + t * (out[j] - out[i]))
-        out = np.array(kept).reshape(-1, 2)
-    return out
-
-
-def draw_cues(b: Building, rng: np.random.Generator, reach_xy: np.ndarray) -> BuildingCues:
-    """The symmetry-breaking cues of ``b`` (module docstring); ``reach_xy``: shadow offset per metre of height."""
-    outline = b.outline
-    edge = np.roll(outline, -1, axis=0) - outline
-    length = np.linalg.norm(edge, axis=1)
-    # side of each edge in the building's frame: edge 0 runs along local +x for every footprint shape
-    turn = np.degrees(np.arctan2(edge[:, 1], edge[:, 0]) - math.atan2(edge[0, 1], edge[0, 0]))
-    edge_side = np.round(turn / 90.0).astype(np.int64) % 4
-    # four hues a quarter turn apart around the building's own, in a drawn order; saturated enough to tell apart
-    h, sat, val = colorsys.rgb_to_hsv(*(float(c) for c in b.facade_rgb))
-    order = rng.permutation(4)
-    side_rgb = np.stack([_rgb_from_hsv(h + 0.25 * int(order[k]) + rng.normal(0, 0.02), max(sat, 0.45),
-                                       min(max(val, 0.5), 0.9)) for k in range(4)])
-    thinnest = min(float(min(np.linalg.norm(r[1] - r[0]), np.linalg.norm(r[3] - r[0]))) for r in b.rects)
-    trim = min(max(1.2, 0.1 * thinnest), 0.3 * thinnest)
-    # roof structure: a square box towards a drawn corner of the main piece, inside its trim
-    main = b.rects[0]
-    u, v = main[1] - main[0], main[3] - main[0]
-    half = 0.12 * min(np.linalg.norm(u), np.linalg.norm(v))
-    su, sv = rng.choice([-1.0, 1.0], size=2)
-    centre = main.mean(0) + 0.22 * su * u + 0.22 * sv * v
-    du, dv = u / np.linalg.norm(u) * half, v / np.linalg.norm(v) * half
-    box = np.array([centre - du - dv, centre + du - dv, centre + du + dv, centre - du + dv])
-    box_h = float(rng.uniform(1.6, 2.8))
-    box_rgb = (np.array([0.24, 0.24, 0.27], np.float32) if float(b.roof_rgb.mean()) > 0.45
-               else np.array([0.86, 0.85, 0.8], np.float32))
-    shade = cv2.convexHull(np.concatenate([box, box + reach_xy * box_h]).astype(np.float32))[:, 0, :]
-    shade = _clip_convex(shade.astype(np.float64), main)
-    # door: on a drawn side, on its longest edge, at a drawn place along it
-    door_side = int(rng.integers(0, 4))
-    candidates = np.nonzero(edge_side == door_side)[0]
-    door_edge = int(candidates[np.argmax(length[candidates])])
-    width = min(1.4, 0.5 * float(length[door_edge]))
-    s0 = float(rng.uniform(0.25 * length[door_edge], 0.75 * length[door_edge] - width))
-    d_hat = edge[door_edge] / length[door_edge]
-    out_n = -_inward_normals(outline)[door_edge]
-    a, c = outline[door_edge] + d_hat * s0, outline[door_edge] + d_hat * (s0 + width)
-    doorstep = np.array([a - 0.3 * d_hat, c + 0.3 * d_hat, c + 0.3 * d_hat + 2.0 * out_n, a - 0.3 * d_hat + 2.0 * out_n])
-    return BuildingCues(side_rgb.astype(np.float32), edge_side, float(trim), box, box_h, box_rgb, shade,
-                        door_edge, (s0, s0 + width), np.array([0.3, 0.18, 0.1], np.float32), doorstep)
-
-
-def _flat_mesh(polys: list[np.ndarray], z: float, rgb: list[np.ndarray], bid: int) -> Mesh:
-    """Horizontal convex polygons at height ``z`` (fans, normal up), one colour each."""
-    tris, cols = [], []
-    for poly, colour in zip(polys, rgb):
-        if len(poly) < 3:
-            continue
-        pz = np.column_stack([poly, np.full(len(poly), z)])
-        for i in range(1, len(poly) - 1):
-            tris.append(pz[[0, i, i + 1]])
-            cols.append(colour)
-    if not tris:
-        return Mesh.empty()
-    n = len(tris)
-    return Mesh(np.array(tris), np.zeros((n, 3, 2)), np.tile([0.0, 0.0, 1.0], (n, 1)),
-                np.array(cols, np.float32), np.zeros((n, 4), np.float32), np.full(n, bid, np.int32),
-                np.full(n, MATERIAL_FLAT, np.uint8))
-
-
-def _cue_mesh(b: Building) -> Mesh:
-    """Trim bands, roof structure, its shadow on the roof and the door of a version-2 building."""
-    cues = b.cues
-    p = b.outline
-    inward = _inward_normals(p)
-    prev = np.roll(inward, 1, axis=0)
-    # mitred trim quads: on a rectilinear outline the inner corner of vertex i is p_i + t (n_(i-1) + n_i)
-    inner = p + cues.trim_m * (prev + inward)
-    trims = [np.array([p[i], p[(i + 1) % len(p)], inner[(i + 1) % len(p)], inner[i]]) for i in range(len(p))]
-    trim_rgb = [cues.side_rgb[k] for k in cues.edge_side]
-    shadow = _flat_mesh([cues.roof_shadow], b.height + _LIFT_M, [b.roof_rgb * _SHADOW_FACTOR], b.id)
-    trim = _flat_mesh(trims, b.height + 2 * _LIFT_M, trim_rgb, b.id)
-    box = building_mesh(Building(b.id, cues.roof_box, [cues.roof_box], cues.roof_box_height, cues.roof_box_rgb,
-                                 cues.roof_box_rgb, cues.roof_box_rgb, 0, "rect"))
-    box.tris[..., 2] += b.height
-    box.material[:] = MATERIAL_FLAT
-    # door: a wall-parallel quad just outside its edge, from the ground to 2.3 m
-    i = cues.door_edge
-    d_hat = (p[(i + 1) % len(p)] - p[i]) / np.linalg.norm(p[(i + 1) % len(p)] - p[i])
-    out_n = -inward[i]
-    a = p[i] + d_hat * cues.door_span[0] + out_n * _LIFT_M
-    c = p[i] + d_hat * cues.door_span[1] + out_n * _LIFT_M
-    v0, v1, v2, v3 = (np.append(a, 0.0), np.append(c, 0.0), np.append(c, 2.3), np.append(a, 2.3))
-    door = Mesh(np.array([[v0, v1, v2], [v0, v2, v3]]), np.zeros((2, 3, 2)), np.tile(np.append(out_n, 0.0), (2, 1)),
-                np.tile(cues.door_rgb, (2, 1)), np.zeros((2, 4), np.float32), np.full(2, b.id, np.int32),
-                np.full(2, MATERIAL_FLAT, np.uint8))
-    return Mesh.concat([shadow, trim, box, door])
-
-
-def building_mesh(b: Building) -> Mesh:
-    """Walls (two triangles per outline edge, outward normals, facade coordinates) and a flat roof; with
-    cues (dataset version 2), the walls take their side's colour and the cue geometry is added."""
-    p = b.outline
-    q = np.roll(p, -1, axis=0)
-    n = len(p)
-    edge = q - p
-    length = np.linalg.norm(edge, axis=1)
-    s0 = np.concatenate([[0.0], np.cumsum(length)[:-1]])
-    h = b.height
-    z0, z1 = np.zeros(n), np.full(n, h)
-    v00 = np.column_stack([p, z0])
-    v10 = np.column_stack([q, z0])
-    v11 = np.column_stack([q, z1])
-    v01 = np.column_stack([p, z1])
-    walls = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
-    uv00 = np.column_stack([s0, z0])
-    uv10 = np.column_stack([s0 + length, z0])
-    uv11 = np.column_stack([s0 + length, z1])
-    uv01 = np.column_stack([s0, z1])
-    wall_uv = np.concatenate([np.stack([uv00, uv10, uv11], 1), np.stack([uv00, uv11, uv01], 1)])
-    normal = np.column_stack([edge[:, 1], -edge[:, 0], np.zeros(n)]) / length[:, None]
-    wall_n = np.concatenate([normal, normal])
-    roof = []
-    for r in b.rects:
-        rz = np.column_stack([r, np.full(4, h)])
-        roof += [rz[[0, 1, 2]], rz[[0, 2, 3]]]
-    roof = np.array(roof)
-    nw, nr = len(walls), len(roof)
-    tris = np.concatenate([walls, roof])
-    uv = np.concatenate([wall_uv, np.zeros((nr, 3, 2))])
-    normals = np.concatenate([wall_n, np.tile([0.0, 0.0, 1.0], (nr, 1))])
-    wall_rgb = np.tile(b.facade_rgb, (nw, 1)) if b.cues is None else np.tile(b.cues.side_rgb[b.cues.edge_side], (2, 1))
-    albedo = np.concatenate([wall_rgb, np.tile(b.roof_rgb, (nr, 1))]).astype(np.float32)
-    window = np.tile(np.append(b.window_rgb, b.window_style).astype(np.float32), (nw + nr, 1))
-    material = np.concatenate([np.full(nw, MATERIAL_FACADE), np.full(nr, MATERIAL_FLAT)]).astype(np.uint8)
-    mesh = Mesh(tris, uv, normals, albedo, window, np.full(nw + nr, b.id, np.int32), material)
-    return mesh if b.cues is None else Mesh.concat([mesh, _cue_mesh(b)])
-
-
-def tree_mesh(t: Tree, sides: int = 8) -> Mesh:
-    """A trunk (square prism) and a crown (bipyramid over an octagon)."""
-    ang = np.arange(sides) * 2 * math.pi / sides
-    ring_h = t.height * 0.62
-    ring = np.column_stack([t.xy[0] + t.crown_r * np.cos(ang), t.xy[1] + t.crown_r * np.sin(ang),
-                            np.full(sides, ring_h)])
-    nxt = np.roll(ring, -1, axis=0)
-    top = np.array([t.xy[0], t.xy[1], t.height])
-    bottom = np.array([t.xy[0], t.xy[1], t.height * 0.3])
-    upper = np.stack([ring, nxt, np.tile(top, (sides, 1))], 1)
-    lower = np.stack([nxt, ring, np.tile(bottom, (sides, 1))], 1)
-    crown = np.concatenate([upper, lower])
-    nrm = np.cross(crown[:, 1] - crown[:, 0], crown[:, 2] - crown[:, 0])
-    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
-    tr = 0.22
-    sq = np.array([[-tr, -tr], [tr, -tr], [tr, tr], [-tr, tr]]) + t.xy
-    sq2 = np.roll(sq, -1, axis=0)
-    zb, zt = np.zeros(4), np.full(4, t.height * 0.35)
-    a, b_, c, d = (np.column_stack([sq, zb]), np.column_stack([sq2, zb]),
-                   np.column_stack([sq2, zt]), np.column_stack([sq, zt]))
-    trunk = np.concatenate([np.stack([a, b_, c], 1), np.stack([a, c, d], 1)])
-    e = sq2 - sq
-    tn = np.column_stack([e[:, 1], -e[:, 0], np.zeros(4)]) / np.linalg.norm(e, axis=1, keepdims=True)
-    tris = np.concatenate([crown, trunk])
-    nc, nt = len(crown), len(trunk)
-    uv = np.concatenate([crown[..., [0, 2]] + crown[..., 1:2], np.zeros((nt, 3, 2))])
-    normals = np.concatenate([nrm, tn, tn])
-    albedo = np.concatenate([np.tile(t.rgb, (nc, 1)), np.tile([0.35, 0.25, 0.15], (nt, 1))]).astype(np.float32)
-    material = np.concatenate([np.full(nc, MATERIAL_TREE), np.full(nt, MATERIAL_FLAT)]).astype(np.uint8)
-    return Mesh(tris, uv, normals, albedo, np.zeros((nc + nt, 4), np.float32),
-                np.full(nc + nt, t.id, np.int32), material)
