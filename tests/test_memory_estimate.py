@@ -4,9 +4,9 @@ with (a) the saved-activation bytes of the full network at batch 2, measured dir
 allocator's peak of a whole training step (forward + criterion + backward + AdamW step, the optimizer state
 already allocated), measured with the profiler's allocation events.
 
-Tolerances (stated from the measured agreement, with room for allocator noise): activations within 3 %
-(measured 0.5 % to 1 %: the parts are exactly linear in depth and batch; what is left is the few tensors a
-reduced build shares between parts); the step's peak within -5 % / +15 % (measured -0.x % without
+Tolerances (stated from the measured agreement, with room for allocator noise): activations within 1.5 %
+(measured 0.2 % to 0.4 %, the same at every hash seed: the parts are exactly linear in depth and batch;
+what is left is the few tensors a reduced build shares between parts); the step's peak within -5 % / +15 % (measured -0.x % without
 checkpointing, about +7 % with it: the estimate adds one whole recomputed pair-layer to all the
 activations, while the backward recomputes one block at a time after the heads' activations are freed,
 so it errs high on purpose).
@@ -44,13 +44,8 @@ CHECKPOINTING = (False, True, [0, 2])
 
 
 def measure(checkpointing_modes) -> dict:
-    """Estimate and measurement for each checkpointing mode, in this process. Run by ``fresh_measurements``
-    in a new interpreter with PYTHONHASHSEED=0: the reduced builds' saved bytes depend on the hash seed
-    (measured: the profile's ``rest`` 4.69 MB at seeds 0 / 4 / 5, 4.79 MB at 1 and 3, and its
-    ``encoder_block`` then negative; cause not found yet, an open defect of the estimator, issue 36: the
-    count keys storages by address, and a block input autograd does not keep can free an address that a
-    later tensor reuses), so a
-    pytest worker's random seed made this check fail about one run in two."""
+    """Estimate and measurement for each checkpointing mode, in this process (run by ``fresh_measurements``
+    in a new interpreter, so the allocator's peak is not shaped by what earlier tests allocated)."""
     cfg = compose_config("train", [])
     settings = OmegaConf.to_container(cfg.model.net.settings, resolve=True)
     criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")
@@ -92,8 +87,7 @@ def measure(checkpointing_modes) -> dict:
 def fresh_measurements():
     script = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
               f"import test_memory_estimate as m; print(json.dumps(m.measure({list(CHECKPOINTING)!r})))")
-    env = {**os.environ, "PYTHONHASHSEED": "0"}
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900, env=env)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(done.stdout.strip().splitlines()[-1])
 
@@ -126,9 +120,42 @@ def test_zero2_and_ddp_static_parts_by_hand():
 def test_predicted_activations_and_step_peak_match_the_cpu(fresh_measurements, checkpointing):
     got = fresh_measurements[repr(checkpointing)]
     est, saved, live, peak = got["est"], got["saved"], got["live"], got["peak"]
-    assert abs(est["activations"] / saved - 1) < 0.03, (est["activations"], saved)
+    assert abs(est["activations"] / saved - 1) < 0.015, (est["activations"], saved)
     # what the step starts with is the estimate's weights and AdamW state (measured: 1.3 % apart, not
     # yet explained: storages larger than their parameters' elements, or buffers the count leaves out)
     assert abs(live / (est["weights"] + est["optimizer"]) - 1) < 0.02, (live, est)
     ratio = est["total"] / peak
     assert 0.95 < ratio < 1.15, (est, peak)
+
+
+def test_saved_bytes_are_the_same_at_every_hash_seed_and_every_repeat():
+    """The count once depended on the allocation history (about one CI run in two failed the check above):
+    it keyed storages by address, and (a) the key encoder's official EMA reassigns its weights' ``.data``
+    during the forward, freeing addresses that saved tensors then took and that the parameter skip-list,
+    taken before the forward, still named; (b) tensors of graph branches dropped during the forward
+    (detached statistics) were counted, and merged with whatever later took their address. Three fresh
+    interpreters at different hash seeds, each measuring the reduced build three times, agree exactly."""
+    script = (f"import json, sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); "
+              "import test_memory_estimate as m; print(json.dumps(m.repeated_saved_bytes(3)))")
+    runs = []
+    for seed in ("0", "1", "5"):
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, env=env)
+        assert done.returncode == 0, done.stderr[-3000:]
+        runs.append(json.loads(done.stdout.strip().splitlines()[-1]))
+    assert len({v for run in runs for v in run}) == 1, runs
+
+
+def repeated_saved_bytes(repeats: int) -> list[int]:
+    """Saved bytes of the one-pair-layer build of the default recipe, ``repeats`` times in this process."""
+    cfg = compose_config("train", [])
+    settings = OmegaConf.to_container(cfg.model.net.settings, resolve=True)
+    criterion = hydra.utils.instantiate(cfg.model.criterion, _convert_="partial")
+    criterion.supervision_weights = {0: 1.0}
+    out = []
+    for _ in range(repeats):
+        torch.manual_seed(0)
+        net = build_gageo(**{**settings, "depth": 2, "supervision_layers": [0], "encoder_depth": 1}).train()
+        batch = synthetic_training_batch(1, settings["image_size"], "mask")
+        out.append(saved_activation_bytes(net, criterion, batch))
+    return out

@@ -17,7 +17,7 @@ on a CPU. The estimate of one training step's peak on one rank is the sum of
   keeps: its inputs), measured, not modelled op by op: the same network is built at full width and at the
   run's image size but with 1 or 2 decoder pair-layers, 1 or 2 supervised layers (and 1 or 2 encoder blocks
   when the encoder trains) and run forward + criterion at batch 1 on the CPU, recording the bytes of every
-  distinct saved tensor storage that is not a parameter or buffer (``torch.autograd.graph.saved_tensors_hooks``;
+  distinct saved tensor storage still held when the forward ends that is not a parameter or buffer (``torch.autograd.graph.saved_tensors_hooks``;
   a mask prompt, the largest: its dense embedding enters every global block). The differences between the
   builds give one pair-layer, one supervised layer and one encoder block; the remainder is everything
   else. Saved bytes are exactly linear in each of these counts and in the batch (checked by
@@ -36,6 +36,8 @@ kernels, keeps q, k, v, the output and the log-sum-exp, not the N x N attention 
 from __future__ import annotations
 
 import contextlib
+import gc
+import weakref
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -79,43 +81,69 @@ def parameter_counts(net: nn.Module) -> dict[str, int]:
     return {"trainable": trainable, "frozen": frozen, "buffers": buffers}
 
 
+class _Saved:
+    """What the pack hook hands autograd: autograd owns it for as long as it keeps the tensor, so a weak
+    reference to it tells whether the tensor is still held when the forward ends."""
+
+    __slots__ = ("tensor", "__weakref__")
+
+    def __init__(self, tensor: Tensor) -> None:
+        self.tensor = tensor
+
+
 class _SavedBytes:
-    """Bytes of the distinct tensor storages autograd saves (and recomputed blocks keep as inputs),
-    parameters and buffers left out."""
+    """Bytes of the distinct tensor storages autograd still holds when the forward ends (and recomputed
+    blocks keep as inputs), parameters and buffers left out. Only what is still held counts: a tensor
+    saved by a graph branch that is dropped during the forward (a detached statistic) is freed, and its
+    address may be reused by a later tensor, so counting by address alone depended on allocation order."""
 
     def __init__(self, net: nn.Module, blocks: Sequence[nn.Module]) -> None:
-        self.skip = {t.untyped_storage().data_ptr() for t in [*net.parameters(), *net.buffers()]}
-        self.seen: dict[int, int] = {}
+        self.net = net
+        self.held: list[weakref.ref] = []  # to a _Saved, or to a block input tensor
+        self.kept: list[Tensor] = []  # held here for the count (the loss)
         self.blocks = blocks
 
     def add(self, t: Tensor) -> None:
-        if not isinstance(t, Tensor) or t.device.type == "meta":
-            return
-        storage = t.untyped_storage()
-        ptr = storage.data_ptr()
-        if ptr and ptr not in self.skip:
-            self.seen[ptr] = max(self.seen.get(ptr, 0), storage.nbytes())
+        """Count ``t`` for as long as this meter lives (the loss)."""
+        if isinstance(t, Tensor):
+            self.kept.append(t)
 
     @property
     def total(self) -> int:
-        return sum(self.seen.values())
+        # a dropped branch held in a reference cycle lives until the cycle collector runs, whose timing
+        # depends on the allocation history: collect first, so it never counts
+        gc.collect()
+        # the parameters and buffers of now, not of the start: a buffer the forward reassigns frees an
+        # address that a saved tensor may then take
+        skip = {t.untyped_storage().data_ptr() for t in [*self.net.parameters(), *self.net.buffers()]}
+        seen: dict[int, int] = {}
+        alive = [r() for r in self.held]
+        tensors = [a.tensor if isinstance(a, _Saved) else a for a in alive if a is not None] + self.kept
+        for t in tensors:
+            if not isinstance(t, Tensor) or t.device.type == "meta":
+                continue
+            storage = t.untyped_storage()
+            ptr = storage.data_ptr()
+            if ptr and ptr not in skip:
+                seen[ptr] = max(seen.get(ptr, 0), storage.nbytes())
+        return sum(seen.values())
 
     @contextlib.contextmanager
     def recording(self) -> Iterator[_SavedBytes]:
-        def pack(t: Tensor) -> Tensor:
-            self.add(t)
-            return t
+        def pack(t: Tensor) -> _Saved:
+            saved = _Saved(t)
+            self.held.append(weakref.ref(saved))
+            return saved
 
         def block_inputs(_module: nn.Module, args: tuple, kwargs: dict) -> None:
             # a recomputed block keeps its inputs for the recomputation (the checkpoint's own saved
             # tensors are hidden from outer hooks); a block that is not recomputed saves them anyway
             if torch.is_grad_enabled():
-                for value in [*args, *kwargs.values()]:
-                    self.add(value)
+                self.held.extend(weakref.ref(v) for v in [*args, *kwargs.values()] if isinstance(v, Tensor))
 
         handles = [b.register_forward_pre_hook(block_inputs, with_kwargs=True) for b in self.blocks]
         try:
-            with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            with torch.autograd.graph.saved_tensors_hooks(pack, lambda saved: saved.tensor):
                 yield self
         finally:
             for h in handles:
@@ -142,8 +170,9 @@ def saved_activation_bytes(net: nn.Module, criterion: nn.Module, batch: Mapping[
     with meter.recording(), _precision_context(precision):
         losses = criterion(net(dict(batch)), batch)
     meter.add(losses["loss"])
+    total = meter.total  # while the graph is alive: what the backward would start with
     del losses
-    return meter.total
+    return total
 
 
 @dataclass(frozen=True)
