@@ -4,7 +4,8 @@ The model was trained on satellite tiles of a fixed ground resolution (``model_g
 its input side S; SynthCity's default is ``tile_extent_m / raw_size`` = 0.75 m), so a window covers
 ``window_m = S * model_gsd_m`` metres of ground (the training tile's footprint) and spans ``round(window_m
 / pixel_size)`` raster pixels, read resampled to S x S. Windows step by ``floor(window_px * (1 - overlap))``
-pixels, so neighbours overlap by at least ``overlap`` of a window; the last window of a row or column is
+pixels (or ``round(stride_m / pixel_size)``, at most a window, when ``search.stride_m`` is set), so
+neighbours overlap by at least ``overlap`` of a window; the last window of a row or column is
 moved back to end flush with the raster's edge (it then overlaps its neighbour more), so every pixel is
 covered and no window reaches outside the raster. A raster smaller than one window is refused.
 
@@ -65,28 +66,32 @@ def window_side_px(area: AreaRaster, model_side: int, model_gsd_m: float, window
     return side
 
 
-def axis_offsets(length: int, side: int, overlap: float) -> list[int]:
-    """Window offsets along one axis of ``length`` pixels: step ``floor(side * (1 - overlap))`` (>= 1), the
-    last one flush with the end."""
+def axis_offsets(length: int, side: int, overlap: float, step: int | None = None) -> list[int]:
+    """Window offsets along one axis of ``length`` pixels: step ``floor(side * (1 - overlap))`` (>= 1), or
+    ``step`` pixels when given (1 .. side, so no gap is left), the last one flush with the end."""
     if not 0.0 <= overlap < 1.0:
         raise ValueError(f"overlap must be in [0, 1), got {overlap}")
     if side > length:
         raise ValueError(f"window side {side} exceeds the axis length {length}")
-    step = max(1, int(math.floor(side * (1.0 - overlap) + 1e-9)))
+    if step is not None and not 1 <= step <= side:
+        raise ValueError(f"window step {step} px must be in [1, {side}] (the window side)")
+    step = step if step is not None else max(1, int(math.floor(side * (1.0 - overlap) + 1e-9)))
     offsets = list(range(0, length - side + 1, step))
     if offsets[-1] != length - side:
         offsets.append(length - side)
     return offsets
 
 
-def window_grid(area: AreaRaster, model_side: int, side_px: int, overlap: float) -> list[SearchWindow]:
-    """Every window of the grid, row-major (north to south, west to east)."""
+def window_grid(area: AreaRaster, model_side: int, side_px: int, overlap: float,
+                step_px: int | None = None) -> list[SearchWindow]:
+    """Every window of the grid, row-major (north to south, west to east); ``step_px`` overrides the step
+    that ``overlap`` gives (``search.stride_m``)."""
     from affine import Affine
     from rasterio.windows import Window
     from rasterio.windows import transform as window_transform
 
-    rows = axis_offsets(area.height, side_px, overlap)
-    cols = axis_offsets(area.width, side_px, overlap)
+    rows = axis_offsets(area.height, side_px, overlap, step_px)
+    cols = axis_offsets(area.width, side_px, overlap, step_px)
     k = side_px / model_side   # raster pixels per model pixel
     out = []
     for gr, r in enumerate(rows):

@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,6 +86,11 @@ class SearchSettings:
     resampling: str = "bilinear"
     mask_threshold: float = 0.0
     cache_windows: int = 4096
+    stride_m: float | None = None          # default: window x (1 - overlap)
+    coarse_top_k: int | None = None        # None / 0: no coarse stage (every window through the full net)
+    coarse_score: str = "encoder"
+    coarse_pool: int = 1
+    min_score: float | None = None         # None: always return top_k candidates
 
     def __post_init__(self) -> None:
         # checked at construction, so a bad value names its key instead of giving an empty or odd result
@@ -104,6 +110,25 @@ class SearchSettings:
         _check_setting("mask_threshold", self.mask_threshold, "a finite number (a mask logit)",
                        lambda v: _number(v) and math.isfinite(v))
         _check_setting("cache_windows", self.cache_windows, "a whole number >= 0", lambda v: _whole(v) and v >= 0)
+        if self.stride_m is not None:  # its upper bound (the window side) is checked against the raster
+            _check_setting("stride_m", self.stride_m, "null or a number > 0 (metres, at most the window side)",
+                           _positive)
+        if self.coarse_top_k is not None:
+            _check_setting("coarse_top_k", self.coarse_top_k, "null or 0 (off) or a whole number >= 1 (windows "
+                           "kept for the full network)", lambda v: _whole(v) and v >= 0)
+        from gageo.search.coarse import COARSE_SCORES
+
+        _check_setting("coarse_score", self.coarse_score, " or ".join(COARSE_SCORES), lambda v: v in COARSE_SCORES)
+        _check_setting("coarse_pool", self.coarse_pool, "a whole number >= 1 (patches a side)",
+                       lambda v: _whole(v) and v >= 1)
+        if self.min_score is not None:
+            _check_setting("min_score", self.min_score, "null or a number in [0, 1] (a score)",
+                           lambda v: _number(v) and 0 <= v <= 1)
+
+    @property
+    def coarse(self) -> bool:
+        """Whether the coarse stage runs (``coarse_top_k`` >= 1)."""
+        return bool(self.coarse_top_k)
 
 
 def _number(value: Any) -> bool:
@@ -177,7 +202,13 @@ def prepare_query(query: Any, image_size: int, *, point: Any = None, box: Any = 
 
 @dataclass
 class SearchResult:
-    """The answer of one query against one area; candidates best first."""
+    """The answer of one query against one area; candidates best first.
+
+    ``windows_total``: the raster's grid; ``windows_searched``: those the prior left (all without one), which
+    the coarse stage scores; ``windows_full``: those the full network ran on (``full_windows``, grid indices);
+    ``coarse_scores``: grid index -> coarse score (empty when the coarse stage is off or kept every window).
+    ``best_score``: the best window answer's score before ``min_score`` dropped any; ``found``: a candidate
+    is left. ``stage_seconds``: wall time of planning, the coarse stage, the full network and merging."""
 
     query: PreparedQuery
     area: AreaRaster
@@ -191,6 +222,17 @@ class SearchResult:
     precision: str
     checkpoint: str | None = None
     raw_candidates: int = 0          # window answers before merging
+    windows_full: int = 0
+    full_windows: list[int] = field(default_factory=list)
+    coarse_scores: dict[int, float] = field(default_factory=dict)
+    best_score: float | None = None
+    min_score: float | None = None
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    settings: SearchSettings | None = None
+
+    @property
+    def found(self) -> bool:
+        return bool(self.candidates)
 
     def to_json(self) -> dict[str, Any]:
         from gageo.search.output import result_record
@@ -235,6 +277,12 @@ class AreaSearcher:
                                           self.settings.cache_windows)
         self.query_cache = FeatureCache(QUERY_CACHE_SIZE)
         self.checkpoint = predictor.checkpoint
+        # the contrastive score's self-paired backbone embeddings, per window and per query (LRU)
+        self.coarse_cache: OrderedDict[tuple, Tensor] = OrderedDict()
+        if self.settings.coarse and self.settings.coarse_score == "contrastive" and \
+                getattr(self.pipeline.net, "contrastive_head", None) is None:
+            raise PredictInputError("search.coarse_score=contrastive: the network has no contrastive head "
+                                    "(trained with model.net.settings.contrastive=false?); use coarse_score=encoder")
 
     @property
     def image_size(self) -> int:
@@ -255,7 +303,7 @@ class AreaSearcher:
         """(raster, every window, the windows to run) for an area and an optional prior."""
         raster = area if isinstance(area, AreaRaster) else open_area(area)
         side = window_side_px(raster, self.image_size, self.settings.model_gsd_m, self.settings.window_m)
-        windows = window_grid(raster, self.image_size, side, self.settings.overlap)
+        windows = window_grid(raster, self.image_size, side, self.settings.overlap, self.step_px(raster, side))
         chosen = windows if prior is None else windows_near(windows, (prior.x, prior.y), prior.radius_m)
         if not chosen:
             left, bottom, right, top = raster.bounds
@@ -263,6 +311,19 @@ class AreaSearcher:
                               f"{prior.radius_m:g} m meets none of its windows (bounds x {left:.1f}..{right:.1f}, "
                               f"y {bottom:.1f}..{top:.1f} in {raster.crs_string})")
         return raster, windows, chosen
+
+    def step_px(self, raster: AreaRaster, side_px: int) -> int | None:
+        """Raster pixels between neighbouring windows from ``stride_m`` (None: from ``overlap``)."""
+        if self.settings.stride_m is None:
+            return None
+        step = int(round(self.settings.stride_m / raster.pixel_size_m))
+        window_m = side_px * raster.pixel_size_m
+        if step > side_px or step < 1:
+            raise PredictInputError(
+                f"search.stride_m={self.settings.stride_m!r}: expected at least one raster pixel "
+                f"({raster.pixel_size_m:g} m) and at most the window side ({window_m:g} m), or windows would "
+                f"leave gaps between them")
+        return step
 
     def window_side_m(self, raster: AreaRaster) -> float:
         return window_side_px(raster, self.image_size, self.settings.model_gsd_m, self.settings.window_m) \
@@ -277,9 +338,7 @@ class AreaSearcher:
     def window_features(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
                         ) -> list[dict[str, Tensor]]:
         """Encoder features of the windows (``images`` [N,3,S,S]), from the cache where they were seen."""
-        keys = [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
-                 self.settings.precision) for w in windows]
-        return self.pipeline.encode(keys, images, self.pipeline.cache)  # type: ignore[arg-type]
+        return self.pipeline.encode(self._window_keys(raster, windows), images, self.pipeline.cache)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ forward + decoding
     def forward_windows(self, query: PreparedQuery, raster: AreaRaster, windows: Sequence[SearchWindow],
@@ -314,28 +373,165 @@ class AreaSearcher:
                                                         self.image_size, self.settings.resampling))
                             for w in windows])
 
+    # ------------------------------------------------------------------ coarse stage
+    def _window_keys(self, raster: AreaRaster, windows: Sequence[SearchWindow]) -> list[tuple]:
+        return [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
+                 self.settings.precision) for w in windows]
+
+    def _tokens(self, features: dict[str, Tensor], side: str) -> Tensor:
+        tokens = features.get("_tokens")
+        if tokens is None or tokens.ndim != 2:
+            raise PredictInputError(f"search.coarse_score={self.settings.coarse_score}: the network's encode() "
+                                    f"gives no {side}_tokens [P², C] patch tokens (contracts §2); got "
+                                    f"{sorted(features)}")
+        return tokens
+
+    def _self_paired(self, features: Sequence[dict[str, Tensor]], prompt_type: str | None = None,
+                     prompt: Tensor | None = None) -> Tensor:
+        """Backbone features [N,P²,2C] of each image paired with itself (``reference_features``; with a
+        prompt, the prompted ``query_features``): the contrastive score's inputs (module ``coarse``)."""
+        from gageo.models.io import net_inputs
+        from gageo.utils.precision import inference_autocast
+
+        net = self.pipeline.net
+        device = self.pipeline.device
+        stacked = {k: v.to(device) for k, v in stack_views(features, list(features)).items()}
+        n = len(features)
+        s = self.image_size
+        dummy = torch.zeros(n, 3, s, s, device=device)  # the backbone reads the cached features, not images
+        kind = prompt_type or "point"
+        given = torch.zeros(2) if prompt is None else prompt
+        inputs = net.cast_inputs(net_inputs(dummy, dummy, kind, given.to(device)[None].expand(n, *given.shape),
+                                            encoder_features=stacked))
+        with torch.inference_mode(), inference_autocast(self.settings.precision, device.type):
+            if prompt is None:  # a window: no prompt tokens
+                sparse = dummy.new_zeros(n, 0, net.backbone.embed_dim, dtype=net.weight_dtype)
+                out = net.backbone(inputs["encoder_features"], sparse,
+                                   torch.zeros(n, 0, 2, dtype=torch.int64, device=device))
+                return out["reference_features"].float()
+            sparse, positions, dense = net.encode_prompt(inputs)
+            return net.backbone(inputs["encoder_features"], sparse, positions, dense)["query_features"].float()
+
+    def coarse_query_embedding(self, query: PreparedQuery, features: dict[str, Tensor]) -> Tensor:
+        """The query's embedding [D] for the coarse score (module ``gageo.search.coarse``)."""
+        from gageo.search.coarse import prompt_region, region_embedding
+
+        tokens = self._tokens(features, "query")
+        grid = int(round(tokens.shape[0] ** 0.5))
+        region = prompt_region(query.prompt_type, query.prompt, self.image_size, grid)
+        if self.settings.coarse_score == "encoder":
+            return region_embedding(tokens, region)
+        key = ("contrastive-query", query.cache_key, query.prompt_type, query.prompt.numpy().tobytes(),
+               self.settings.precision)
+        if key not in self.coarse_cache:
+            backbone = self._self_paired([features], query.prompt_type, query.prompt)[0]
+            head = self.pipeline.net.contrastive_head
+            with torch.inference_mode():
+                self.coarse_cache[key] = head.encoder_k(region_embedding(backbone, region).to(
+                    next(head.parameters()).dtype)).float()
+        self._trim_coarse_cache()
+        return self.coarse_cache[key]
+
+    def coarse_window_embeddings(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
+                                 ) -> list[Tensor]:
+        """Per window its location embeddings [L, D] for the coarse score."""
+        from gageo.search.coarse import grid_embeddings
+
+        features = self.window_features(raster, windows, images)
+        pool = self.settings.coarse_pool
+        if self.settings.coarse_score == "encoder":
+            return [grid_embeddings(self._tokens(f, "reference"), pool) for f in features]
+        keys = [("contrastive-window", pool, *k) for k in self._window_keys(raster, windows)]
+        missing = [i for i, k in enumerate(keys) if k not in self.coarse_cache]
+        if missing:
+            backbone = self._self_paired([features[i] for i in missing])
+            head = self.pipeline.net.contrastive_head
+            dtype = next(head.parameters()).dtype
+            with torch.inference_mode():
+                for row, i in enumerate(missing):
+                    self.coarse_cache[keys[i]] = head.encoder_q(grid_embeddings(backbone[row], pool).to(dtype)).float()
+        out = [self.coarse_cache[k] for k in keys]
+        for k in keys:
+            self.coarse_cache.move_to_end(k)
+        self._trim_coarse_cache()
+        return out
+
+    def _trim_coarse_cache(self) -> None:
+        while len(self.coarse_cache) > max(self.settings.cache_windows, 1) + QUERY_CACHE_SIZE:
+            self.coarse_cache.popitem(last=False)
+
+    def coarse_stage(self, query: PreparedQuery, raster: AreaRaster, ds: Any, chosen: list[SearchWindow],
+                     progress: bool = False) -> tuple[list[SearchWindow], dict[int, float]]:
+        """(the windows for the full network, grid index -> coarse score): every window of ``chosen`` when
+        the coarse stage is off or K covers them all (no score computed), else the K best in grid order."""
+        from gageo.search.coarse import select_top_k, window_scores
+
+        k = self.settings.coarse_top_k
+        if not k or k >= len(chosen):
+            return chosen, {}
+        q = self.coarse_query_embedding(query, self.query_features(query))
+        scores: list[float] = []
+        bar = _progress(len(chosen), "coarse", progress)
+        for start in range(0, len(chosen), self.settings.batch_size):
+            part = chosen[start : start + self.settings.batch_size]
+            scores += window_scores(q, self.coarse_window_embeddings(raster, part, self.read_windows(ds, raster, part)))
+            bar.update(len(part))
+        bar.close()
+        return [chosen[i] for i in select_top_k(scores, k)], {w.index: sc for w, sc in zip(chosen, scores, strict=True)}
+
     def finish(self, query: PreparedQuery, raster: AreaRaster, windows: list[SearchWindow],
                chosen: list[SearchWindow], raw: list[Candidate], prior: Prior | None, seconds: float,
-               top_k: int | None = None) -> SearchResult:
+               top_k: int | None = None, full: list[SearchWindow] | None = None,
+               coarse_scores: dict[int, float] | None = None, stage_seconds: dict[str, float] | None = None
+               ) -> SearchResult:
+        """Merge the window answers into candidates (top k, then ``min_score``) and the ``SearchResult``."""
+        t = time.perf_counter()
         k = self.settings.top_k if top_k is None else top_k
-        return SearchResult(query, raster, merge_candidates(raw, self.settings.nms_iou, k), len(windows),
-                            len(chosen), chosen[0].size_px, chosen[0].size_px * raster.pixel_size_m, prior, seconds,
-                            self.settings.precision, self.checkpoint, len(raw))
+        full = chosen if full is None else full
+        candidates = merge_candidates(raw, self.settings.nms_iou, k)
+        best = max((c.score for c in raw), default=None)
+        if self.settings.min_score is not None:
+            candidates = [c for c in candidates if c.score >= self.settings.min_score]
+        stages = dict(stage_seconds or {})
+        stages["merge"] = time.perf_counter() - t
+        return SearchResult(query, raster, candidates, len(windows), len(chosen), chosen[0].size_px,
+                            chosen[0].size_px * raster.pixel_size_m, prior, seconds + stages["merge"],
+                            self.settings.precision, self.checkpoint, len(raw), len(full),
+                            [w.index for w in full], dict(coarse_scores or {}), best, self.settings.min_score,
+                            stages, self.settings)
 
     # ------------------------------------------------------------------ public API
     def search(self, query: Any, area: str | os.PathLike | AreaRaster, *, point: Any = None, box: Any = None,
                mask: Any = None, prior: Prior | None = None, top_k: int | None = None, id: str | None = None,
-               where: str = "request") -> SearchResult:
-        """Search one query (file, array or PIL image; one prompt in its own pixels) in ``area``."""
+               where: str = "request", progress: bool = False) -> SearchResult:
+        """Search one query (file, array or PIL image; one prompt in its own pixels) in ``area``;
+        ``progress`` shows a bar over the windows of each stage."""
         import rasterio
 
         t0 = time.perf_counter()
         prepared = query if isinstance(query, PreparedQuery) else prepare_query(
             query, self.image_size, point=point, box=box, mask=mask, id=id, where=where)
         raster, windows, chosen = self.plan(area, prior)
+        stages = {"plan": time.perf_counter() - t0}
         raw: list[Candidate] = []
         with rasterio.open(raster.path) as ds:
-            for start in range(0, len(chosen), self.settings.batch_size):
-                part = chosen[start : start + self.settings.batch_size]
+            t = time.perf_counter()
+            full, coarse_scores = self.coarse_stage(prepared, raster, ds, chosen, progress)
+            stages["coarse"] = time.perf_counter() - t
+            t = time.perf_counter()
+            bar = _progress(len(full), "full network", progress)
+            for start in range(0, len(full), self.settings.batch_size):
+                part = full[start : start + self.settings.batch_size]
                 raw += self.forward_windows(prepared, raster, part, self.read_windows(ds, raster, part))
-        return self.finish(prepared, raster, windows, chosen, raw, prior, time.perf_counter() - t0, top_k)
+                bar.update(len(part))
+            bar.close()
+            stages["full"] = time.perf_counter() - t
+        return self.finish(prepared, raster, windows, chosen, raw, prior, time.perf_counter() - t0, top_k, full,
+                           coarse_scores, stages)
+
+
+def _progress(total: int, stage: str, enabled: bool) -> Any:
+    """A tqdm bar over ``total`` windows of one stage (a no-op bar when disabled)."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"search: {stage}", unit="window", disable=not enabled, leave=False)
