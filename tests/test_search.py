@@ -377,17 +377,20 @@ def test_search_eval_experiment_runs_both_precisions(synth_geo, tiny_ckpt, tmp_p
                          output_dir=tmp_path)
     run_search(cfg)
     summary = json.loads((tmp_path / "search_eval.json").read_text())
-    assert list(summary["precisions"]) == precisions
+    # one run per precision and prior setting (the experiment's default: none and 60 m)
+    assert [(r["precision"], r["prior_radius_m"]) for r in summary["runs"]] == [
+        (p, prior) for p in precisions for prior in (None, 60.0)]
     queries = summary["queries"]
     assert queries == 2 * len(summary["cities"])  # one per city and setup
-    for block in summary["precisions"].values():
+    for block in summary["runs"]:
         metrics = block["metrics"]
         assert metrics["all"]["queries"] == queries == metrics["ground"]["queries"] + metrics["drone"]["queries"]
-        assert 0.0 <= metrics["all"]["top1_hit"] <= metrics["all"]["top5_hit"] <= 100.0
+        assert 0.0 <= metrics["all"]["top1_hit"] <= metrics["all"]["top5_hit"] <= metrics["all"]["top10_hit"] <= 100.0
         assert metrics["all"]["centre_dist_m_median"] >= 0.0 and len(block["rows"]) == queries
         assert block["seconds_per_query"] > 0.0
+        assert block["false_positive"] == []   # one unseen city: no other orthophoto to search
     table = (tmp_path / "search_eval.md").read_text()
-    assert all(f"| {p} | all |" in table for p in precisions)
+    assert all(f"| none | {p} | all | 1 |" in table for p in precisions)
     assert list((tmp_path / "overviews").glob("*_overview.png"))
 
 

@@ -56,8 +56,12 @@ search:
   model_gsd_m: null
   # ground side of a window in metres (null = model input side x model_gsd_m, the training tile footprint)
   window_m: null
-  # least overlap of neighbouring windows, as a fraction of a window: [0, 1)
+  # least overlap of neighbouring windows, as a fraction of a window: [0, 1); the step between windows is
+  # floor(window_px x (1 - overlap)) raster pixels
   overlap: 0.5
+  # step between neighbouring windows in metres (null = from overlap); > 0 and at most the window side
+  # (checked against the raster: one raster pixel .. window_m), so no ground is left between windows
+  stride_m: null
   # candidates returned (>= 1)
   top_k: 5
   # footprint IoU at which a window's answer is a duplicate of a better one (NMS): [0, 1]
@@ -70,6 +74,20 @@ search:
   mask_threshold: 0.0
   # window encoder features kept across queries (LRU; >= 0)
   cache_windows: 4096
+  # two-stage search: windows the coarse stage keeps for the full network (null or 0 = off: every window
+  # goes through the full network, the exhaustive search; else a whole number >= 1; K >= the windows left
+  # by the prior is the exhaustive search too). The coarse stage scores every window cheaply:
+  coarse_top_k: null
+  # encoder (DINOv2 patch tokens, cached per window: the query's prompt-region mean against every window
+  # location, best cosine) | contrastive (the MoCo head's projections of self-paired backbone features:
+  # one backbone pass per window and raster, cached; needs a network with a contrastive head)
+  coarse_score: encoder
+  # patches a side of the window locations compared with the query (1 = single patch tokens; >= 1, at
+  # most the model's patch grid)
+  coarse_pool: 1
+  # "not found": candidates scoring below it are dropped (null = always return top_k; else in [0, 1]); a
+  # query left with none reports found: false with its best score
+  min_score: null
 
 # batch mode and the evaluation: Lightning's predict loop (devices: N with strategy: ddp where available)
 trainer:

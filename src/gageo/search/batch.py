@@ -1,9 +1,10 @@
 """Batch area search through Lightning's predict loop: many queries against one raster.
 
 The work is a list of chunks, each one query and up to ``batch_size`` of its windows (the windows a prior
-allows); ``WindowChunks`` reads a chunk's windows (a rasterio handle per process, opened lazily, so loader
-workers and DDP ranks each have their own) and ``AreaSearchModule.predict_step`` runs
-``AreaSearcher.forward_windows`` on it, so the feature caches and the decoding are the single-query path's.
+allows and, with ``coarse_top_k``, the coarse stage keeps: that stage runs per query in this process before
+the loop, ``AreaSearcher.coarse_stage``); ``WindowChunks`` reads a chunk's windows (a rasterio handle per
+process, opened lazily, so loader workers and DDP ranks each have their own) and
+``AreaSearchModule.predict_step`` runs ``AreaSearcher.forward_windows`` on it, so the feature caches and the decoding are the single-query path's.
 Chunks are ordered query by query, so each query's features are computed once per process. Under DDP
 (``Trainer(strategy="ddp", devices=N)``) Lightning's distributed sampler splits the chunks over the ranks
 and ``on_predict_epoch_end`` gathers every rank's window answers (``all_gather_object``), so each rank then
@@ -107,13 +108,22 @@ def search_batch(searcher: AreaSearcher, queries: Sequence[PreparedQuery], area:
     priors = list(priors) if priors is not None else [None] * len(queries)
     if len(priors) != len(queries):
         raise ValueError(f"{len(priors)} priors for {len(queries)} queries")
-    plans, chunks = [], []
+    import rasterio
+
+    plans, chunks, stages = [], [], []
     bs = searcher.settings.batch_size
-    for q, prior in enumerate(priors):
-        _, windows, chosen = searcher.plan(raster, prior)
-        plans.append((windows, chosen))
-        ids = [w.index for w in chosen]
-        chunks += [(q, ids[s : s + bs]) for s in range(0, len(ids), bs)]
+    # the coarse stage runs here, in this process, before the predict loop: its window features land in the
+    # cache the full stage then reads (on one process; under DDP each rank encodes its own chunks' windows)
+    with rasterio.open(raster.path) as ds:
+        for q, prior in enumerate(priors):
+            t = time.perf_counter()
+            _, windows, chosen = searcher.plan(raster, prior)
+            planned = time.perf_counter()
+            full, coarse_scores = searcher.coarse_stage(queries[q], raster, ds, chosen, progress)
+            stages.append({"plan": planned - t, "coarse": time.perf_counter() - planned})
+            plans.append((windows, chosen, full, coarse_scores))
+            ids = [w.index for w in full]
+            chunks += [(q, ids[s : s + bs]) for s in range(0, len(ids), bs)]
     windows = plans[0][0]  # the grid depends only on the raster and the settings
     module = AreaSearchModule(searcher, queries, raster, windows)
     loader = DataLoader(WindowChunks(searcher, raster, windows, chunks), batch_size=None, shuffle=False)
@@ -124,10 +134,14 @@ def search_batch(searcher: AreaSearcher, queries: Sequence[PreparedQuery], area:
     per_query: list[list] = [[] for _ in queries]
     for _, q, cands in module.answers:
         per_query[q] += cands
-    total_windows = sum(len(c) for _, c in plans) or 1
-    return [searcher.finish(queries[q], raster, plans[q][0], plans[q][1], per_query[q], priors[q],
-                            seconds * len(plans[q][1]) / total_windows, top_k)
-            for q in range(len(queries))]
+    total_windows = sum(len(p[2]) for p in plans) or 1
+    results = []
+    for q in range(len(queries)):
+        windows_q, chosen, full, coarse_scores = plans[q]
+        stage = dict(stages[q], full=seconds * len(full) / total_windows)  # the loop's time, shared by windows
+        results.append(searcher.finish(queries[q], raster, windows_q, chosen, per_query[q], priors[q],
+                                       sum(stage.values()), top_k, full, coarse_scores, stage))
+    return results
 
 
 def read_query_list(path: str | os.PathLike, image_size: int) -> tuple[list, list]:

@@ -3,8 +3,10 @@
 ``run_search(cfg)`` validates the inputs before the (slow) checkpoint load, then runs one of three modes:
 a single query (``query`` + ``area`` + ``prompt.*``; writes ``result.geojson``, ``result.json`` and
 ``result_overview.png``), a batch (``queries=LIST`` + ``area``; ``Trainer.predict`` with ``trainer.*``,
-writes ``results.jsonl`` and per query ``<id>.geojson`` / ``<id>.json`` / ``<id>_overview.png``), or the
-evaluation (``mode=eval`` with the ``search_eval`` block, both set by ``+experiment=search_eval``; ``gageo.search.evaluate``).
+writes ``results.jsonl`` and per query ``<id>.geojson`` / ``<id>.json`` / ``<id>_overview.png``; both
+write ``search.log``: the settings, the windows and seconds of each stage), or the evaluation (``mode=eval``
+with the ``search_eval`` block, both set by ``+experiment=search_eval``; ``gageo.search.evaluate``; there
+``ckpt_path`` may list several checkpoints, e.g. seeds).
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ def _trainer(cfg: DictConfig):
 
 def run_search(cfg: DictConfig) -> Any:
     from gageo.inference.predictor import Predictor
-    from gageo.search.output import summary_lines, write_result
+    from gageo.search.output import search_log_lines, summary_lines, write_result
     from gageo.search.raster import open_area
     from gageo.search.searcher import AreaSearcher
 
@@ -95,6 +97,11 @@ def run_search(cfg: DictConfig) -> Any:
     if OmegaConf.is_missing(cfg, "ckpt_path") or not cfg.ckpt_path:
         raise PredictInputError("ckpt_path=... is required: a gageo .ckpt or run folder, a converted folder, or an "
                                 "official GAGeo checkpoint")
+    ckpts = _plain(cfg.ckpt_path)
+    ckpts = [str(c) for c in ckpts] if isinstance(ckpts, list) else [str(ckpts)]
+    if len(ckpts) > 1 and mode != "eval":
+        raise PredictInputError(f"ckpt_path: a list of {len(ckpts)} checkpoints is for the evaluation "
+                                "(+experiment=search_eval, mean and spread over seeds); a search takes one")
     # every setting checked before the (slow) checkpoint load, each error naming its key
     settings_from_config(cfg)
     max_side = cfg.get("overview_max_side", 1600)
@@ -102,9 +109,10 @@ def run_search(cfg: DictConfig) -> Any:
         raise PredictInputError(f"overview_max_side={max_side!r}: expected a whole number of pixels >= 1")
     if area is not None:
         _prior(cfg, area)
-    predictor = Predictor.from_checkpoint(cfg.ckpt_path, dict(_plain(cfg.get("net")) or {}),
-                                          device=str(cfg.get("device", "cpu")),
-                                          allow_pickle=bool(cfg.get("allow_pickle", False)))
+    def load(path: str) -> Any:
+        return Predictor.from_checkpoint(path, dict(_plain(cfg.get("net")) or {}), device=str(cfg.get("device", "cpu")),
+                                         allow_pickle=bool(cfg.get("allow_pickle", False)))
+
     out_dir = Path(str(cfg.output_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
     overview = dict(overview=bool(cfg.get("overview", True)), overview_max_side=max_side)
@@ -112,9 +120,11 @@ def run_search(cfg: DictConfig) -> Any:
     if mode == "eval":
         from gageo.search.evaluate import run_search_eval
 
-        return run_search_eval(cfg, lambda precision: AreaSearcher(predictor, settings_from_config(cfg, precision)),
-                               out_dir)
-    searcher = AreaSearcher(predictor, settings_from_config(cfg))
+        predictors = [load(c) for c in ckpts]
+        return run_search_eval(cfg, lambda precision, seed=0, **over: AreaSearcher(
+            predictors[seed], settings_from_config(cfg, precision), **over), out_dir, ckpts)
+    searcher = AreaSearcher(load(ckpts[0]), settings_from_config(cfg))
+    log_path = out_dir / "search.log"
     if cfg.get("queries"):
         from gageo.search.batch import read_query_list, search_batch
 
@@ -123,9 +133,10 @@ def run_search(cfg: DictConfig) -> Any:
         priors = [p if p is not None else default_prior for p in priors]
         trainer = _trainer(cfg)
         results = search_batch(searcher, queries, area, priors=priors, trainer=trainer,
-                                        progress=bool(cfg.get("progress", True)))
+                               progress=bool(cfg.get("progress", True)))
         if not trainer.is_global_zero:  # under DDP every rank holds all answers; one writes them
             return results
+        log_path.write_text("\n".join(search_log_lines(searcher.settings, results)) + "\n")
         with open(out_dir / "results.jsonl", "w") as fh:
             for res in results:
                 record = res.to_json()
@@ -136,7 +147,8 @@ def run_search(cfg: DictConfig) -> Any:
         return results
     result = searcher.search(cfg.query, area, point=_plain(prompt.get("point")), box=_plain(prompt.get("box")),
                              mask=prompt.get("mask"), prior=_prior(cfg, area), id=cfg.get("id"),
-                             where="command line")
+                             where="command line", progress=bool(cfg.get("progress", True)))
+    log_path.write_text("\n".join(search_log_lines(searcher.settings, [result])) + "\n")
     files = write_result(result, out_dir, stem="result", **overview)
     print("\n".join(summary_lines([result])))
     print("-> " + ", ".join(files.values()))

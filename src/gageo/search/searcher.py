@@ -534,4 +534,4 @@ def _progress(total: int, stage: str, enabled: bool) -> Any:
     """A tqdm bar over ``total`` windows of one stage (a no-op bar when disabled)."""
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=f"search: {stage}", unit="window", disable=not enabled, leave=False)
+    return tqdm(total=total, desc=f"search: {stage}", unit="window", disable=not enabled)

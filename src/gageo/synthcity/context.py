@@ -63,7 +63,7 @@ def city_context(settings: SynthCitySettings, index: int) -> CityContext:
         return _CACHE[key]
     name, style, seen = city_names(settings)[index]
     gsd = settings.gsd
-    n_px = int(round(settings.city_size_m / gsd))
+    n_px = int(round(settings.city_side_m(seen) / gsd))
     size_m = n_px * gsd
     # version 2's cues come from a stream of their own (key 5: the others use 0..3), the rest is version 1's
     cue_seed = np.random.SeedSequence([settings.seed, index, 5]) if settings.version >= 2 else None

@@ -150,9 +150,9 @@ def write_geo_records(root: str | os.PathLike, settings: Any) -> None:
             raise ValueError(f"{root / 'meta' / fname}: {len(meta)} entries for {len(records)} records in json/")
         (out / fname).write_text(json.dumps(geo_records(meta, records, indices)) + "\n")
     gsd = settings.gsd
-    n_px = int(round(settings.city_size_m / gsd))
+    sides = {seen: int(round(settings.city_side_m(seen) / gsd)) for seen in (True, False)}
     cities = {name: {"index": i, "offset_map": list(city_offset(i)), "seen": seen, "orthophoto": f"{name}.tif",
-                     "pixel_size_m": gsd, "size_px": [n_px, n_px]}
+                     "pixel_size_m": gsd, "size_px": [sides[seen], sides[seen]]}
               for i, (name, _, seen) in enumerate(city_names(settings))}
     (out / "geo.json").write_text(json.dumps({"crs": GEO_CRS, "cities": cities}, indent=1) + "\n")
 

@@ -28,7 +28,7 @@ _NOT_IN_FINGERPRINT = ("workers",)
 DATASET_VERSIONS = (1, 2)
 # Added after synthcity-6: left out of the fingerprint and the manifest at their default, so that every
 # dataset written before keeps its fingerprint and its manifest's bytes.
-_RECORDED_UNLESS_DEFAULT = {"geotiff": False, "version": 1}
+_RECORDED_UNLESS_DEFAULT = {"geotiff": False, "version": 1, "unseen_city_size_m": 0.0}
 RAW_TO_CROP = 2.5   # default raw-tile / crop side ratio (the paper: 1280 / 518 = 2.47)
 
 
@@ -43,6 +43,9 @@ class SynthCitySettings:
     cities: int = 8
     unseen_cities: int = 2
     city_size_m: float = 400.0
+    # side of the unseen cities (0 = city_size_m): e.g. 1000 for the 1 km² rasters of the area-search
+    # evaluation, leaving the seen (training) cities as they are
+    unseen_city_size_m: float = 0.0
     # images
     query_size: int = 112          # ground and drone query images
     crop_size: int = 112           # val / test satellite crops (crop_sate) and the training crop side
@@ -86,6 +89,10 @@ class SynthCitySettings:
     def gsd(self) -> float:
         """Satellite ground sampling distance, metres per pixel."""
         return self.tile_extent_m / self.raw_size
+
+    def city_side_m(self, seen: bool) -> float:
+        """The side of a seen or unseen city in metres (before rounding to whole satellite pixels)."""
+        return self.city_size_m if seen or not self.unseen_city_size_m else self.unseen_city_size_m
 
     @classmethod
     def paper_like(cls, **overrides: Any) -> SynthCitySettings:
@@ -133,6 +140,9 @@ class SynthCitySettings:
             problems.append(f"crop_size ({self.crop_size}) must not exceed raw_size ({self.raw_size})")
         if self.tile_extent_m > self.city_size_m:
             problems.append(f"tile_extent_m ({self.tile_extent_m}) must not exceed city_size_m ({self.city_size_m})")
+        if self.unseen_city_size_m and not self.tile_extent_m <= self.unseen_city_size_m <= 1000.0:
+            problems.append(f"unseen_city_size_m ({self.unseen_city_size_m}) must be 0 (= city_size_m) or in "
+                            f"[tile_extent_m ({self.tile_extent_m}), 1000] (cities sit 1000 m apart on the map)")
         if self.image_format not in ("jpg", "png"):
             problems.append(f"image_format must be 'jpg' or 'png', got {self.image_format!r}")
         if self.cities < 1:
