@@ -19,14 +19,13 @@ import torch
 rasterio = pytest.importorskip("rasterio")
 pytest.importorskip("shapely")
 
-from affine import Affine  # noqa: E402
 
 from gageo.inference.errors import PredictInputError  # noqa: E402
 from gageo.search import AreaSearcher, Prior, SearchSettings, axis_offsets, open_area, prepare_query  # noqa: E402
 from gageo.search.batch import search_batch  # noqa: E402
 from gageo.search.coarse import prompt_region, select_top_k  # noqa: E402
 from gageo.search.output import draw_overview, result_geojson, result_record, scale_bar_m, search_log_lines  # noqa: E402
-from test_search import CRS, GSD, ORIGIN, TARGET_PX, RedStub, _target_polygon, _write_tif  # noqa: E402
+from test_search import GSD, ORIGIN, TARGET_PX, RedStub, _target_polygon, _write_tif  # noqa: E402
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -336,7 +335,7 @@ def test_unseen_city_size_changes_only_the_unseen_cities(synth_two):
     sizes = {name: (c["seen"], c["size_px"]) for name, c in geo.items()}
     gsd = SynthCitySettings().gsd
     assert sorted(v for v in sizes.values()) == [(False, [round(260 / gsd)] * 2)] * 2 + [(True, [round(220 / gsd)] * 2)]
-    for name, (seen, size) in sizes.items():
+    for name, (_, size) in sizes.items():
         with rasterio.open(synth_two / "geo" / f"{name}.tif") as ds:
             assert [ds.width, ds.height] == size
     assert "unseen_city_size_m" not in SynthCitySettings().recorded_dict()
@@ -399,3 +398,26 @@ def test_search_eval_reports_top10_recall_chance_false_positives_and_seed_spread
     assert "| none | fp32 | all | 2 |" in table and "| 60 m | fp32 | all | 2 |" in table
     assert "false-positive rate %" in table and "top-10 hit % (chance)" in table
     assert list((tmp_path / "eval" / "overviews").glob("*_overview.png"))
+
+
+def test_false_positive_table_and_aggregate_by_hand():
+    from gageo.search.evaluate import aggregate, chance_rate, false_positive_table
+
+    positive = [{"scores": [0.9, 0.6], "ious": [0.7, 0.0]},     # a top-1 hit at 0.9
+                {"scores": [0.8, 0.55], "ious": [0.1, 0.6]},    # a top-5 hit at 0.55 only
+                {"scores": [0.4], "ious": [0.0]}]               # a miss
+    negative = [0.95, 0.5, 0.3, None]                          # None: that search returned nothing at all
+    rows = false_positive_table(positive, negative, [None, 0.5, 0.7, 0.99], 0.5)
+    assert [r["false_positive_rate"] for r in rows] == [75.0, 50.0, 25.0, 0.0]
+    assert [r["found_rate"] for r in rows] == [100.0, pytest.approx(200 / 3), pytest.approx(200 / 3), 0.0]
+    assert [r["top1_hit"] for r in rows] == [pytest.approx(100 / 3)] * 3 + [0.0]
+    assert [r["top5_hit"] for r in rows] == [pytest.approx(200 / 3)] * 2 + [pytest.approx(100 / 3), 0.0]
+    assert chance_rate(1, 80) == 1 / 80 and chance_rate(10, 4) == 1.0
+    run = {"prior_radius_m": None, "precision": "fp32", "metrics": {"all": {"top1_hit": 10.0, "x": None}},
+           "seconds_per_query": 1.0, "seconds_per_query_km2": 2.0, "stage_seconds_per_query": {"full": 1.0},
+           "stage_seconds_per_km2": {"full": 2.0}, "false_positive": []}
+    other = dict(run, metrics={"all": {"top1_hit": 30.0, "x": None}}, seconds_per_query=3.0)
+    (agg,) = aggregate([run, other])
+    assert agg["checkpoints"] == 2 and agg["metrics"]["all"]["top1_hit"] == pytest.approx([20.0, math.sqrt(200)])
+    assert agg["metrics"]["all"]["x"] == [None, None] and agg["seconds_per_query"] == pytest.approx([2.0, math.sqrt(2)])
+    assert agg["stage_seconds_per_query"]["coarse"] == [None, None]

@@ -164,7 +164,7 @@ def false_positive_table(positive: list[dict], negative_best: list[float | None]
     candidates scoring >= t, in percent."""
     out = []
     for t in thresholds:
-        def kept(score: float | None) -> bool:
+        def kept(score: float | None, t: float | None = t) -> bool:
             return score is not None and (t is None or score >= t)
 
         fp = [kept(s) for s in negative_best]
