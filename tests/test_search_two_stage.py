@@ -376,6 +376,9 @@ def test_search_eval_reports_top10_recall_chance_false_positives_and_seed_spread
             assert r["hit10"] == any(v >= 0.5 for v in r["ious"][:10])
         assert m["top10_chance"] == pytest.approx(100 * np.mean([r["chance10"] for r in rows]))
         assert m["coarse_recall"] == pytest.approx(100 * np.mean([r["coarse_recall"] for r in rows]))
+        for r in rows:   # K >= the prior's windows: every window kept, none ranked
+            assert r["coarse_recall"] == (r["coarse_rank"] <= 4 if r["coarse_rank"] is not None
+                                          else r["windows"] <= 4)
         assert set(run["stage_seconds_per_query"]) == {"plan", "coarse", "full", "merge"}
     # no prior: the whole city is searched, so the chance rate is k over all its buildings
     for r in runs[0]["rows"]:

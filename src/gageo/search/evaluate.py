@@ -14,7 +14,9 @@ footprint and camera (``geo/unseen_test.json``, map coordinates):
   centroid lies in the searched windows (capped at 1), averaged over the queries;
 * coarse recall@K (with ``search.coarse_top_k``): the share of queries whose target window (a searched
   window holding the whole footprint; when none does, one holding its centroid) is among the K the coarse
-  stage keeps, the hit rate's upper bound for the full stage;
+  stage keeps, the hit rate's upper bound for the full stage; each row also has ``coarse_rank``, the rank
+  of the best-placed target window in the coarse ranking, so recall at any K is ``coarse_rank <= K``
+  (``coarse_top_k: 1`` ranks every window at the least full-network cost);
 * centre distance: metres from the top-1 footprint centroid to the target's (median and mean);
 * camera error: metres from the top-1 candidate's camera position to the true one (median; also over
   top-1 hits only, where the window is the right one);
@@ -121,6 +123,8 @@ def _metrics(rows: list[dict]) -> dict[str, Any]:
         out[f"top{k}_chance"] = None if not n else 100.0 * float(np.mean([r[f"chance{k}"] for r in rows]))
     recall = [r["coarse_recall"] for r in rows if r["coarse_recall"] is not None]
     out["coarse_recall"] = 100.0 * float(np.mean(recall)) if recall else None
+    ranks = [r["coarse_rank"] for r in rows if r["coarse_rank"] is not None]
+    out["coarse_rank_median"] = float(np.median(ranks)) if ranks else None
     out.update({
         "centre_dist_m_median": med("centre_dist_m"), "centre_dist_m_mean": mean("centre_dist_m"),
         "camera_err_m_median": med("camera_err_m"), "camera_err_m_mean": mean("camera_err_m"),
@@ -149,12 +153,23 @@ def _row(result: Any, target: Any, truth: dict, hit_iou: float, chosen: Sequence
         "score1": None if top is None else top.score, "best_score": result.best_score,
         "windows": result.windows_searched, "windows_full": result.windows_full, "buildings_searched": buildings,
         "coarse_recall": (bool(wanted & set(result.full_windows)) if wanted else False) if coarse else None,
+        "coarse_rank": _coarse_rank(result.coarse_scores, wanted),
         "stage_seconds": dict(result.stage_seconds),
     }
     for k in HIT_KS:
         row[f"hit{k}"] = any(v >= hit_iou for v in ious[:k])
         row[f"chance{k}"] = chance_rate(k, buildings)
     return row
+
+
+def _coarse_rank(scores: dict[int, float], wanted: set[int]) -> int | None:
+    """1-based rank of the best-ranked target window in the coarse ranking (ties: grid order, as
+    ``select_top_k``); recall@K for any K is then rank <= K. None when no coarse score was computed or
+    no window holds the target."""
+    if not scores or not wanted:
+        return None
+    order = sorted(scores, key=lambda i: (-scores[i], i))
+    return min(order.index(i) + 1 for i in wanted if i in scores)
 
 
 def false_positive_table(positive: list[dict], negative_best: list[float | None], thresholds: Sequence[Any],
