@@ -416,6 +416,10 @@ def test_false_positive_table_and_aggregate_by_hand():
     assert [r["top1_hit"] for r in rows] == [pytest.approx(100 / 3)] * 3 + [0.0]
     assert [r["top5_hit"] for r in rows] == [pytest.approx(200 / 3)] * 2 + [pytest.approx(100 / 3), 0.0]
     assert chance_rate(1, 80) == 1 / 80 and chance_rate(10, 4) == 1.0
+    from gageo.search.evaluate import recall_chance
+
+    assert recall_chance(1, 1, 81) == pytest.approx(1 / 81) and recall_chance(2, 2, 4) == pytest.approx(1 - 1 / 6)
+    assert recall_chance(3, 2, 4) == 1.0 and recall_chance(5, 0, 9) == 0.0
     run = {"prior_radius_m": None, "precision": "fp32", "metrics": {"all": {"top1_hit": 10.0, "x": None}},
            "seconds_per_query": 1.0, "seconds_per_query_km2": 2.0, "stage_seconds_per_query": {"full": 1.0},
            "stage_seconds_per_km2": {"full": 2.0}, "false_positive": []}

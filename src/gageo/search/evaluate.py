@@ -16,7 +16,8 @@ footprint and camera (``geo/unseen_test.json``, map coordinates):
   window holding the whole footprint; when none does, one holding its centroid) is among the K the coarse
   stage keeps, the hit rate's upper bound for the full stage; each row also has ``coarse_rank``, the rank
   of the best-placed target window in the coarse ranking, so recall at any K is ``coarse_rank <= K``
-  (``coarse_top_k: 1`` ranks every window at the least full-network cost);
+  (``coarse_top_k: 1`` ranks every window at the least full-network cost); beside it the chance that K
+  windows drawn at random include a target window;
 * centre distance: metres from the top-1 footprint centroid to the target's (median and mean);
 * camera error: metres from the top-1 candidate's camera position to the true one (median; also over
   top-1 hits only, where the window is the right one);
@@ -48,8 +49,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["HIT_KS", "aggregate", "chance_rate", "false_positive_table", "run_search_eval", "select_records",
-           "target_windows"]
+__all__ = ["HIT_KS", "aggregate", "chance_rate", "false_positive_table", "recall_chance", "run_search_eval",
+           "select_records", "target_windows"]
 
 HIT_KS = (1, 5, 10)
 STAGES = ("plan", "coarse", "full", "merge")
@@ -98,6 +99,14 @@ def chance_rate(k: int, buildings: int) -> float:
     return 1.0 if buildings <= k else k / buildings
 
 
+def recall_chance(k: int, wanted: int, windows: int) -> float:
+    """The chance that k windows drawn at random from ``windows`` include one of ``wanted`` target windows:
+    1 - C(windows - wanted, k) / C(windows, k)."""
+    if wanted <= 0:
+        return 0.0
+    return 1.0 - math.comb(windows - wanted, k) / math.comb(windows, k) if k <= windows - wanted else 1.0
+
+
 def _buildings_in(windows: Sequence[Any], centroids: np.ndarray) -> int:
     """Buildings whose centroid lies in the union of the windows' boxes."""
     inside = np.zeros(len(centroids), bool)
@@ -123,6 +132,8 @@ def _metrics(rows: list[dict]) -> dict[str, Any]:
         out[f"top{k}_chance"] = None if not n else 100.0 * float(np.mean([r[f"chance{k}"] for r in rows]))
     recall = [r["coarse_recall"] for r in rows if r["coarse_recall"] is not None]
     out["coarse_recall"] = 100.0 * float(np.mean(recall)) if recall else None
+    chance = [r["coarse_recall_chance"] for r in rows if r["coarse_recall_chance"] is not None]
+    out["coarse_recall_chance"] = 100.0 * float(np.mean(chance)) if chance else None
     ranks = [r["coarse_rank"] for r in rows if r["coarse_rank"] is not None]
     out["coarse_rank_median"] = float(np.median(ranks)) if ranks else None
     out.update({
@@ -153,7 +164,9 @@ def _row(result: Any, target: Any, truth: dict, hit_iou: float, chosen: Sequence
         "score1": None if top is None else top.score, "best_score": result.best_score,
         "windows": result.windows_searched, "windows_full": result.windows_full, "buildings_searched": buildings,
         "coarse_recall": (bool(wanted & set(result.full_windows)) if wanted else False) if coarse else None,
-        "coarse_rank": _coarse_rank(result.coarse_scores, wanted),
+        "coarse_rank": _coarse_rank(result.coarse_scores, wanted), "target_windows": len(wanted),
+        "coarse_recall_chance": recall_chance(result.windows_full, len(wanted), result.windows_searched)
+        if coarse else None,
         "stage_seconds": dict(result.stage_seconds),
     }
     for k in HIT_KS:
@@ -242,7 +255,7 @@ def _fmt(pair: Any, d: int = 1) -> str:
 
 def _table(summary: dict) -> str:
     head = ("| prior | precision | setup | ckpts | queries | top-1 hit % (chance) | top-5 hit % (chance) | "
-            "top-10 hit % (chance) | coarse recall@K % | centre dist m (median) | camera err m (median) | "
+            "top-10 hit % (chance) | coarse recall@K % (chance) | centre dist m (median) | camera err m (median) | "
             "camera err m, top-1 hits | heading err ° | s / query | s / km² | s / query: coarse / full |")
     lines = [head, "|" + "---|" * 16]
     for entry in summary["aggregate"]:
@@ -254,7 +267,7 @@ def _table(summary: dict) -> str:
             hits = " | ".join(f"{_fmt(m[f'top{k}_hit'])} ({_fmt(m[f'top{k}_chance'])})" for k in HIT_KS)
             lines.append(
                 f"| {prior} | {entry['precision']} | {setup} | {entry['checkpoints']} | {_fmt(m['queries'], 0)} | "
-                f"{hits} | {_fmt(m['coarse_recall'])} | {_fmt(m['centre_dist_m_median'])} | "
+                f"{hits} | {_fmt(m['coarse_recall'])} ({_fmt(m['coarse_recall_chance'])}) | {_fmt(m['centre_dist_m_median'])} | "
                 f"{_fmt(m['camera_err_m_median'])} | {_fmt(m['camera_err_m_median_top1_hit'])} | "
                 f"{_fmt(m['heading_err_deg_median'])} | {timing} |")
     fp_lines = []
