@@ -606,3 +606,22 @@ def test_window_transforms_scale_every_term_of_the_rasters_affine():
         for x, y in ((0, 0), (8, 0), (0, 8), (8, 8), (2.5, 6)):
             assert apply(w.model_transform, x, y) == pytest.approx(
                 apply(t, w.col_off + 2 * x, w.row_off + 2 * y), abs=1e-9)
+
+
+def test_window_step_overrides_the_overlap_within_one_to_a_side():
+    """``search.stride_m``'s step: offsets 0, step, 2 step ... and the flush last one, on both axes; a step of
+    a whole window is allowed (no gap), zero or over a window refused naming the bounds."""
+    from gageo.search.grid import axis_offsets, window_grid
+    from gageo.search.raster import AreaRaster
+
+    assert axis_offsets(30, 16, 0.5) == [0, 8, 14]                       # from the overlap
+    assert axis_offsets(30, 16, 0.5, 5) == [0, 5, 10, 14]                # the step wins over the overlap
+    assert axis_offsets(30, 16, 0.0, 16) == [0, 14]                      # a whole window: still no gap
+    assert axis_offsets(32, 16, 0.9, 16) == [0, 16]                      # flush already: nothing appended
+    assert axis_offsets(17, 16, 0.5, 1) == [0, 1]
+    for bad in (0, 17, -3):
+        with pytest.raises(ValueError, match=rf"^window step {bad} px must be in \[1, 16\] \(the window side\)$"):
+            axis_offsets(30, 16, 0.5, bad)
+    area = AreaRaster(Path("a.tif"), None, Affine(0.5, 0, 0, 0, -0.5, 0), 30, 20, 3, "uint8", 0)
+    windows = window_grid(area, 8, 16, 0.5, 6)                           # cols 0, 6, 12, 14; rows 0, 4
+    assert [(w.col_off, w.row_off) for w in windows] == [(c, r) for r in (0, 4) for c in (0, 6, 12, 14)]
