@@ -6,7 +6,8 @@
 #   evaluation:  python src/search.py ckpt_path=CKPT +experiment=search_eval   (SynthCity unseen cities)
 # Prompts are in ORIGINAL query pixels; answers are in the raster's map CRS (GeoJSON geometry in WGS84 with
 # the native geometry beside it). Results go to ${output_dir}: result.geojson / result.json /
-# result_overview.png (one query) or results.jsonl + <id>.geojson / <id>.json / <id>_overview.png.
+# result_overview.png (one query) or results.jsonl + <id>.geojson / <id>.json / <id>_overview.png, and
+# search.log (the settings; per query the windows and seconds of each stage).
 # queries file: JSON list of {"id"?, "query", "point": [x,y] | "box": [x,y,w,h] | "mask": "m.png",
 # "prior"?: {"x", "y", "radius_m"}}, or CSV with columns id?, query, point_x, point_y | box_x, box_y, box_w,
 # box_h | mask, prior_x?, prior_y?, prior_radius_m?. Relative paths are relative to that file.

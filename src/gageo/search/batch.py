@@ -114,16 +114,23 @@ def search_batch(searcher: AreaSearcher, queries: Sequence[PreparedQuery], area:
     bs = searcher.settings.batch_size
     # the coarse stage runs here, in this process, before the predict loop: its window features land in the
     # cache the full stage then reads (on one process; under DDP each rank encodes its own chunks' windows)
+    from tqdm.auto import tqdm
+
+    # one bar over the queries' coarse stages (Lightning's bar then covers the full stage's chunks)
+    bar = tqdm(total=len(queries), desc="search: coarse stage", unit="query",
+               disable=not (progress and searcher.settings.coarse))
     with rasterio.open(raster.path) as ds:
         for q, prior in enumerate(priors):
             t = time.perf_counter()
             _, windows, chosen = searcher.plan(raster, prior)
             planned = time.perf_counter()
-            full, coarse_scores = searcher.coarse_stage(queries[q], raster, ds, chosen, progress)
+            full, coarse_scores = searcher.coarse_stage(queries[q], raster, ds, chosen)
+            bar.update()
             stages.append({"plan": planned - t, "coarse": time.perf_counter() - planned})
             plans.append((windows, chosen, full, coarse_scores))
             ids = [w.index for w in full]
             chunks += [(q, ids[s : s + bs]) for s in range(0, len(ids), bs)]
+    bar.close()
     windows = plans[0][0]  # the grid depends only on the raster and the settings
     module = AreaSearchModule(searcher, queries, raster, windows)
     loader = DataLoader(WindowChunks(searcher, raster, windows, chunks), batch_size=None, shuffle=False)
