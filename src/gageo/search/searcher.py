@@ -6,11 +6,13 @@ runs it through the inference pipeline (``gageo.inference.pipeline``) with each 
 reference. ``search(query, area, point=...)`` prepares the query and its prompt as the pipeline prepares a
 pair's (prompts in original query pixels, scaled to the model side S), lays the window grid over the raster
 (``gageo.search.grid``), keeps the windows that meet the optional prior disc, reads each window resampled to
-S x S (never the whole raster), and runs the network on (query, window) batches. Per window the pipeline's
-answer (its best object query, the rule of the predictor and the metrics) is mapped to the map
+S x S (never the whole raster), optionally keeps only the ``coarse_top_k`` windows a cheap retrieval score
+ranks best (the coarse stage, ``gageo.search.coarse``), and runs the network on (query, window) batches of
+the rest. Per window the pipeline's answer (its best object query, the rule of the predictor and the metrics) is mapped to the map
 (``gageo.search.geometry``): its score ranks the window, its box, mask, camera position and rotation become
 map geometry. Overlapping windows' duplicates are merged by footprint IoU and the top-k candidates returned
-in a ``SearchResult``.
+in a ``SearchResult``, less those under ``min_score`` ("not found" when none is left; the best score is
+kept either way), with the windows and wall seconds of each stage.
 
 Encoder work is done once: the query's features once per query, each window's once per (raster file,
 window, resampling, precision), both kept in the pipeline's LRU caches across queries (the predictor's cache
