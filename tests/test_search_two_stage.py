@@ -213,6 +213,9 @@ def test_stride_sets_the_step_and_is_bounded_by_the_window(area_tif, red_query):
         _searcher(coarse_top_k=2, coarse_score="contrastive")
     with pytest.raises(PredictInputError, match=r"coarse_pool=9: larger than the model's 8 x 8 patch grid"):
         _searcher(coarse_top_k=2, coarse_pool=9).search(red_query, area_tif, point=(60, 45))
+    with pytest.raises(PredictInputError, match=r"coarse_score=encoder: the network's encode\(\) gives no "
+                                                r"query_tokens \[P², C\] patch tokens"):
+        _searcher(RedStub(), coarse_top_k=2).search(red_query, area_tif, point=(60, 45))
 
 
 # ------------------------------------------------------------------------------------------ not found
