@@ -24,7 +24,7 @@ from gageo.engine.run import build_lit_module
 S = 56
 GROUPS = config_groups()
 AXES = ("backbone", "prompt", "task_tokens", "deep_supervision", "contrastive_head", "loss", "loss_ablation",
-        "camera_readout", "size")
+        "camera_readout", "presence", "size")
 # the groups that are not experimental axes of the model or its training (what runs, where, how it is logged)
 NOT_AXES = {"callbacks", "data", "debug", "experiment", "hydra", "hydra/launcher", "logger", "model", "paths",
             "scale", "size/backbone", "trainer"}
@@ -65,7 +65,12 @@ def training_collate(cfg, monkeypatch):
         captured["collate"] = collate
         return None
 
+    def fake_presence(dataset, settings):
+        captured["presence"] = settings
+        return dataset
+
     monkeypatch.setattr(datamodule, "training_loader", fake_loader)
+    monkeypatch.setattr(datamodule, "presence_dataset", fake_presence)  # no tiles to cut: presence's checks
     dm = hydra.utils.instantiate(cfg.data, _convert_="partial")
     dm.train_dataset = object()  # no set-up: nothing is read
     dm.train_dataloader()
@@ -225,6 +230,82 @@ def camera_readout(term, distance):
     return check
 
 
+def presence(on):
+    def check(step: Step):
+        from gageo.data.presence import PresenceSettings
+        from gageo.data.schema import collate
+
+        settings = PresenceSettings.from_any(dict(step.cfg.data.presence))
+        assert settings.on is on and (settings.rate > 0) is on
+        assert not {"has_target", "contrastive_samples"} & set(step.inputs)  # the step's batch: all positives
+        # the same module on the same samples, the second one target-free (as the data module marks it)
+        marked = samples()
+        for key in ("target_box", "target_mask", "camera_position", "rotation"):
+            marked[1][key] = torch.full_like(marked[1][key], float("nan"))
+        marked[1] |= {"has_pose": torch.tensor(False), "has_rotation": torch.tensor(False)}
+        for s, flag in zip(marked, (True, False)):
+            s["has_target"] = torch.tensor(flag)
+        other = Step.__new__(Step)
+        step.net.zero_grad()
+        batch = collate(marked)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            loss = step.module.training_step(batch, 0)
+        assert torch.isfinite(loss)
+        loss.backward()
+        assert other.gets_gradient(step.net.bbox_head.class_embed)
+        # the data: the training set the option gives, over a one-tile stand-in (the real geometry:
+        # tests/test_presence.py); on, some samples train on another tile with has_target False
+        dm = hydra.utils.instantiate(step.cfg.data, _convert_="partial")
+        assert dm.presence == settings
+        source = presence_dataset(_OneTileSet(), settings)
+        torch.manual_seed(0)
+        drawn = [source[0] for _ in range(40)]
+        negatives = [d for d in drawn if not d["has_target"]]
+        assert bool(negatives) is on and (len(negatives) < 40) is True
+        for d in negatives:
+            assert d["reference_image"].min() == 1.0 and torch.isnan(d["target_box"]).all()
+    return check
+
+
+class _OneTileSet:
+    """A training set of one record whose own tile is black; its city's one raw tile is white, 16 px, and
+    its target's footprint lies far away from it."""
+
+    root, json_file, crop_size, image_size, library = ".", "stub.json", 8, S, "pil"
+
+    def __init__(self):
+        from types import SimpleNamespace
+
+        self.records = [SimpleNamespace(index=0, city="C", reference_file="C/sate/t.png")]
+
+    def __len__(self):
+        return 1
+
+    def __getitem__(self, index):
+        sample = samples(1)[0]
+        sample |= {"reference_image": torch.zeros(3, S, S), "has_target": torch.tensor(True)}
+        return sample
+
+    def _load(self, rec, field, relative, expected):
+        import numpy as np
+
+        return np.full((16, 16, 3), 255, dtype=np.uint8)
+
+
+def presence_dataset(dataset, settings):
+    from shapely.geometry import Polygon
+
+    from gageo.data.presence import TargetFreeTileDataset, TileGeometry, TilePlacement
+    from gageo.data.presence import presence_dataset as real
+
+    if not settings.on:
+        return real(dataset, settings)
+    far = Polygon([(100, 100), (101, 100), (101, 101)])
+    geometry = TileGeometry([far], [TilePlacement("C/sate/t.png", (0.0, 16.0), 1.0, 16, 16)], ["C"])
+    return TargetFreeTileDataset(dataset, settings, geometry)
+
+
 FULL = GROUNDING | POSE | {"loss_contrastive"}
 # option -> (extra overrides, check). Options whose defaults need a companion change say so.
 EFFECTS = {
@@ -246,6 +327,7 @@ EFFECTS = {
                        "soft_argmax_smooth_l1": ([], camera_readout("loss_position_smooth_l1", False)),
                        "spatial_ce": ([], camera_readout("loss_heatmap_ce", False)),
                        "geometric": ([], camera_readout("loss_position_l1", True))},
+    "presence": {"off": ([], presence(False)), "target_free_tiles": ([], presence(True))},
 }
 SIZE_EXPECTED = {"tiny": (96, 8, False), "small": (384, 24, True), "base": (768, 24, True), "large": (1024, 36, True)}
 CASES = [(g, o) for g in AXES if g != "size" for o in GROUPS[g]]

@@ -114,8 +114,11 @@ def test_a_loss_without_camera_terms_drops_the_readout_term_too():
 
 
 def test_paper_scale_is_the_official_recipe():
-    """scale=paper composes the official criterion (terms, weights, settings) and the official heads."""
+    """scale=paper composes the official criterion (terms, weights, settings) and the official heads, and
+    trains on tiles that show their target only (no target-free tiles: presence off)."""
     cfg = compose_config("train", ["scale=paper", "print_config=false"])
+    assert cfg.hydra.runtime.choices["presence"] == "off" and cfg.data.presence.kind == "off"
+    assert float(cfg.data.presence.rate) == 0.0
     criterion = OmegaConf.to_container(cfg.model.criterion, resolve=True)
     assert cfg.camera_readout.position_term == "loss_heatmap"
     assert criterion["terms"] == OFFICIAL_TERMS and criterion["weights"] == OFFICIAL_WEIGHTS

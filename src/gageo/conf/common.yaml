@@ -15,6 +15,8 @@ defaults:
   - loss: full
   # how the camera position is read out and supervised (heatmap_focal: the official recipe)
   - camera_readout: heatmap_focal
+  # training tiles without the target, for presence (target_free_tiles: a departure from the paper, docs/search.md)
+  - presence: "off"
   - trainer: cpu
   - callbacks: default
   - logger: csv

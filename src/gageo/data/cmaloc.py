@@ -271,6 +271,8 @@ class CMALocDataset(CMALocRecordParser, CMALocGeometry, Dataset):
             "rotation": self._rotation(rec),
             "has_pose": torch.tensor(rec.camera_position is not None or self.missing_camera == "default_centre"),
             "has_rotation": torch.tensor(rec.yaw_deg is not None),
+            # a CMA-Loc record's reference shows its target (a target-free window: gageo.data.presence)
+            "has_target": torch.tensor(True),
             "setup": rec.setup,
             "meta": {
                 "id": f"{self.split}/{rec.index}",  # unique: one query view can carry several targets

@@ -392,6 +392,7 @@ class CVOGLDataset(Dataset):
             "rotation": torch.eye(3),
             "has_pose": torch.tensor(False),
             "has_rotation": torch.tensor(False),
+            "has_target": torch.tensor(True),
             "setup": self.setup,
             "meta": {
                 "id": f"{self.subset}/{self.split}/{rec.record_id}",

@@ -49,6 +49,7 @@ from gageo.data.builders import DatasetBuilder, EvalSets, RecordChecks, no_valid
 from gageo.data.cmaloc import CMALocDataset, check_split_images
 from gageo.data.cvogl import CVOGLSettings
 from gageo.data.loaders import EvalLoader, LoaderOptions, evaluation_loaders, training_loader
+from gageo.data.presence import PresenceSettings, presence_dataset
 from gageo.data.prompts import PROMPT_DRAWS, TrainingCollate
 from gageo.data.resumable_loader import trainer_progress
 from gageo.data.samplers import MixedSetupSampler
@@ -124,6 +125,12 @@ class GeoLocDataModule(L.LightningDataModule):
         resumable: True (default): ``train_dataloader`` is a ``ResumableDataLoader`` (exact mid-epoch
             resume; random crops from per-sample seeds); False: a plain DataLoader whose random crops come
             from the workers' torch RNG (``exact_resume=false`` runs).
+        presence: target-free training tiles (``gageo.data.presence.PresenceSettings`` or its mapping
+            ``{"kind": "off" | "target_free_tiles", "rate": 0.25, "margin_px": 2.0}``; config group
+            ``presence``; default off, as in the paper): with probability ``rate`` a training sample's
+            satellite window is replaced by one of the same city that does not show the target
+            (``has_target`` False). Validation and test loaders never get one. Needs SynthCity's
+            ``meta/`` geometry; refused, naming the missing file, on a dataset without it.
     """
 
     def __init__(
@@ -163,6 +170,7 @@ class GeoLocDataModule(L.LightningDataModule):
         pin_memory: bool | None = None,
         multiprocessing_context: str | None = None,
         resumable: bool = True,
+        presence: PresenceSettings | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.root = Path(root)
@@ -209,6 +217,7 @@ class GeoLocDataModule(L.LightningDataModule):
             multiprocessing_context=multiprocessing_context,
         )
         self.resumable = bool(resumable)
+        self.presence = PresenceSettings.from_any(presence)
         self.builder = DatasetBuilder(
             self.root, self.image_size, self.setups, self.checks, crop_size=self.crop_size,
             raw_satellite_size=self.raw_satellite_size, missing_camera=missing_camera,
@@ -218,6 +227,7 @@ class GeoLocDataModule(L.LightningDataModule):
 
         self.train_dataset: CMALocDataset | None = None
         self.train_sampler: MixedSetupSampler | None = None
+        self._train_source: Any = None  # what the training loader reads: train_dataset, or it with target-free tiles
         self._start_epoch = 0  # the training sampler's epoch, restored by load_state_dict
         self._val: EvalSets | None = None  # None until built
         self._test: EvalSets | None = None
@@ -308,6 +318,7 @@ class GeoLocDataModule(L.LightningDataModule):
         if stage in (None, "fit") and self.train_dataset is None:
             self.train_dataset = self.builder.training(self.train_split, self.train_style)
             self.train_sampler = self._training_sampler(self.train_dataset)
+            self.training_source()  # presence: its geometry is read (or refused) now, before any worker starts
         if stage in (None, *VAL_STAGES) and self._val is None:
             self._val = self._validation_sets()
         if stage in (None, *TEST_STAGES) and self._test is None:
@@ -395,11 +406,18 @@ class GeoLocDataModule(L.LightningDataModule):
         """(epoch, batches already done in it) of the attached trainer's fit loop; None without a trainer."""
         return None if self.trainer is None else trainer_progress(self.trainer)
 
+    def training_source(self) -> Any:
+        """The dataset the training loader reads: ``train_dataset``, wrapped in a
+        ``gageo.data.presence.TargetFreeTileDataset`` when ``presence`` is on (built once)."""
+        if self._train_source is None or getattr(self._train_source, "dataset", self._train_source) is not self.train_dataset:
+            self._train_source = presence_dataset(self.train_dataset, self.presence)
+        return self._train_source
+
     def train_dataloader(self) -> DataLoader:
         if self.train_dataset is None:
             self.setup("fit")
         collate = TrainingCollate(seed=self.seed, fixed_prompt_type=self.fixed_prompt_type, draw=self.prompt_draw)
-        return training_loader(self.train_dataset, self.train_sampler, self.batch_size, collate, self.seed,
+        return training_loader(self.training_source(), self.train_sampler, self.batch_size, collate, self.seed,
                                self.loader_options, progress=self._train_progress, resumable=self.resumable)
 
     def val_dataloader(self) -> list[DataLoader]:

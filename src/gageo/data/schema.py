@@ -41,6 +41,9 @@ BATCH_KEYS: dict[str, tuple[str, object, str]] = {
     "has_pose": ("[B]", torch.bool, "camera_position is supervised: a real camera, or the official default centre of a record "
                              "without one (missing_camera=default_centre); False = the pose losses skip it"),
     "has_rotation": ("[B]", torch.bool, "rotation is ground truth"),
+    "has_target": ("[B]", torch.bool, "the reference shows the referred object; False = a target-free training window "
+                   "(gageo.data.presence): its target_box / target_mask / camera_position / rotation are NaN, "
+                   "only the objectness term trains on it; a batch without the key has every target"),
     "prompt_type": ("str", None, "prompt used for this batch in training: point | box | mask"),
     "setup": ("list[str] of B", None, "d2s | g2s | g2d per sample"),
     "meta": ("dict[str, list] of B", None, "id, index, split, city, query_file, reference_file, "
@@ -67,6 +70,7 @@ class Batch(TypedDict, total=False):
     rotation: torch.Tensor
     has_pose: torch.Tensor
     has_rotation: torch.Tensor
+    has_target: torch.Tensor
     prompt_type: str
     setup: list[str]
     meta: dict[str, list]

@@ -166,6 +166,7 @@ class TripletDataset(Dataset):
             "rotation": torch.eye(3),
             "has_pose": torch.tensor(False),
             "has_rotation": torch.tensor(False),
+            "has_target": torch.tensor(True),
             "setup": "g2d",
             "meta": {
                 "id": f"g2d/{self.split}/{rec['index']}",

@@ -32,6 +32,7 @@ from gageo.engine.loading import load_model
 from gageo.engine.moco_state import MOCO_PER_RANK_KEY, gather_rank_queues, restore_rank_queue
 from gageo.engine.moco_validation import ValidationMoCoSchedule
 from gageo.engine.nonfinite import NonFiniteGuard, drop_nonfinite_gradients, non_finite_inputs
+from gageo.engine.presence import PresenceDiagnostics
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
 from gageo.engine.validation import ConfigError
 from gageo.models.io import PROMPT_TYPES, NetInputs, batch_net_inputs
@@ -126,6 +127,8 @@ class GAGeoLitModule(pl.LightningModule):
         self.test_metrics = nn.ModuleDict()
         self._last_batch_ids: list = []
         self._step_loss_finite = True
+        # target-free training tiles (data.presence): per-epoch count and objectness on positives / negatives
+        self.presence = PresenceDiagnostics()
         # results of the last test epoch: list of row dicts (model, split, setup, prompt, metrics...)
         self.test_rows: list[dict[str, Any]] = []
         self._val_losses: list[Tensor] = []
@@ -259,11 +262,43 @@ class GAGeoLitModule(pl.LightningModule):
         else:
             self._step_loss_finite = True
             logged = {f"train/{k}": v.detach() for k, v in losses.items()
-                      if isinstance(v, Tensor) and v.numel() == 1
-                      and (k.startswith(("loss_", "inter_")) or k in TRAIN_METRIC_ENTRIES)}
+                      if isinstance(v, Tensor) and v.numel() == 1 and k.startswith(("loss_", "inter_"))}
             self.log_dict(logged, on_step=False, on_epoch=True, batch_size=bs, prog_bar=False)
+            # the metric entries are means over the samples that show their target (target-free ones have
+            # no box to score), so they are weighted by that count
+            positives = bs if batch.get("has_target") is None else int(torch.as_tensor(batch["has_target"]).sum())
+            entries = {f"train/{k}": v.detach() for k, v in losses.items()
+                       if isinstance(v, Tensor) and v.numel() == 1 and k in TRAIN_METRIC_ENTRIES}
+            if entries:
+                self.log_dict(entries, on_step=False, on_epoch=True, batch_size=max(positives, 1), prog_bar=False)
             self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, prog_bar=True)
+            if self._presence_on(batch):
+                self.presence.update(outputs["class_logits"], batch["has_target"])
         return loss
+
+    def _presence_on(self, batch: Mapping[str, Any]) -> bool:
+        """Whether this run trains with target-free tiles: the data module's ``presence`` is on, or (no
+        data module) the batch holds a target-free sample."""
+        if batch.get("has_target") is None:
+            return False
+        settings = getattr(getattr(self._trainer, "datamodule", None), "presence", None) if self._trainer else None
+        if settings is not None:
+            return bool(settings.on)
+        return not bool(torch.as_tensor(batch["has_target"]).all())
+
+    def on_train_epoch_start(self) -> None:
+        self.presence.reset()
+
+    def on_train_epoch_end(self) -> None:
+        summary = self.presence.summary()
+        if not summary:
+            return
+        for key, value in summary.items():
+            if key != "samples":
+                self.log(f"train/{key}", value, on_step=False, on_epoch=True)
+        log.info("epoch %d: %d target-free of %d training samples (this rank); %s", self.current_epoch,
+                 int(summary["target_free_tiles"]), int(summary["samples"]),
+                 ", ".join(f"{k} {v:.4f}" for k, v in summary.items() if k not in ("target_free_tiles", "samples")))
 
     def _record_nonfinite(self, what: str, value: float) -> None:
         self.nonfinite.record(what, value, self.global_step, self._last_batch_ids)

@@ -49,10 +49,26 @@ def drop_nonfinite_gradients(optimizer: torch.optim.Optimizer) -> bool:
     return True
 
 
+# the supervision targets that a target-free training window marks as NaN (gageo.data.presence)
+_TARGET_KEYS = ("target_box", "target_mask", "camera_position", "rotation")
+
+
 def non_finite_inputs(batch: Mapping[str, Any]) -> list[str]:
-    """Names of the batch's floating tensors that hold a NaN or an infinity (e.g. a corrupt image)."""
-    return [k for k, v in batch.items()
-            if isinstance(v, Tensor) and v.is_floating_point() and not torch.isfinite(v).all()]
+    """Names of the batch's floating tensors that hold a NaN or an infinity (e.g. a corrupt image).
+
+    The targets of a target-free sample (``has_target`` False) are NaN by design, a mark that nothing may
+    read them: those rows are not checked."""
+    flags = batch.get("has_target")
+    keep = None if flags is None else torch.as_tensor(flags).bool().reshape(-1)
+    bad = []
+    for key, value in batch.items():
+        if not (isinstance(value, Tensor) and value.is_floating_point()):
+            continue
+        if keep is not None and key in _TARGET_KEYS and value.dim() > 0 and value.shape[0] == keep.shape[0]:
+            value = value[keep.to(value.device)]
+        if not torch.isfinite(value).all():
+            bad.append(key)
+    return bad
 
 
 class NonFiniteGuard:

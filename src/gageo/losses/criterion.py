@@ -12,9 +12,17 @@ scaled by that layer's weight w_l. Which layers are supervised is the network's 
 (``supervision_layers``) alone. Samples without pose ground truth (``has_pose`` / ``has_rotation`` False)
 add nothing to the pose terms, whose values stay connected to the graph.
 
+Target-free samples (``has_target`` False, ``gageo.data.presence``; a departure from the paper, off in its
+recipe): every term but the objectness is computed over the samples that show their target only, exactly as
+for a batch of those alone (the Hungarian matcher runs on them only, and ``num_boxes`` is their count, as the
+official normalisation by the number of boxes is), and the objectness term adds, at every stage, the sigmoid
+focal loss of a target-free sample's queries against all-zero labels, divided by the same count. A batch
+without target-free samples takes the unchanged path (the same numbers, bit for bit). A batch of target-free
+samples only has the objectness term alone; the other terms are zeros connected to the graph (no gradient).
+
 Inputs: the network outputs (``gageo.models.io.NetOutputs``) and the batch (``gageo.data.schema``:
 ``target_box``, ``target_mask`` [B,1,H,W] of any size, ``camera_position``, ``rotation``, ``has_pose``,
-``has_rotation``).
+``has_rotation``, optional ``has_target``).
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from gageo.losses.functional import validate_target_boxes
+from gageo.losses.functional import sanitize_class_logits, sigmoid_focal_loss, validate_target_boxes
 from gageo.losses.matcher import HungarianMatcher
 from gageo.losses.stages import GROUNDING_TERMS, POSE_TERMS, READOUT_TERMS, StagedTerms
 
@@ -188,6 +196,65 @@ class GAGeoCriterion(StagedTerms):
 
     # ------------------------------------------------------------------ whole objective
     def forward(self, outputs: Mapping, batch: Mapping) -> dict[str, Tensor]:
+        flags = target_flags(outputs, batch)
+        if flags is None or bool(flags.all()):
+            return self._objective(outputs, batch)
+        return self._objective_with_target_free(outputs, batch, flags)
+
+    def _objective_with_target_free(self, outputs: Mapping, batch: Mapping, flags: Tensor) -> dict[str, Tensor]:
+        """The objective of a batch holding target-free samples (``flags`` False; see the module docstring)."""
+        logits = outputs["class_logits"]
+        device = logits.device
+        flags = flags.to(device)
+        batch_size = int(flags.shape[0])
+        positive, negative = flags.nonzero().squeeze(1), (~flags).nonzero().squeeze(1)
+        count = int(positive.numel())
+        aux_outputs = list(outputs.get("aux_outputs") or ())
+        present = [int(aux["layer"]) for aux in aux_outputs]
+        if count:
+            losses = self._objective(select_samples(outputs, positive, batch_size),
+                                     select_samples(batch, positive, batch_size))
+        else:
+            losses = self._target_free_only(outputs, present)
+        if self.is_active("loss_class"):
+            layer_weights = self.layer_weights_for(present) if aux_outputs else {}
+            norm = max(count, 1)  # the positives' num_boxes
+            losses["loss_class"] = losses["loss_class"] + self._no_object_class_sum(logits, negative) / norm
+            for aux in aux_outputs:
+                layer = int(aux["layer"])
+                key = f"inter_{layer}_loss_class"
+                if key in losses:
+                    extra = self._no_object_class_sum(aux["class_logits"], negative) / norm
+                    losses[key] = losses[key] + layer_weights[layer] * extra
+        losses["loss"] = self.total(losses, device)
+        return losses
+
+    def _no_object_class_sum(self, class_logits: Tensor, samples: Tensor) -> Tensor:
+        """Sigmoid focal loss of every query of ``samples`` against label 0 ("no object"), summed."""
+        logits = sanitize_class_logits(class_logits.index_select(0, samples.to(class_logits.device)))
+        return sigmoid_focal_loss(logits, torch.zeros_like(logits), self.focal_alpha, self.focal_gamma).sum()
+
+    def _target_free_only(self, outputs: Mapping, layers: Sequence[int]) -> dict[str, Tensor]:
+        """Every loss key of the batch's stages as a zero connected to the predictions it would read (no
+        gradient, yet every head takes part in backward, as DDP wants); the objectness term is added after."""
+        zero = _connected_zero(outputs)
+        losses: dict[str, Tensor] = {}
+        keys = self.expected_keys(layers) - {"loss"}
+        for key in sorted(keys, key=_key_order):
+            if key == "loss_contrastive":
+                if "contrastive_loss" in outputs:  # the head's own (a connected zero: no target to pool)
+                    losses[key] = outputs["contrastive_loss"]
+                continue
+            if key.startswith("inter_"):
+                layer = int(key.split("_")[1])
+                aux = next(a for a in outputs["aux_outputs"] if int(a["layer"]) == layer)
+                losses[key] = _connected_zero(aux)
+            else:
+                losses[key] = zero
+        return losses
+
+    def _objective(self, outputs: Mapping, batch: Mapping) -> dict[str, Tensor]:
+        """The official objective of a batch whose samples all show their target."""
         if "target_box" not in batch:
             raise KeyError("batch has no 'target_box'")
         reference = outputs.get("pred_boxes")
@@ -245,3 +312,47 @@ class GAGeoCriterion(StagedTerms):
         if not parts:
             return torch.zeros((), device=device)
         return torch.stack([p.float() for p in parts]).sum()
+
+
+def target_flags(outputs: Mapping, batch: Mapping) -> Tensor | None:
+    """``batch['has_target']`` as a bool [B] tensor (None without the key), checked against the batch size."""
+    flags = batch.get("has_target")
+    if flags is None:
+        return None
+    flags = torch.as_tensor(flags).bool().reshape(-1)
+    logits = outputs.get("class_logits")
+    size = logits.shape[0] if isinstance(logits, Tensor) else batch["target_box"].shape[0]
+    if flags.shape[0] != size:
+        raise ValueError(f"batch['has_target'] has {flags.shape[0]} entries for a batch of {size}")
+    return flags
+
+
+def select_samples(values: Mapping, index: Tensor, batch_size: int) -> dict:
+    """The samples ``index`` of a batch or of network outputs: every tensor with a leading batch axis of
+    ``batch_size`` (differentiably, ``index_select``), the same in ``aux_outputs``; other entries as they are."""
+    out: dict = {}
+    for key, value in values.items():
+        if isinstance(value, Tensor) and value.dim() > 0 and value.shape[0] == batch_size:
+            out[key] = value.index_select(0, index.to(value.device))
+        elif key == "aux_outputs" and isinstance(value, (list, tuple)):
+            out[key] = [select_samples(aux, index, batch_size) for aux in value]
+        else:
+            out[key] = value
+    return out
+
+
+def _connected_zero(preds: Mapping) -> Tensor:
+    """0 times every floating prediction tensor of one stage (non-finite values zeroed first): a zero whose
+    backward reaches those predictions with zero gradients."""
+    tensors = [value for value in preds.values() if isinstance(value, Tensor) and value.is_floating_point()]
+    parts = [value.float().nan_to_num(0.0, 0.0, 0.0).sum() for value in tensors if value.requires_grad]
+    if not parts:
+        return torch.zeros((), device=tensors[0].device if tensors else None)
+    return torch.stack(parts).sum() * 0.0
+
+
+def _key_order(key: str) -> tuple[int, int]:
+    """Final terms first, then each layer's, in ``ALL_TERMS`` order (the order ``forward`` returns them)."""
+    term = GAGeoCriterion.term_of(key) or key
+    layer = int(key.split("_")[1]) if key.startswith("inter_") else -1
+    return (layer, ALL_TERMS.index(term) if term in ALL_TERMS else len(ALL_TERMS))

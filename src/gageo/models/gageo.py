@@ -410,7 +410,8 @@ class GAGeo(nn.Module):
         if self.contrastive_head is not None and query_mask is not None and reference_mask is not None:
             update = inputs.get("contrastive_update", self.training or self.official_contrastive_eval_update)
             out["contrastive_loss"] = self.contrastive_head(reference, query, reference_mask, query_mask,
-                                                            update=bool(update), ema_at=inputs.get("contrastive_ema_at"))
+                                                            update=bool(update), ema_at=inputs.get("contrastive_ema_at"),
+                                                            samples=inputs.get("contrastive_samples"))
         return out
 
     # ------------------------------------------------------------------ optimisation

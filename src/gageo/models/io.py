@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, TypedDict
 
+import torch
 from torch import Tensor
 
 from gageo.constants import PROMPT_TYPES
@@ -45,6 +46,8 @@ class NetInputs(TypedDict, total=False):
     contrastive_update: bool
     # positions in the batch before which the key encoder takes an EMA step (default [0]; ContrastiveHead)
     contrastive_ema_at: list[int]
+    # bool [B]: the samples whose reference shows the object (has_target); the others add no MoCo query / key
+    contrastive_samples: Tensor
 
 
 class AuxOutputs(TypedDict, total=False):
@@ -131,5 +134,10 @@ def batch_net_inputs(batch: Mapping[str, Any], prompt_type: str, *,
     if key not in batch:
         raise KeyError(f"the batch has no {key!r} for prompt type {prompt_type!r}")
     masks = (batch["prompt_mask"], batch["target_mask"]) if with_contrastive else None
-    return net_inputs(batch["query_image"], batch["reference_image"], prompt_type, batch[key],
-                      encoder_features=encoder_features, contrastive_masks=masks)
+    inputs = net_inputs(batch["query_image"], batch["reference_image"], prompt_type, batch[key],
+                        encoder_features=encoder_features, contrastive_masks=masks)
+    flags = batch.get("has_target")
+    if with_contrastive and flags is not None and not bool(torch.as_tensor(flags).all()):
+        # target-free training windows (gageo.data.presence): no object in the reference to contrast
+        inputs["contrastive_samples"] = torch.as_tensor(flags).bool()
+    return inputs

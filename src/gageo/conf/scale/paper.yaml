@@ -11,6 +11,8 @@ defaults:
   - override /size: large
   - override /data: cmaloc
   - override /trainer: ddp
+  # the official recipe trains on tiles that show their target only (no target-free tiles)
+  - override /presence: "off"
 
 seed: 42
 data:

@@ -116,9 +116,7 @@ class ContrastiveHead(nn.Module):
         # (or no batch) there and a collective would fail or hang; validation enqueues each rank's own keys
         if (self.all_gather and self.training and dist.is_available() and dist.is_initialized()
                 and dist.get_world_size() > 1):
-            gathered = [torch.zeros_like(keys) for _ in range(dist.get_world_size())]
-            dist.all_gather(gathered, keys.contiguous())
-            keys = torch.cat(gathered, dim=0)
+            keys = _gather_keys(keys)
         size = self.queue.shape[1]
         ptr = int(self.queue_ptr)
         idx = (ptr + torch.arange(keys.shape[0], device=keys.device)) % size
@@ -135,14 +133,37 @@ class ContrastiveHead(nn.Module):
     # that saved the queue for backward would see it changed by its own epilogue (autograd version error)
     @torch.compiler.disable
     def forward(self, reference_features: Tensor, query_features: Tensor, reference_mask: Tensor,
-                query_mask: Tensor, update: bool = True, ema_at: Sequence[int] | None = None) -> Tensor:
+                query_mask: Tensor, update: bool = True, ema_at: Sequence[int] | None = None,
+                samples: Tensor | None = None) -> Tensor:
         """InfoNCE loss; ``update=False`` computes it without touching encoder_k / queue.
 
         ``ema_at``: the sample positions in this batch before whose keys encoder_k takes one EMA step (the
         keys from there on use the stepped encoder); default ``[0]``, one step before the whole batch (the
         official call). ``[]`` makes no step but still enqueues. Validation uses it to step once per official
         validation batch, whose boundaries need not fall on ours (``gageo.engine.moco_validation``).
+
+        ``samples`` (bool [B], optional): the samples whose reference shows the object (``has_target``); the
+        others (target-free training windows, ``gageo.data.presence``) have no object to pool, so they give
+        no query, no key and no loss: the loss is the mean over ``samples``, only their keys are enqueued,
+        and with none a zero connected to ``encoder_q`` is returned (the EMA step is taken all the same).
+        All True (or None) is the call without it, bit for bit.
         """
+        if samples is not None:
+            keep = torch.as_tensor(samples, device=reference_features.device).bool().reshape(-1)
+            if keep.shape[0] != reference_features.shape[0]:
+                raise ValueError(f"samples has {keep.shape[0]} entries for a batch of {reference_features.shape[0]}")
+            if not bool(keep.all()):
+                if ema_at is not None:
+                    raise ValueError("ema_at (validation's EMA schedule) and samples (target-free training "
+                                     "windows) are not used together")
+                index = keep.nonzero().squeeze(1)
+                reference_features, query_features = reference_features[index], query_features[index]
+                reference_mask, query_mask = reference_mask[index], query_mask[index]
+                if index.numel() == 0:
+                    if update:
+                        self._momentum_update()
+                        self._enqueue(query_features.new_zeros((0, self.queue.shape[0])))
+                    return sum(p.sum() for p in self.encoder_q.parameters()) * 0.0
         q = F.normalize(self.encoder_q(masked_average_pool(reference_features, reference_mask)), dim=1)
         n = q.shape[0]
         steps = [0] if ema_at is None else sorted({int(i) for i in ema_at})
@@ -164,3 +185,20 @@ class ContrastiveHead(nn.Module):
         if update:
             self._enqueue(k)
         return loss
+
+
+def _gather_keys(keys: Tensor) -> Tensor:
+    """Every rank's keys, in rank order. Ranks hold as many keys as their batch has samples, or fewer
+    where target-free samples gave none: equal counts are gathered as they are (the official all_gather),
+    unequal ones padded to the largest count for the collective and cut back after."""
+    world = dist.get_world_size()
+    count = torch.tensor([keys.shape[0]], device=keys.device)
+    counts = [torch.zeros_like(count) for _ in range(world)]
+    dist.all_gather(counts, count)
+    sizes = [int(c) for c in counts]
+    longest = max(sizes)
+    padded = keys if keys.shape[0] == longest else torch.cat(
+        [keys, keys.new_zeros((longest - keys.shape[0], *keys.shape[1:]))])
+    gathered = [torch.zeros_like(padded) for _ in range(world)]
+    dist.all_gather(gathered, padded.contiguous())
+    return torch.cat([g[:n] for g, n in zip(gathered, sizes, strict=True)], dim=0)
