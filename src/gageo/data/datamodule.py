@@ -6,7 +6,8 @@ and D->S samples with configurable weights (``train_samples_per_epoch``: samples
 setup; default every record once; ``gageo.data.samplers``), draws one prompt type per batch
 (``gageo.data.prompts.TrainingCollate``) and drops the last incomplete batch; ``train_dataloader`` returns
 the resumable loader of ``gageo.data.resumable_loader`` (epoch pinned to the trainer's, mid-epoch skip
-after a restart, per-sample seeds). Validation and testing return one loader per (split, setup),
+after a restart, per-sample seeds); with ``presence`` on, the training set mixes in target-free windows
+(``gageo.data.presence``, a departure from the paper, off by default). Validation and testing return one loader per (split, setup),
 described in order by ``eval_loaders(stage)`` (``gageo.data.loaders.EvalLoader``; names
 ``<split name>/<setup>``, e.g. ``seen/d2s``, also in ``val_loader_names`` / ``test_loader_names``), plus
 optional zero-shot ground->drone triplet loaders (``seen/g2d``, ``unseen/g2d``; SynthCity writes
