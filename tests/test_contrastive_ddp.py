@@ -87,3 +87,37 @@ def test_evaluation_enqueues_local_keys_even_with_all_gather(tmp_path):
         assert state["ptr"] == BATCH - rank
         torch.testing.assert_close(state["queue"][:, :BATCH - rank], _keys_alone(rank)[:, :BATCH - rank],
                                    rtol=0, atol=1e-6)
+
+
+# target-free training samples (gageo.data.presence) give no key: rank 0 keeps two of its three, rank 1 none
+KEPT = {0: torch.tensor([True, False, True]), 1: torch.tensor([False, False, False])}
+
+
+def _worker_with_target_free(rank: int, world: int, port: int, out_dir: str) -> None:
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        head = _head(True)
+        head(*_inputs(rank), samples=KEPT[rank])
+        torch.save({"queue": head.queue.clone(), "ptr": int(head.queue_ptr)}, Path(out_dir) / f"rank{rank}.pt")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_all_gathered_queue_takes_uneven_key_counts(tmp_path):
+    """Ranks whose batches hold different numbers of target-free samples enqueue different numbers of keys:
+    the gathered queue holds rank 0's kept keys, then rank 1's (none), on both ranks."""
+    if not dist.is_available() or not dist.is_gloo_available():
+        pytest.skip(reason="torch.distributed with gloo is not available")
+    mp.spawn(_worker_with_target_free, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
+    initial = _head(False).queue
+    alone = _head(False)
+    features_ref, features_qry, mask_ref, mask_qry = _inputs(0)
+    keep = KEPT[0]
+    alone(features_ref[keep], features_qry[keep], mask_ref[keep], mask_qry[keep])
+    saved = [torch.load(tmp_path / f"rank{r}.pt") for r in (0, 1)]
+    for state in saved:
+        assert state["ptr"] == 2
+        torch.testing.assert_close(state["queue"][:, :2], alone.queue[:, :2], rtol=0, atol=1e-6)
+        torch.testing.assert_close(state["queue"][:, 2:], initial[:, 2:], rtol=0, atol=0)
+    assert torch.equal(saved[0]["queue"], saved[1]["queue"])
