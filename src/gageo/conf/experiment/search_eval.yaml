@@ -33,6 +33,7 @@ search_eval:
   # "not found": search every query also on the next unseen city's orthophoto (no prior; needs >= 2 unseen
   # cities) and report, for each min_score threshold (null = none), the share that still returns a candidate
   false_positive: true
-  min_scores: [null, 0.5, 0.7, 0.9, 0.95, 0.99]
+  # (fine steps from 0.5: a checkpoint trained with presence=target_free_tiles scores 0.47-0.60 at the 1x budget)
+  min_scores: [null, 0.5, 0.525, 0.55, 0.575, 0.6, 0.65, 0.7, 0.9, 0.99]
   # overview PNGs (ground truth in green) of the first queries
   overviews: 4
