@@ -25,15 +25,7 @@ from gageo.search import AreaSearcher, Prior, SearchSettings, axis_offsets, open
 from gageo.search.batch import search_batch  # noqa: E402
 from gageo.search.coarse import prompt_region, select_top_k  # noqa: E402
 from gageo.search.output import draw_overview, result_geojson, result_record, scale_bar_m, search_log_lines  # noqa: E402
-from test_search import GSD, ORIGIN, TARGET_PX, RedStub, _target_polygon, _write_tif  # noqa: E402
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+from test_search import GSD, ORIGIN, TARGET_PX, RedStub, _target_polygon, _write_tif, one_thread  # noqa: E402, F401
 
 
 class TokenStub(RedStub):
