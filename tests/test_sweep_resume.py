@@ -45,8 +45,8 @@ def _state(run: Path) -> dict:
     return torch.load(run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
 
 
-def test_killed_sweep_resumes_skipping_finished_jobs(data_root, tmp_path):
-    sweep = tmp_path / "sweep"
+def _start_and_kill_mid_epoch(data_root, sweep: Path) -> int:
+    """Start the sweep, kill it once job 3 is inside its second epoch; the global step it was killed at."""
     proc = subprocess.Popen(_command(data_root, sweep), env=ENV, cwd=REPO, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     last = sweep / "2" / "checkpoints" / "last.ckpt"
@@ -63,7 +63,19 @@ def test_killed_sweep_resumes_skipping_finished_jobs(data_root, tmp_path):
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    killed_at = torch.load(last, map_location="cpu", weights_only=True)["global_step"]
+    return torch.load(last, map_location="cpu", weights_only=True)["global_step"]
+
+
+def test_killed_sweep_resumes_skipping_finished_jobs(data_root, tmp_path):
+    # the set-up needs the kill inside an epoch; on a loaded machine the job can run the last steps of the
+    # epoch between the poll and the kill (seen once in CI: killed at step 8 of 8), so the set-up is tried
+    # again in a fresh folder, up to three times; what is checked below is unchanged
+    for attempt in range(3):
+        sweep = tmp_path / f"sweep{attempt}"
+        killed_at = _start_and_kill_mid_epoch(data_root, sweep)
+        if killed_at % STEPS_PER_EPOCH != 0 and killed_at < 2 * STEPS_PER_EPOCH:
+            break
+    last = sweep / "2" / "checkpoints" / "last.ckpt"
     assert killed_at % STEPS_PER_EPOCH != 0 and killed_at < 2 * STEPS_PER_EPOCH, "the kill must land mid-epoch"
     assert json.loads((sweep / "2" / "status.json").read_text())["status"] == "running"
     finished = {job: (sweep / job / "status.json").read_bytes() for job in ("0", "1")}
