@@ -329,6 +329,43 @@ def test_official_and_converted_checkpoints_load_and_agree(tmp_path, pairs):
         assert theirs["mask_rle"] == ours["mask_rle"]
 
 
+def test_inference_only_network_leaves_out_deep_supervision_and_predicts_the_same(trained_ckpt, pairs, tmp_path):
+    from safetensors.torch import save_file
+
+    from gageo.models import build_gageo, preset_kwargs
+    from gageo.models.gageo import DEEP_SUPERVISION_KEYS
+
+    req = [make_request(pairs[0]["query"], pairs[0]["reference"], point=pairs[0]["point"]),
+           make_request(pairs[1]["query"], pairs[1]["reference"], box=pairs[1]["box"])]
+    torch.manual_seed(0)
+    official = tmp_path / "official"
+    official.mkdir()
+    save_file({k: v.contiguous() for k, v in build_gageo("tiny", image_size=112).state_dict().items()},
+              str(official / "model.safetensors"))
+    preset = preset_kwargs("tiny")
+    undetermined = {"image_size": 112, "encoder_heads": preset["encoder_heads"], "camera_heads": preset["camera_heads"]}
+    for source, overrides in ((trained_ckpt, {}), (official, undetermined)):
+        full = load_network(source, overrides)
+        slim = load_network(source, overrides, inference_only=True)
+        full_state, slim_state = full.net.state_dict(), slim.net.state_dict()
+        dropped = [k for k in full_state if k.startswith(DEEP_SUPERVISION_KEYS)]
+        # every supervised layer had its box head, mask head and projection; none of them is left
+        assert {k.split(".")[0] for k in dropped} == {"inter_bbox_heads", "inter_mask_heads", "backbone"}
+        assert not [k for k in slim_state if k.startswith(DEEP_SUPERVISION_KEYS)]
+        assert set(slim_state) == set(full_state) - set(dropped)
+        assert all(torch.equal(slim_state[k], full_state[k]) for k in slim_state)  # every other weight loaded
+        assert slim.settings["supervision_layers"] == [] and full.settings["supervision_layers"]
+        ours, theirs = Predictor(full.net).predict(req), Predictor(slim.net).predict(req)
+        for a, b in zip(ours, theirs, strict=True):
+            assert a["box_xyxy"] == b["box_xyxy"] and a["yaw_deg"] == b["yaw_deg"]
+            assert a["mask_rle"] == b["mask_rle"] and a["camera_position"] == b["camera_position"]
+    # what predict / search / the demo load is the inference-only network, still checked strictly
+    assert not [k for k in Predictor.from_checkpoint(trained_ckpt).net.state_dict()
+                if k.startswith(DEEP_SUPERVISION_KEYS)]
+    with pytest.raises(CheckpointMismatchError, match=r"(?s)shape mismatches.*backbone\.learnable_queries"):
+        load_network(trained_ckpt, {"num_object_tokens": 2}, inference_only=True)
+
+
 def test_checkpoint_that_does_not_match_the_config(trained_ckpt, tmp_path):
     with pytest.raises(CheckpointMismatchError,
                        match=r"(?s)does not match the network.*shape mismatches.*backbone\.learnable_queries"):

@@ -143,7 +143,8 @@ def load_model(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = 
         raise DemoError("no checkpoint path given")
     path = Path(text).expanduser()
     try:
-        loaded = load_network(path, dict(net_overrides or {}), device=device, allow_pickle=allow_pickle)
+        loaded = load_network(path, dict(net_overrides or {}), device=device, allow_pickle=allow_pickle,
+                              inference_only=True)
     except PredictError as err:
         raise DemoError(f"Cannot use this checkpoint: {err}") from err
     except Exception as err:  # noqa: BLE001 - anything else while reading / building is still a bad checkpoint

@@ -19,7 +19,10 @@ imports its loader). Three kinds are recognised, in this order:
   else the official run's ``config.yaml`` beside the checkpoint; a checkpoint with 2 task tokens (the
   released one) can only be 1 + 1, any other count without either is refused with what to pass.
 
-``net_overrides`` (flat ``build_gageo`` settings, e.g. ``image_size``) win over what the
+``inference_only`` (what predict, search and the demo ask for) builds the network without its
+deep-supervision parts (``supervision_layers=[]``: the per-layer heads and projections that only a training
+forward runs, ``gageo.models.gageo.DEEP_SUPERVISION_KEYS``) and leaves their weights unread: 8 % fewer
+parameters at large, the same outputs. ``net_overrides`` (flat ``build_gageo`` settings, e.g. ``image_size``) win over what the
 checkpoint says; weights that then do not fit raise inference's ``CheckpointMismatchError`` (a
 ``gageo.inference.PredictError``: bad user input) listing the offending keys; every file is read through
 ``gageo.weights.reader``.
@@ -38,6 +41,7 @@ from torch import nn
 from gageo.inference.config_file import read_converted_config
 from gageo.inference.errors import CheckpointMismatchError
 from gageo.models.build import build_gageo
+from gageo.models.gageo import DEEP_SUPERVISION_KEYS
 from gageo.models.presets import upgrade_settings
 from gageo.stored_config import StoredConfigError, check_stored_config
 from gageo.weights.conversion import CONVERTED_CONFIG_NAME, infer_gageo_settings
@@ -97,6 +101,11 @@ def check_state_fits(net: nn.Module, state: Mapping[str, torch.Tensor], source: 
     )
 
 
+def _without_deep_supervision(state: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``state`` less the deep-supervision weights, which an inference-only network does not have."""
+    return {k: v for k, v in state.items() if not k.startswith(DEEP_SUPERVISION_KEYS)}
+
+
 def _torch_load(path: Path, allow_pickle: bool) -> Any:
     try:
         return load_torch_file(path, allow_pickle=allow_pickle)
@@ -104,7 +113,8 @@ def _torch_load(path: Path, allow_pickle: bool) -> Any:
         raise _mismatch(str(err)) from err
 
 
-def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mapping[str, Any]) -> LoadedNetwork:
+def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mapping[str, Any],
+                    inference_only: bool = False) -> LoadedNetwork:
     import hydra
     from omegaconf import OmegaConf
 
@@ -133,6 +143,8 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
     if not state:
         raise _mismatch(f"checkpoint {path}: 'state_dict' has no 'net.*' keys")
     described = "its embedded config (model.net)" + (f" with overrides {dict(overrides)}" if overrides else "")
+    if inference_only:
+        state = _without_deep_supervision(state)
     check_state_fits(net, state, str(path), described)
     net.load_state_dict(state, strict=True)
     # the flat settings the network records (an earlier flat node: the node itself)
@@ -141,7 +153,7 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
 
 
 def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
-                   already_read: Mapping[str, Any] | None = None) -> LoadedNetwork:
+                   already_read: Mapping[str, Any] | None = None, inference_only: bool = False) -> LoadedNetwork:
 
     config_file = (path if path.is_dir() else path.parent) / CONVERTED_CONFIG_NAME
     try:
@@ -173,6 +185,9 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     kwargs.update(overrides)
     if overrides:
         described += f" with overrides {dict(overrides)}"
+    if inference_only:  # after the settings were read off the full weights (they name the supervised layers)
+        kwargs["supervision_layers"] = []
+        state = _without_deep_supervision(state)
     net = build_gageo(**kwargs)
     check_state_fits(net, state, str(path), described)
     try:
@@ -183,8 +198,12 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
 
 
 def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None = None, *,
-                 device: str | torch.device | None = "cpu", allow_pickle: bool = False) -> LoadedNetwork:
+                 device: str | torch.device | None = "cpu", allow_pickle: bool = False,
+                 inference_only: bool = False) -> LoadedNetwork:
     """Build the network a checkpoint describes, load its weights strictly, move it to ``device``, eval mode.
+
+    ``inference_only``: without the deep-supervision parts (module docstring); every other weight is still
+    loaded strictly. Such a network is for inference: its ``aux_outputs`` are empty, so do not train it.
 
     ``ckpt_path`` may also be a gageo run folder: its best checkpoint (else ``last.ckpt``) is used.
 
@@ -202,9 +221,10 @@ def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None 
         if isinstance(checkpoint, Mapping) and "state_dict" in checkpoint and (
             "gageo_config" in checkpoint or "pytorch-lightning_version" in checkpoint
         ):
-            loaded = _load_lightning(path, checkpoint, overrides)
+            lightning_overrides = {**overrides, "supervision_layers": []} if inference_only else overrides
+            loaded = _load_lightning(path, checkpoint, lightning_overrides, inference_only)
     if loaded is None:
         loaded = _load_official(path, overrides, allow_pickle,
-                                checkpoint if isinstance(checkpoint, Mapping) else None)
+                                checkpoint if isinstance(checkpoint, Mapping) else None, inference_only)
     loaded.net.to(resolve_device(device)).eval()
     return loaded

@@ -85,10 +85,12 @@ class Predictor:
     @classmethod
     def from_checkpoint(cls, ckpt_path: str | Path, net_overrides: dict | None = None, device: str = "cpu",
                         allow_pickle: bool = False, **kwargs: Any) -> Predictor:
-        """Load any supported checkpoint (see ``gageo.inference.network``) and wrap it."""
+        """Load any supported checkpoint (see ``gageo.inference.network``) and wrap it; the network is built
+        without the deep-supervision parts, which inference never runs (``load_network(inference_only=True)``)."""
         from gageo.inference.network import load_network, resolve_device
 
-        loaded = load_network(ckpt_path, net_overrides, device=device, allow_pickle=allow_pickle)
+        loaded = load_network(ckpt_path, net_overrides, device=device, allow_pickle=allow_pickle,
+                              inference_only=True)
         predictor = cls(loaded.net, loaded.image_size, resolve_device(device), **kwargs)
         predictor.checkpoint = str(loaded.source)
         return predictor

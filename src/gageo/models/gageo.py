@@ -35,7 +35,7 @@ from gageo.models.heads.camera import geometric_camera_position
 from gageo.models.io import PROMPT_TYPES, AuxOutputs, NetInputs, NetOutputs, canonical_prompt_type
 from gageo.models.prompt_encoder import PromptEncoder
 
-__all__ = ["GAGeo", "QUIRKS", "prompt_coords", "prompt_rope_positions"]
+__all__ = ["DEEP_SUPERVISION_KEYS", "GAGeo", "QUIRKS", "prompt_coords", "prompt_rope_positions"]
 
 
 QUIRKS: dict[str, str] = {
@@ -68,6 +68,11 @@ QUIRKS: dict[str, str] = {
 # token and WorldMirror's prior embedders are tokens in the same sense as pi3's register token.
 _NEW_TOKEN_KEYS = ("learnable_queries", "register_token", "camera_token", "intermediate_projs", "encoder_proj",
                    "prompt_proj", "sparse_proj", "dense_proj", "pose_embed", "intrinsics_embed", "depth_embed")
+
+# State-dict prefixes of the deep-supervision parts (the per-layer box / mask heads and the backbone's
+# projections of its intermediate layers): only ``forward(return_aux=True)``, i.e. training, reads them, so a
+# network built with ``supervision_layers=[]`` for inference leaves them out (``gageo.inference.network``).
+DEEP_SUPERVISION_KEYS = ("inter_bbox_heads.", "inter_mask_heads.", "backbone.intermediate_projs.")
 
 # Floating inputs cast to the weights' dtype at the top of ``forward`` (besides ``encoder_features``).
 _FLOAT_INPUTS = ("query_image", "reference_image", "prompt_point", "prompt_box", "prompt_mask",
