@@ -50,7 +50,7 @@ prior:
   radius_m: null   # > 0
 
 # every search.* value is checked before the checkpoint is loaded; a bad one is refused naming its key
-# and the valid range (gageo.search.searcher.SearchSettings); an unknown key is refused too
+# and the valid range (gageo.search.settings.SearchSettings); an unknown key is refused too
 search:
   # ground resolution the model was trained at, metres per pixel of its input (null = SynthCity's
   # satellite GSD, tile_extent_m / raw_size = 0.75 m; CMA-Loc-trained weights: set it to their tiles' GSD)

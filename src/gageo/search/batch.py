@@ -26,8 +26,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from gageo.inference.errors import PredictInputError
 from gageo.inference.requests import read_json_records, refuse_duplicate_id
+from gageo.search.query import PreparedQuery, Prior, prepare_query
 from gageo.search.raster import AreaRaster, open_area
-from gageo.search.searcher import AreaSearcher, PreparedQuery, Prior, prepare_query
+from gageo.search.searcher import AreaSearcher
 
 __all__ = ["AreaSearchModule", "WindowChunks", "read_query_list", "search_batch"]
 

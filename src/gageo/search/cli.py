@@ -29,7 +29,7 @@ def _plain(value: Any) -> Any:
 def settings_from_config(cfg: DictConfig, precision: str | None = None):
     from dataclasses import fields
 
-    from gageo.search.searcher import SearchSettings
+    from gageo.search.settings import SearchSettings
 
     s = dict(_plain(cfg.search))
     known = [f.name for f in fields(SearchSettings) if f.name != "precision"]
@@ -43,7 +43,7 @@ def settings_from_config(cfg: DictConfig, precision: str | None = None):
 
 
 def _prior(cfg: DictConfig, area: Any):
-    from gageo.search.searcher import Prior
+    from gageo.search.query import Prior
 
     p = cfg.get("prior") or {}
     radius = p.get("radius_m")

@@ -306,8 +306,8 @@ def run_search_eval(cfg: Any, searcher_factory: Any, out_dir: Path, checkpoints:
 
     from gageo.search.batch import default_trainer, search_batch
     from gageo.search.output import write_result
+    from gageo.search.query import Prior, prepare_query
     from gageo.search.raster import open_area
-    from gageo.search.searcher import Prior, prepare_query
     from gageo.synthcity.geotiff import ensure_orthophotos
     from gageo.synthcity.manifest import read_manifest
 

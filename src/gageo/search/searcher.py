@@ -4,7 +4,7 @@
 GAGeo ``nn.Module`` or any checkpoint ``Predictor.from_checkpoint`` reads, so loading is the predictor's) and
 runs it through the inference pipeline (``gageo.inference.pipeline``) with each raster window as the
 reference. ``search(query, area, point=...)`` prepares the query and its prompt as the pipeline prepares a
-pair's (prompts in original query pixels, scaled to the model side S), lays the window grid over the raster
+pair's (prompts in original query pixels, scaled to the model side S; ``gageo.search.query``), lays the window grid over the raster
 (``gageo.search.grid``), keeps the windows that meet the optional prior disc, reads each window resampled to
 S x S (never the whole raster), optionally keeps only the ``coarse_top_k`` windows a cheap retrieval score
 ranks best (the coarse stage, ``gageo.search.coarse``), and runs the network on (query, window) batches of
@@ -12,7 +12,8 @@ the rest. Per window the pipeline's answer (its best object query, the rule of t
 (``gageo.search.geometry``): its score ranks the window, its box, mask, camera position and rotation become
 map geometry. Overlapping windows' duplicates are merged by footprint IoU and the top-k candidates returned
 in a ``SearchResult``, less those under ``min_score`` ("not found" when none is left; the best score is
-kept either way), with the windows and wall seconds of each stage.
+kept either way), with the windows and wall seconds of each stage (``gageo.search.result``). The settings
+and their checks are ``gageo.search.settings``.
 
 Encoder work is done once: the query's features once per query, each window's once per (raster file,
 window, resampling, precision), both kept in the pipeline's LRU caches across queries (the predictor's cache
@@ -27,13 +28,10 @@ default.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -41,14 +39,7 @@ from torch import Tensor, nn
 
 from gageo.data.transforms import image_to_tensor
 from gageo.inference.errors import PredictInputError
-from gageo.inference.pipeline import (
-    FeatureCache,
-    InferencePipeline,
-    prepare_image,
-    prepare_prompt,
-    stack_views,
-)
-from gageo.inference.requests import describe, make_request, validate_request
+from gageo.inference.pipeline import FeatureCache, InferencePipeline, stack_views
 from gageo.models.io import NetOutputs
 from gageo.search.geometry import (
     Candidate,
@@ -58,193 +49,15 @@ from gageo.search.geometry import (
     merge_candidates,
 )
 from gageo.search.grid import SearchWindow, window_grid, window_side_px, windows_near
+from gageo.search.query import PreparedQuery, Prior, prepare_query
 from gageo.search.raster import AreaRaster, RasterError, apply, open_area, read_window
+from gageo.search.result import SearchResult
+from gageo.search.settings import SearchSettings
 from gageo.utils.precision import check_inference_precision
 
 QUERY_CACHE_SIZE = 64  # query images whose encoder features are kept across searches
 
-__all__ = ["AreaSearcher", "PreparedQuery", "Prior", "SearchResult", "SearchSettings", "default_model_gsd_m",
-           "prepare_query"]
-
-
-def default_model_gsd_m() -> float:
-    """The ground resolution GAGeo's laptop checkpoints were trained at: SynthCity's satellite GSD."""
-    from gageo.synthcity.settings import SynthCitySettings
-
-    return SynthCitySettings().gsd
-
-
-@dataclass(frozen=True)
-class SearchSettings:
-    """How an area is searched; see ``conf/search.yaml`` for each field."""
-
-    model_gsd_m: float = field(default_factory=default_model_gsd_m)
-    window_m: float | None = None          # default: model side S x model_gsd_m
-    overlap: float = 0.5
-    top_k: int = 5
-    nms_iou: float = 0.3
-    batch_size: int = 16
-    precision: str = "fp32"
-    resampling: str = "bilinear"
-    mask_threshold: float = 0.0
-    cache_windows: int = 4096
-    stride_m: float | None = None          # default: window x (1 - overlap)
-    coarse_top_k: int | None = None        # None / 0: no coarse stage (every window through the full net)
-    coarse_score: str = "encoder"
-    coarse_pool: int = 1
-    min_score: float | None = None         # None: always return top_k candidates
-
-    def __post_init__(self) -> None:
-        # checked at construction, so a bad value names its key instead of giving an empty or odd result
-        # (batch_size=-1 used to run no window at all and answer with no candidate)
-        _check_setting("model_gsd_m", self.model_gsd_m, "a number > 0 (metres per model input pixel)", _positive)
-        if self.window_m is not None:
-            _check_setting("window_m", self.window_m, "null or a number > 0 (metres)", _positive)
-        _check_setting("overlap", self.overlap, "a number in [0, 1)", lambda v: _number(v) and 0 <= v < 1)
-        _check_setting("top_k", self.top_k, "a whole number >= 1", lambda v: _whole(v) and v >= 1)
-        _check_setting("nms_iou", self.nms_iou, "a number in [0, 1]", lambda v: _number(v) and 0 <= v <= 1)
-        _check_setting("batch_size", self.batch_size, "a whole number >= 1", lambda v: _whole(v) and v >= 1)
-        _check_setting("precision", self.precision, "fp32 or bf16", lambda v: v in ("fp32", "bf16"))
-        from rasterio.enums import Resampling
-
-        names = sorted(r.name for r in Resampling)
-        _check_setting("resampling", self.resampling, f"one of {', '.join(names)}", lambda v: v in names)
-        _check_setting("mask_threshold", self.mask_threshold, "a finite number (a mask logit)",
-                       lambda v: _number(v) and math.isfinite(v))
-        _check_setting("cache_windows", self.cache_windows, "a whole number >= 0", lambda v: _whole(v) and v >= 0)
-        if self.stride_m is not None:  # its upper bound (the window side) is checked against the raster
-            _check_setting("stride_m", self.stride_m, "null or a number > 0 (metres, at most the window side)",
-                           _positive)
-        if self.coarse_top_k is not None:
-            _check_setting("coarse_top_k", self.coarse_top_k, "null or 0 (off) or a whole number >= 1 (windows "
-                           "kept for the full network)", lambda v: _whole(v) and v >= 0)
-        from gageo.search.coarse import COARSE_SCORES
-
-        _check_setting("coarse_score", self.coarse_score, " or ".join(COARSE_SCORES), lambda v: v in COARSE_SCORES)
-        _check_setting("coarse_pool", self.coarse_pool, "a whole number >= 1 (patches a side)",
-                       lambda v: _whole(v) and v >= 1)
-        if self.min_score is not None:
-            _check_setting("min_score", self.min_score, "null or a number in [0, 1] (a score)",
-                           lambda v: _number(v) and 0 <= v <= 1)
-
-    @property
-    def coarse(self) -> bool:
-        """Whether the coarse stage runs (``coarse_top_k`` >= 1)."""
-        return bool(self.coarse_top_k)
-
-
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _whole(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _positive(value: Any) -> bool:
-    return _number(value) and math.isfinite(value) and value > 0
-
-
-def _check_setting(key: str, value: Any, expected: str, ok: Any) -> None:
-    if not ok(value):
-        raise PredictInputError(f"search.{key}={value!r}: expected {expected} (conf/search.yaml)")
-
-
-@dataclass(frozen=True)
-class Prior:
-    """An approximate position (map coordinates of the raster's CRS) and a search radius in metres."""
-
-    x: float
-    y: float
-    radius_m: float
-
-    def __post_init__(self) -> None:
-        if not _positive(self.radius_m):
-            raise PredictInputError(f"prior.radius_m={self.radius_m!r}: expected a number > 0 (metres)")
-        if not all(_number(v) and math.isfinite(v) for v in (self.x, self.y)):
-            raise PredictInputError(f"prior: the centre ({self.x!r}, {self.y!r}) must be finite map coordinates")
-
-    @classmethod
-    def from_lonlat(cls, lon: float, lat: float, radius_m: float, crs: Any) -> Prior:
-        from rasterio.warp import transform
-
-        xs, ys = transform("EPSG:4326", crs, [float(lon)], [float(lat)])
-        return cls(float(xs[0]), float(ys[0]), float(radius_m))
-
-
-@dataclass
-class PreparedQuery:
-    """A validated query with its prompt, at the model side S."""
-
-    id: str
-    source: str                 # file path or "<array ...>"
-    prompt_type: str
-    prompt_original: Any        # point / box tuple, or "mask: <file>" description
-    prompt: Tensor              # [2] / [4] / [1,S,S] in S-pixels
-    image: Tensor               # [3,S,S] in [0,1]
-    cache_key: tuple
-    query_size: tuple[int, int]
-
-
-def prepare_query(query: Any, image_size: int, *, point: Any = None, box: Any = None, mask: Any = None,
-                  id: str | None = None, where: str = "request", base_dir: Path | None = None) -> PreparedQuery:
-    """Validate one query and its prompt (original query pixels) and scale both to the model side S.
-
-    The pair checks of ``gageo.inference.requests`` are reused with the query standing in for the
-    reference: an area search has no reference image, only the raster. Image and prompt are prepared by the
-    inference pipeline, as a predicted pair's."""
-    req = validate_request(make_request(query, query, point=point, box=box, mask=mask, id=id, where=where,
-                                        base_dir=base_dir))
-    image = prepare_image(req.query, image_size, where, "query")
-    prompt = prepare_prompt(req, image.size, image_size)
-    original = describe(req.mask) if req.prompt_type == "mask" else list(prompt.original)
-    return PreparedQuery(req.id, describe(req.query), req.prompt_type, original, prompt.tensor, image.tensor,
-                         image.key, image.size)
-
-
-@dataclass
-class SearchResult:
-    """The answer of one query against one area; candidates best first.
-
-    ``windows_total``: the raster's grid; ``windows_searched``: those the prior left (all without one), which
-    the coarse stage scores; ``windows_full``: those the full network ran on (``full_windows``, grid indices);
-    ``coarse_scores``: grid index -> coarse score (empty when the coarse stage is off or kept every window).
-    ``best_score``: the best window answer's score before ``min_score`` dropped any; ``found``: a candidate
-    is left. ``stage_seconds``: wall time of planning, the coarse stage, the full network and merging."""
-
-    query: PreparedQuery
-    area: AreaRaster
-    candidates: list[Candidate]
-    windows_total: int
-    windows_searched: int
-    window_side_px: int
-    window_m: float
-    prior: Prior | None
-    seconds: float
-    precision: str
-    checkpoint: str | None = None
-    raw_candidates: int = 0          # window answers before merging
-    windows_full: int = 0
-    full_windows: list[int] = field(default_factory=list)
-    coarse_scores: dict[int, float] = field(default_factory=dict)
-    best_score: float | None = None
-    min_score: float | None = None
-    stage_seconds: dict[str, float] = field(default_factory=dict)
-    settings: SearchSettings | None = None
-
-    @property
-    def found(self) -> bool:
-        return bool(self.candidates)
-
-    def to_json(self) -> dict[str, Any]:
-        from gageo.search.output import result_record
-
-        return result_record(self)
-
-    def to_geojson(self) -> dict[str, Any]:
-        from gageo.search.output import result_geojson
-
-        return result_geojson(self)
+__all__ = ["AreaSearcher"]
 
 
 class AreaSearcher:
