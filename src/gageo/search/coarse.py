@@ -22,20 +22,25 @@ best windows on to the full network (``AreaSearcher``). Two scores, both needing
 
 Windows are ranked by score, ties by grid index; the kept ones are returned in grid order, so with K at
 least the number of windows the full stage sees exactly the windows, in the order, of an exhaustive search.
+``CoarseEmbeddings`` computes both scores' embeddings from the encoder features the searcher gives it and
+keeps the contrastive ones (a backbone and head pass each) in an LRU cache across queries.
 """
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from gageo.inference.errors import PredictInputError
+from gageo.inference.pipeline import stack_views
 
-__all__ = ["COARSE_SCORES", "grid_embeddings", "prompt_region", "region_embedding", "select_top_k",
-           "window_scores"]
+__all__ = ["COARSE_SCORES", "CoarseEmbeddings", "grid_embeddings", "prompt_region", "region_embedding",
+           "select_top_k", "window_scores"]
 
 COARSE_SCORES = ("encoder", "contrastive")
 
@@ -103,3 +108,96 @@ def select_top_k(scores: Sequence[float], k: int) -> list[int]:
     """Positions of the ``k`` best scores (ties: the earlier position first), in ascending position order."""
     order = sorted(range(len(scores)), key=lambda i: (-scores[i], i))
     return sorted(order[:k])
+
+
+class CoarseEmbeddings:
+    """The coarse score's embeddings of a query and of windows (module docstring), the contrastive ones cached.
+
+    ``pipeline``: the searcher's ``InferencePipeline`` (its network, model side S and device, read at every
+    call: batch search moves it to the rank's device); ``score``, ``pool``, ``precision``: the search's
+    ``coarse_score``, ``coarse_pool`` and ``precision``; ``capacity``: the contrastive embeddings kept (LRU,
+    windows and queries together). Features come from the pipeline's ``encode`` (the searcher's caches)."""
+
+    def __init__(self, pipeline: Any, score: str, pool: int, precision: str, capacity: int) -> None:
+        self.pipeline = pipeline
+        self.score, self.pool, self.precision, self.capacity = score, pool, precision, capacity
+        self.cache: OrderedDict[tuple, Tensor] = OrderedDict()
+
+    def _tokens(self, features: dict[str, Tensor], side: str) -> Tensor:
+        tokens = features.get("_tokens")
+        if tokens is None or tokens.ndim != 2:
+            raise PredictInputError(f"search.coarse_score={self.score}: the network's encode() "
+                                    f"gives no {side}_tokens [P², C] patch tokens (contracts §2); got "
+                                    f"{sorted(features)}")
+        return tokens
+
+    def _self_paired(self, features: Sequence[dict[str, Tensor]], prompt_type: str | None = None,
+                     prompt: Tensor | None = None) -> Tensor:
+        """Backbone features [N,P²,2C] of each image paired with itself (``reference_features``; with a
+        prompt, the prompted ``query_features``): the contrastive score's inputs (module docstring)."""
+        from gageo.models.io import net_inputs
+        from gageo.utils.precision import inference_autocast
+
+        net = self.pipeline.net
+        device = self.pipeline.device
+        stacked = {k: v.to(device) for k, v in stack_views(features, list(features)).items()}
+        n = len(features)
+        s = self.pipeline.image_size
+        dummy = torch.zeros(n, 3, s, s, device=device)  # the backbone reads the cached features, not images
+        kind = prompt_type or "point"
+        given = torch.zeros(2) if prompt is None else prompt
+        inputs = net.cast_inputs(net_inputs(dummy, dummy, kind, given.to(device)[None].expand(n, *given.shape),
+                                            encoder_features=stacked))
+        with torch.inference_mode(), inference_autocast(self.precision, device.type):
+            if prompt is None:  # a window: no prompt tokens
+                sparse = dummy.new_zeros(n, 0, net.backbone.embed_dim, dtype=net.weight_dtype)
+                out = net.backbone(inputs["encoder_features"], sparse,
+                                   torch.zeros(n, 0, 2, dtype=torch.int64, device=device))
+                return out["reference_features"].float()
+            sparse, positions, dense = net.encode_prompt(inputs)
+            return net.backbone(inputs["encoder_features"], sparse, positions, dense)["query_features"].float()
+
+    def query_embedding(self, features: dict[str, Tensor], prompt_type: str, prompt: Tensor,
+                        image_key: tuple) -> Tensor:
+        """The query's embedding [D] from its encoder ``features``, over its prompt's region (model pixels);
+        ``image_key``: the query image's cache key (the contrastive embedding is kept per image and prompt)."""
+        tokens = self._tokens(features, "query")
+        grid = int(round(tokens.shape[0] ** 0.5))
+        region = prompt_region(prompt_type, prompt, self.pipeline.image_size, grid)
+        if self.score == "encoder":
+            return region_embedding(tokens, region)
+        key = ("contrastive-query", image_key, prompt_type, prompt.numpy().tobytes(), self.precision)
+        if key not in self.cache:
+            backbone = self._self_paired([features], prompt_type, prompt)[0]
+            head = self.pipeline.net.contrastive_head
+            with torch.inference_mode():
+                self.cache[key] = head.encoder_k(region_embedding(backbone, region).to(
+                    next(head.parameters()).dtype)).float()
+        self._trim()
+        return self.cache[key]
+
+    def window_embeddings(self, features: Sequence[dict[str, Tensor]], window_keys: Sequence[tuple]
+                          ) -> list[Tensor]:
+        """Per window its location embeddings [L, D] from its encoder ``features``; ``window_keys``: the
+        windows' feature-cache keys (the contrastive embeddings are kept per window and ``pool``)."""
+        pool = self.pool
+        if self.score == "encoder":
+            return [grid_embeddings(self._tokens(f, "reference"), pool) for f in features]
+        keys = [("contrastive-window", pool, *k) for k in window_keys]
+        missing = [i for i, k in enumerate(keys) if k not in self.cache]
+        if missing:
+            backbone = self._self_paired([features[i] for i in missing])
+            head = self.pipeline.net.contrastive_head
+            dtype = next(head.parameters()).dtype
+            with torch.inference_mode():
+                for row, i in enumerate(missing):
+                    self.cache[keys[i]] = head.encoder_q(grid_embeddings(backbone[row], pool).to(dtype)).float()
+        out = [self.cache[k] for k in keys]
+        for k in keys:
+            self.cache.move_to_end(k)
+        self._trim()
+        return out
+
+    def _trim(self) -> None:
+        while len(self.cache) > self.capacity:
+            self.cache.popitem(last=False)

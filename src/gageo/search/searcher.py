@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import os
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
@@ -41,6 +40,7 @@ from gageo.data.transforms import image_to_tensor
 from gageo.inference.errors import PredictInputError
 from gageo.inference.pipeline import FeatureCache, InferencePipeline, stack_views
 from gageo.models.io import NetOutputs
+from gageo.search.coarse import CoarseEmbeddings, select_top_k, window_scores
 from gageo.search.geometry import (
     Candidate,
     box_to_map,
@@ -92,8 +92,10 @@ class AreaSearcher:
                                           self.settings.cache_windows)
         self.query_cache = FeatureCache(QUERY_CACHE_SIZE)
         self.checkpoint = predictor.checkpoint
-        # the contrastive score's self-paired backbone embeddings, per window and per query (LRU)
-        self.coarse_cache: OrderedDict[tuple, Tensor] = OrderedDict()
+        # the coarse score's embeddings; the contrastive ones (self-paired backbone) per window and query, LRU
+        self.coarse_embeddings = CoarseEmbeddings(self.pipeline, self.settings.coarse_score,
+                                                  self.settings.coarse_pool, self.settings.precision,
+                                                  max(self.settings.cache_windows, 1) + QUERY_CACHE_SIZE)
         if self.settings.coarse and self.settings.coarse_score == "contrastive" and \
                 getattr(self.pipeline.net, "contrastive_head", None) is None:
             raise PredictInputError("search.coarse_score=contrastive: the network has no contrastive head "
@@ -150,6 +152,10 @@ class AreaSearcher:
         key = (query.cache_key, self.settings.precision)
         return self.pipeline.encode([key], query.image[None], self.query_cache)[0]
 
+    def _window_keys(self, raster: AreaRaster, windows: Sequence[SearchWindow]) -> list[tuple]:
+        return [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
+                 self.settings.precision) for w in windows]
+
     def window_features(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
                         ) -> list[dict[str, Tensor]]:
         """Encoder features of the windows (``images`` [N,3,S,S]), from the cache where they were seen."""
@@ -189,98 +195,20 @@ class AreaSearcher:
                             for w in windows])
 
     # ------------------------------------------------------------------ coarse stage
-    def _window_keys(self, raster: AreaRaster, windows: Sequence[SearchWindow]) -> list[tuple]:
-        return [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
-                 self.settings.precision) for w in windows]
-
-    def _tokens(self, features: dict[str, Tensor], side: str) -> Tensor:
-        tokens = features.get("_tokens")
-        if tokens is None or tokens.ndim != 2:
-            raise PredictInputError(f"search.coarse_score={self.settings.coarse_score}: the network's encode() "
-                                    f"gives no {side}_tokens [P², C] patch tokens (contracts §2); got "
-                                    f"{sorted(features)}")
-        return tokens
-
-    def _self_paired(self, features: Sequence[dict[str, Tensor]], prompt_type: str | None = None,
-                     prompt: Tensor | None = None) -> Tensor:
-        """Backbone features [N,P²,2C] of each image paired with itself (``reference_features``; with a
-        prompt, the prompted ``query_features``): the contrastive score's inputs (module ``coarse``)."""
-        from gageo.models.io import net_inputs
-        from gageo.utils.precision import inference_autocast
-
-        net = self.pipeline.net
-        device = self.pipeline.device
-        stacked = {k: v.to(device) for k, v in stack_views(features, list(features)).items()}
-        n = len(features)
-        s = self.image_size
-        dummy = torch.zeros(n, 3, s, s, device=device)  # the backbone reads the cached features, not images
-        kind = prompt_type or "point"
-        given = torch.zeros(2) if prompt is None else prompt
-        inputs = net.cast_inputs(net_inputs(dummy, dummy, kind, given.to(device)[None].expand(n, *given.shape),
-                                            encoder_features=stacked))
-        with torch.inference_mode(), inference_autocast(self.settings.precision, device.type):
-            if prompt is None:  # a window: no prompt tokens
-                sparse = dummy.new_zeros(n, 0, net.backbone.embed_dim, dtype=net.weight_dtype)
-                out = net.backbone(inputs["encoder_features"], sparse,
-                                   torch.zeros(n, 0, 2, dtype=torch.int64, device=device))
-                return out["reference_features"].float()
-            sparse, positions, dense = net.encode_prompt(inputs)
-            return net.backbone(inputs["encoder_features"], sparse, positions, dense)["query_features"].float()
-
     def coarse_query_embedding(self, query: PreparedQuery, features: dict[str, Tensor]) -> Tensor:
         """The query's embedding [D] for the coarse score (module ``gageo.search.coarse``)."""
-        from gageo.search.coarse import prompt_region, region_embedding
-
-        tokens = self._tokens(features, "query")
-        grid = int(round(tokens.shape[0] ** 0.5))
-        region = prompt_region(query.prompt_type, query.prompt, self.image_size, grid)
-        if self.settings.coarse_score == "encoder":
-            return region_embedding(tokens, region)
-        key = ("contrastive-query", query.cache_key, query.prompt_type, query.prompt.numpy().tobytes(),
-               self.settings.precision)
-        if key not in self.coarse_cache:
-            backbone = self._self_paired([features], query.prompt_type, query.prompt)[0]
-            head = self.pipeline.net.contrastive_head
-            with torch.inference_mode():
-                self.coarse_cache[key] = head.encoder_k(region_embedding(backbone, region).to(
-                    next(head.parameters()).dtype)).float()
-        self._trim_coarse_cache()
-        return self.coarse_cache[key]
+        return self.coarse_embeddings.query_embedding(features, query.prompt_type, query.prompt, query.cache_key)
 
     def coarse_window_embeddings(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
                                  ) -> list[Tensor]:
         """Per window its location embeddings [L, D] for the coarse score."""
-        from gageo.search.coarse import grid_embeddings
-
-        features = self.window_features(raster, windows, images)
-        pool = self.settings.coarse_pool
-        if self.settings.coarse_score == "encoder":
-            return [grid_embeddings(self._tokens(f, "reference"), pool) for f in features]
-        keys = [("contrastive-window", pool, *k) for k in self._window_keys(raster, windows)]
-        missing = [i for i, k in enumerate(keys) if k not in self.coarse_cache]
-        if missing:
-            backbone = self._self_paired([features[i] for i in missing])
-            head = self.pipeline.net.contrastive_head
-            dtype = next(head.parameters()).dtype
-            with torch.inference_mode():
-                for row, i in enumerate(missing):
-                    self.coarse_cache[keys[i]] = head.encoder_q(grid_embeddings(backbone[row], pool).to(dtype)).float()
-        out = [self.coarse_cache[k] for k in keys]
-        for k in keys:
-            self.coarse_cache.move_to_end(k)
-        self._trim_coarse_cache()
-        return out
-
-    def _trim_coarse_cache(self) -> None:
-        while len(self.coarse_cache) > max(self.settings.cache_windows, 1) + QUERY_CACHE_SIZE:
-            self.coarse_cache.popitem(last=False)
+        return self.coarse_embeddings.window_embeddings(self.window_features(raster, windows, images),
+                                                        self._window_keys(raster, windows))
 
     def coarse_stage(self, query: PreparedQuery, raster: AreaRaster, ds: Any, chosen: list[SearchWindow],
                      progress: bool = False) -> tuple[list[SearchWindow], dict[int, float]]:
         """(the windows for the full network, grid index -> coarse score): every window of ``chosen`` when
         the coarse stage is off or K covers them all (no score computed), else the K best in grid order."""
-        from gageo.search.coarse import select_top_k, window_scores
-
         k = self.settings.coarse_top_k
         if not k or k >= len(chosen):
             return chosen, {}
