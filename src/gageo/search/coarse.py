@@ -111,7 +111,8 @@ def select_top_k(scores: Sequence[float], k: int) -> list[int]:
 
 
 class CoarseEmbeddings:
-    """The coarse score's embeddings of a query and of windows (module docstring), the contrastive ones cached.
+    """The coarse score's embeddings of a query and of windows (module docstring); the contrastive ones
+    are cached.
 
     ``pipeline``: the searcher's ``InferencePipeline`` (its network, model side S and device, read at every
     call: batch search moves it to the rank's device); ``score``, ``pool``, ``precision``: the search's
@@ -160,7 +161,8 @@ class CoarseEmbeddings:
     def query_embedding(self, features: dict[str, Tensor], prompt_type: str, prompt: Tensor,
                         image_key: tuple) -> Tensor:
         """The query's embedding [D] from its encoder ``features``, over its prompt's region (model pixels);
-        ``image_key``: the query image's cache key (the contrastive embedding is kept per image and prompt)."""
+        ``image_key``: the query image's cache key (the contrastive embedding is kept per image and
+        prompt)."""
         tokens = self._tokens(features, "query")
         grid = int(round(tokens.shape[0] ** 0.5))
         region = prompt_region(prompt_type, prompt, self.pipeline.image_size, grid)

@@ -1,4 +1,4 @@
-"""What one area search is asked: the query photo with its prompt (``PreparedQuery``) and an optional ``Prior``.
+"""What one area search is asked: the query photo and its prompt (``PreparedQuery``), an optional ``Prior``.
 
 ``prepare_query`` checks a query and its one prompt (point, box or mask, in the photo's own pixels) with the
 pair checks of ``gageo.inference.requests``, the query standing in for the reference (an area search has no

@@ -1,4 +1,4 @@
-"""How an area search is configured: ``SearchSettings`` (one field per key of ``conf/search.yaml``) and its checks.
+"""How an area search is configured: ``SearchSettings`` (a field per key of ``conf/search.yaml``), its checks.
 
 Every value is checked when the settings are built, so a bad one is refused with a ``PredictInputError`` that
 names its ``search.<key>``, the value and what was expected, instead of giving an empty or odd result later
@@ -98,6 +98,6 @@ def is_positive(value: Any) -> bool:
 
 
 def check_setting(key: str, value: Any, expected: str, ok: Any) -> None:
-    """Refuse ``value`` of ``search.<key>`` unless ``ok(value)``, naming the key, the value and ``expected``."""
+    """Refuse ``search.<key>=value`` unless ``ok(value)``, naming the key, the value and ``expected``."""
     if not ok(value):
         raise PredictInputError(f"search.{key}={value!r}: expected {expected} (conf/search.yaml)")
