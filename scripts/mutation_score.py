@@ -48,6 +48,8 @@ TARGETS: dict[str, tuple[str, tuple[str, ...] | None, tuple[str, ...]]] = {
                     "GAGeoLitModule.on_validation_epoch_end", "GAGeoLitModule.test_step",
                     "GAGeoLitModule._test_step", "GAGeoLitModule.on_test_epoch_end"),
                    ("tests/test_step_oracles.py",)),
+    # the metric keys, loader placeholders, prompts and result rows those steps use (moved out of lit_module)
+    "eval_layout": ("gageo/engine/eval_layout.py", None, ("tests/test_step_oracles.py",)),
     "prediction": ("gageo/inference/prediction.py", ("encode_rle", "heading_from_rotation"),
                    ("tests/test_predictor_postprocess.py",)),
     "pipeline": ("gageo/inference/pipeline.py", ("FeatureCache.features",), ("tests/test_predictor_postprocess.py",)),

@@ -5,7 +5,8 @@ the paper's loop: AdamW with the warm-up + cosine schedule (``engine.schedule``)
 per micro-batch drawn from (seed, step) so every DDP rank uses the same one (the official seeded
 ``random`` draw), the MoCo masks only when the contrastive term is on, the non-finite guard
 (``engine.nonfinite``), per-step RNG seeding (a resumed run draws the same numbers), validation per setup
-with one prompt type, and tests on each evaluation loader and prompt type beside the mean-box baseline.
+with one prompt type, and tests on each evaluation loader and prompt type beside the mean-box baseline
+(metric names and result rows: ``engine.eval_layout``).
 
 Validation follows the official ``train.py``: the forward runs under the trainer's precision, returns the
 deep-supervision outputs and gets the contrastive masks, so ``val/loss`` is the full criterion, and the MoCo
@@ -28,13 +29,24 @@ from gageo.data.loaders import EvalLoader
 from gageo.data.prompts import draw_prompt_type
 from gageo.engine.baseline import mean_box_outputs, mean_target_box
 from gageo.engine.distributed import updated_on_any_rank
+from gageo.engine.eval_layout import (
+    STAGES,
+    check_val_prompt,
+    loader_at,
+    metric_key,
+    supported_prompts,
+    test_entries,
+    test_log_entries,
+    test_row,
+    val_log_entries,
+    validation_tag,
+)
 from gageo.engine.loading import load_model
 from gageo.engine.moco_state import MOCO_PER_RANK_KEY, gather_rank_queues, restore_rank_queue
 from gageo.engine.moco_validation import ValidationMoCoSchedule
 from gageo.engine.nonfinite import NonFiniteGuard, drop_nonfinite_gradients, non_finite_inputs
 from gageo.engine.presence import PresenceDiagnostics
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
-from gageo.engine.validation import ConfigError
 from gageo.models.io import PROMPT_TYPES, NetInputs, batch_net_inputs
 from gageo.utils.logging import get_logger
 
@@ -43,9 +55,6 @@ log = get_logger(__name__)
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
 # criterion metric entries worth logging during training (no gradient; official names)
 TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
-MODEL_ROW = "GAGeo"
-BASELINE_ROW = "mean-box"
-STAGES: tuple[str, ...] = ("val", "test")
 
 
 class GAGeoLitModule(pl.LightningModule):
@@ -145,20 +154,13 @@ class GAGeoLitModule(pl.LightningModule):
                 self.eval_loaders["test"] = list(dm.eval_loaders("test"))
                 self.mean_box = self._mean_box(dm)
         for loader in self.eval_loaders["val"]:
-            if self.val_prompt not in loader.prompt_types:
-                raise ConfigError(f"model.val_prompt={self.val_prompt!r}: validation loader {loader.name!r} only "
-                                  f"provides {list(loader.prompt_types)} prompts")
-            key = self._key(loader.name)
+            check_val_prompt(self.val_prompt, loader)
+            key = metric_key(loader.name)
             if key not in self.val_metrics:
                 self.val_metrics[key] = self.metrics_factory()
         if stage == "test":
             for loader in self.eval_loaders["test"]:
-                for prompt in self.prompts_for(loader):
-                    key = self._key(loader.name, prompt)
-                    if key not in self.test_metrics:
-                        self.test_metrics[key] = self.metrics_factory()
-                if self.mean_box is not None:
-                    key = self._key(loader.name, "baseline")
+                for _, _, key in test_entries(loader, self.prompts_for(loader), self.mean_box is not None):
                     if key not in self.test_metrics:
                         self.test_metrics[key] = self.metrics_factory()
         if self.compile_net and stage == "fit":
@@ -176,15 +178,11 @@ class GAGeoLitModule(pl.LightningModule):
     def eval_loader(self, stage: str, dataloader_idx: int) -> EvalLoader:
         """The evaluation loader ``dataloader_idx`` of ``stage`` (``"val"`` | ``"test"``); a loader the
         datamodule did not announce gets a placeholder name (``val3``) and every prompt type."""
-        loaders = self.eval_loaders[stage]
-        if dataloader_idx < len(loaders):
-            return loaders[dataloader_idx]
-        name = f"{stage}{dataloader_idx}"
-        return EvalLoader(name=name, split=stage, setup=name, prompt_types=PROMPT_TYPES)
+        return loader_at(self.eval_loaders[stage], stage, dataloader_idx)
 
     def prompts_for(self, loader: EvalLoader) -> tuple[str, ...]:
         """Test prompt types that the loader's batches support (triplets: point only)."""
-        return tuple(p for p in self.test_prompts if p in loader.prompt_types)
+        return supported_prompts(self.test_prompts, loader)
 
     def eval_prompts(self, stage: str, loader: EvalLoader) -> tuple[str, ...]:
         """Prompt types evaluated on ``loader`` in ``stage``: the validation prompt, or the test prompts."""
@@ -193,13 +191,7 @@ class GAGeoLitModule(pl.LightningModule):
     def val_tag(self, loader: EvalLoader) -> str:
         """The prefix of a validation loader's logged metrics: ``val/<tag>/acc50`` with ``tag`` its setup
         (``d2s``) when there is one validation split (official), its name (``seen/d2s``) with several."""
-        several = len({x.split for x in self.eval_loaders["val"]}) > 1
-        return loader.name if several else loader.setup
-
-    @staticmethod
-    def _key(*parts: str) -> str:
-        # ModuleDict keys cannot contain "."; "/" is fine but keep keys simple
-        return "__".join(p.replace("/", "_") for p in parts)
+        return validation_tag(loader, self.eval_loaders["val"])
 
     # ------------------------------------------------------------------ forward helpers
     def net_inputs(self, batch: Mapping[str, Any], prompt_type: str, with_contrastive: bool = False,
@@ -349,7 +341,7 @@ class GAGeoLitModule(pl.LightningModule):
         bs = batch["query_image"].shape[0]
         loss = losses["loss"].detach()
         self._val_losses.append(torch.stack([loss.float() * bs, torch.tensor(float(bs), device=loss.device)]))
-        key = self._key(loader.name)
+        key = metric_key(loader.name)
         if key not in self.val_metrics:  # a loader the datamodule did not announce in eval_loaders
             self.val_metrics[key] = self.metrics_factory().to(self.device)
             if loader not in self.eval_loaders["val"]:
@@ -363,18 +355,14 @@ class GAGeoLitModule(pl.LightningModule):
         total, count = self.trainer.strategy.reduce(local, reduce_op="sum")
         if count > 0:
             self.log("val/loss", total / count, prog_bar=True, sync_dist=True)
-        loaders = [x for x in self.eval_loaders["val"] if self._key(x.name) in self.val_metrics]
-        updated = self._updated_on_any_rank([self.val_metrics[self._key(x.name)] for x in loaders])
+        loaders = [x for x in self.eval_loaders["val"] if metric_key(x.name) in self.val_metrics]
+        updated = self._updated_on_any_rank([self.val_metrics[metric_key(x.name)] for x in loaders])
         for loader, has_updates in zip(loaders, updated):
-            metric = self.val_metrics[self._key(loader.name)]
+            metric = self.val_metrics[metric_key(loader.name)]
             if not has_updates:
                 continue
-            values = metric.compute()
-            tag = self.val_tag(loader)
-            for mname, value in values.items():
-                if "/" in mname:  # per-group entries stay in test tables
-                    continue
-                self.log(f"val/{tag}/{mname}", float(value), prog_bar=(mname == "acc50"), sync_dist=True)
+            for name, value in val_log_entries(self.val_tag(loader), metric.compute()).items():
+                self.log(name, value, prog_bar=name.endswith("/acc50"), sync_dist=True)
             metric.reset()
 
     # ------------------------------------------------------------------ test
@@ -409,29 +397,22 @@ class GAGeoLitModule(pl.LightningModule):
                 log.info(f"test forward: autocast={torch.is_autocast_enabled(self.device.type)}, "
                          f"weights {'/'.join(weights)}, boxes {str(outputs['pred_boxes'].dtype).removeprefix('torch.')} "
                          f"(test_precision={self.test_precision})")
-            self.test_metrics[self._key(loader.name, prompt)].update(outputs, batch)
+            self.test_metrics[metric_key(loader.name, prompt)].update(outputs, batch)
         if self.mean_box is not None:
             size = int(batch["reference_image"].shape[-1])
-            self.test_metrics[self._key(loader.name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
+            self.test_metrics[metric_key(loader.name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
 
     def on_test_epoch_end(self) -> None:
         rows: list[dict[str, Any]] = []
         for loader in self.eval_loaders["test"]:
-            split, setup = loader.split, loader.setup
-            entries = [(MODEL_ROW, p, self._key(loader.name, p)) for p in self.prompts_for(loader)]
-            if self.mean_box is not None:
-                entries.append((BASELINE_ROW, "-", self._key(loader.name, "baseline")))
+            entries = test_entries(loader, self.prompts_for(loader), self.mean_box is not None)
             updated = self._updated_on_any_rank([self.test_metrics[key] for _, _, key in entries])
             for (model_name, prompt, key), has_updates in zip(entries, updated):
-                metric = self.test_metrics[key]
                 if not has_updates:
                     continue
-                values = {k: float(v) for k, v in metric.compute().items()}
-                rows.append({"model": model_name, "split": split, "setup": setup, "prompt": prompt, "metrics": values})
-                tag = "baseline" if model_name == BASELINE_ROW else prompt
-                for mname, value in values.items():
-                    if "/" not in mname:
-                        self.log(f"test/{split}/{setup}/{tag}/{mname}", value, sync_dist=True)
+                rows.append(test_row(model_name, loader, prompt, self.test_metrics[key].compute()))
+                for name, value in test_log_entries(rows[-1]).items():
+                    self.log(name, value, sync_dist=True)
         self.test_rows = rows
 
     def _updated_on_any_rank(self, metrics: Sequence[Any]) -> list[bool]:
