@@ -1,5 +1,5 @@
 """The engine: Lightning wiring of the pure parts. ``lit_module`` (``GAGeoLitModule``; its plain bookkeeping
-in ``eval_layout``), ``run`` (the ``train`` / ``evaluate`` jobs behind
+in ``train_step``, ``presence`` and ``eval_layout``), ``run`` (the ``train`` / ``evaluate`` jobs behind
 ``src/train.py`` / ``src/eval.py``, ``load_model``), ``validation``
 (start-up config checks), ``resumable`` (exact mid-epoch resume of the data stream), ``checkpoint_io``
 (atomic checkpoint writes), ``strategies`` (a CPU DeepSpeed strategy for rehearsing the official

@@ -3,10 +3,10 @@
 It receives a built network, criterion and metrics factory (nothing is built from config here) and owns
 the paper's loop: AdamW with the warm-up + cosine schedule (``engine.schedule``), one training prompt type
 per micro-batch drawn from (seed, step) so every DDP rank uses the same one (the official seeded
-``random`` draw), the MoCo masks only when the contrastive term is on, the non-finite guard
-(``engine.nonfinite``), per-step RNG seeding (a resumed run draws the same numbers), validation per setup
-with one prompt type, and tests on each evaluation loader and prompt type beside the mean-box baseline
-(metric names and result rows: ``engine.eval_layout``).
+``random`` draw), per-step RNG seeding (a resumed run draws the same numbers) and the step's logged terms
+(``engine.train_step``), the MoCo masks only when the contrastive term is on, the non-finite guard
+(``engine.nonfinite``), validation per setup with one prompt type, and tests on each evaluation loader and
+prompt type beside the mean-box baseline (metric names and result rows: ``engine.eval_layout``).
 
 Validation follows the official ``train.py``: the forward runs under the trainer's precision, returns the
 deep-supervision outputs and gets the contrastive masks, so ``val/loss`` is the full criterion, and the MoCo
@@ -16,17 +16,14 @@ head updates on validation batches, one EMA step per official validation batch (
 """
 from __future__ import annotations
 
-import random
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from torch import Tensor, nn
 
 from gageo.data.loaders import EvalLoader
-from gageo.data.prompts import draw_prompt_type
 from gageo.engine.baseline import mean_box_outputs, mean_target_box
 from gageo.engine.distributed import updated_on_any_rank
 from gageo.engine.eval_layout import (
@@ -45,16 +42,20 @@ from gageo.engine.loading import load_model
 from gageo.engine.moco_state import MOCO_PER_RANK_KEY, gather_rank_queues, restore_rank_queue
 from gageo.engine.moco_validation import ValidationMoCoSchedule
 from gageo.engine.nonfinite import NonFiniteGuard, drop_nonfinite_gradients, non_finite_inputs
-from gageo.engine.presence import PresenceDiagnostics
+from gageo.engine.presence import (
+    PresenceDiagnostics,
+    presence_epoch_entries,
+    presence_epoch_line,
+    presence_on,
+)
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
+from gageo.engine.train_step import draw_step_prompt_type, seed_step, step_log_entries
 from gageo.models.io import PROMPT_TYPES, NetInputs, batch_net_inputs
 from gageo.utils.logging import get_logger
 
 log = get_logger(__name__)
 
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
-# criterion metric entries worth logging during training (no gradient; official names)
-TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
 
 
 class GAGeoLitModule(pl.LightningModule):
@@ -216,19 +217,13 @@ class GAGeoLitModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ training
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
-        # Seed every step from (seed, rank, global step, micro-batch): a run resumed from any checkpoint
-        # draws the same random numbers (dropout) as an uninterrupted one, without RNG bookkeeping.
-        step_seed = (self.seed * 1_000_003 + self.global_rank * 7919 + self.global_step * 104_729
-                     + batch_idx) % (2**63 - 1)
-        torch.manual_seed(step_seed)
-        random.seed(step_seed)
-        np.random.seed(step_seed % (2**32))
+        # a resumed run draws the same random numbers (dropout) as an uninterrupted one (engine.train_step)
+        seed_step(self.seed, self.global_rank, self.global_step, batch_idx)
 
     def step_prompt_type(self, batch_idx: int) -> str:
-        """The training prompt type of this micro-batch: a uniform draw from (seed, optimizer step,
-        micro-batch within the accumulation), the same on every rank and on a resumed run."""
+        """The training prompt type of this micro-batch (``gageo.engine.train_step.draw_step_prompt_type``)."""
         accumulation = int(getattr(self._trainer, "accumulate_grad_batches", 1) or 1) if self._trainer else 1
-        return draw_prompt_type(self.seed, [f"step/{self.global_step}/{batch_idx % accumulation}"])
+        return draw_step_prompt_type(self.seed, self.global_step, batch_idx, accumulation)
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
         # a fixed type (prompt=point|box|mask) or a per-batch draw (data.prompt_draw=batch) comes with the
@@ -253,16 +248,11 @@ class GAGeoLitModule(pl.LightningModule):
             return sum((p.sum() * 0.0 for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
         else:
             self._step_loss_finite = True
-            logged = {f"train/{k}": v.detach() for k, v in losses.items()
-                      if isinstance(v, Tensor) and v.numel() == 1 and k.startswith(("loss_", "inter_"))}
-            self.log_dict(logged, on_step=False, on_epoch=True, batch_size=bs, prog_bar=False)
-            # the metric entries are means over the samples that show their target (target-free ones have
-            # no box to score), so they are weighted by that count
-            positives = bs if batch.get("has_target") is None else int(torch.as_tensor(batch["has_target"]).sum())
-            entries = {f"train/{k}": v.detach() for k, v in losses.items()
-                       if isinstance(v, Tensor) and v.numel() == 1 and k in TRAIN_METRIC_ENTRIES}
-            if entries:
-                self.log_dict(entries, on_step=False, on_epoch=True, batch_size=max(positives, 1), prog_bar=False)
+            # the loss terms over the batch; the metric entries over the samples that show their target
+            # (target-free ones have no box to score)
+            for entries, size in step_log_entries(losses, batch, bs):
+                if entries:
+                    self.log_dict(entries, on_step=False, on_epoch=True, batch_size=size, prog_bar=False)
             self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, prog_bar=True)
             if self._presence_on(batch):
                 self.presence.update(outputs["class_logits"], batch["has_target"])
@@ -271,12 +261,8 @@ class GAGeoLitModule(pl.LightningModule):
     def _presence_on(self, batch: Mapping[str, Any]) -> bool:
         """Whether this run trains with target-free tiles: the data module's ``presence`` is on, or (no
         data module) the batch holds a target-free sample."""
-        if batch.get("has_target") is None:
-            return False
         settings = getattr(getattr(self._trainer, "datamodule", None), "presence", None) if self._trainer else None
-        if settings is not None:
-            return bool(settings.on)
-        return not bool(torch.as_tensor(batch["has_target"]).all())
+        return presence_on(batch.get("has_target"), settings)
 
     def on_train_epoch_start(self) -> None:
         self.presence.reset()
@@ -285,12 +271,9 @@ class GAGeoLitModule(pl.LightningModule):
         summary = self.presence.summary()
         if not summary:
             return
-        for key, value in summary.items():
-            if key != "samples":
-                self.log(f"train/{key}", value, on_step=False, on_epoch=True)
-        log.info("epoch %d: %d target-free of %d training samples (this rank); %s", self.current_epoch,
-                 int(summary["target_free_tiles"]), int(summary["samples"]),
-                 ", ".join(f"{k} {v:.4f}" for k, v in summary.items() if k not in ("target_free_tiles", "samples")))
+        for name, value in presence_epoch_entries(summary).items():
+            self.log(name, value, on_step=False, on_epoch=True)
+        log.info(presence_epoch_line(self.current_epoch, summary))
 
     def _record_nonfinite(self, what: str, value: float) -> None:
         self.nonfinite.record(what, value, self.global_step, self._last_batch_ids)

@@ -5,15 +5,21 @@ best object query's class logit: what ``gageo.search`` ranks windows by) with it
 gives the epoch's count of target-free samples, the mean objectness of positives and of negatives, and the
 AUROC of objectness as a presence score (``torchmetrics``; undefined, hence absent, when the epoch had only
 one kind). Values are per process (under DDP, rank 0's share is what is logged). Used by
-``GAGeoLitModule`` only when the data module's ``presence`` is on or a batch holds a target-free sample.
+``GAGeoLitModule`` only when the data module's ``presence`` is on or a batch holds a target-free sample
+(``presence_on``); the epoch logs the summary (``presence_epoch_entries``) and one line
+(``presence_epoch_line``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 from torch import Tensor
 
-__all__ = ["PresenceDiagnostics", "best_query_objectness"]
+__all__ = ["PresenceDiagnostics", "best_query_objectness", "presence_epoch_entries", "presence_epoch_line",
+           "presence_on"]
 
 
 def best_query_objectness(class_logits: Tensor) -> Tensor:
@@ -58,3 +64,27 @@ class PresenceDiagnostics:
 
             out["presence_auroc"] = float(binary_auroc(scores, labels.long()))
         return out
+
+
+def presence_on(has_target: Any, presence: Any) -> bool:
+    """Whether a training batch counts for the presence diagnostics: it has ``has_target`` flags and the
+    data module's ``presence`` settings are on, or (no data module: ``presence`` None) it holds a
+    target-free sample."""
+    if has_target is None:
+        return False
+    if presence is not None:
+        return bool(presence.on)
+    return not bool(torch.as_tensor(has_target).all())
+
+
+def presence_epoch_entries(summary: Mapping[str, float]) -> dict[str, float]:
+    """``train/<key>`` of an epoch's ``PresenceDiagnostics.summary()`` (the sample count is only in the
+    line)."""
+    return {f"train/{key}": value for key, value in summary.items() if key != "samples"}
+
+
+def presence_epoch_line(epoch: int, summary: Mapping[str, float]) -> str:
+    """The log line of an epoch's presence summary (counts of this rank)."""
+    means = ", ".join(f"{k} {v:.4f}" for k, v in summary.items() if k not in ("target_free_tiles", "samples"))
+    return (f"epoch {epoch}: {int(summary['target_free_tiles'])} target-free of {int(summary['samples'])} "
+            f"training samples (this rank); {means}")
