@@ -3,9 +3,10 @@
 It receives a built network, criterion and metrics factory (nothing is built from config here) and owns
 the paper's loop: AdamW with the warm-up + cosine schedule (``engine.schedule``), one training prompt type
 per micro-batch drawn from (seed, step) so every DDP rank uses the same one (the official seeded
-``random`` draw), the MoCo masks only when the contrastive term is on, the non-finite guard
-(``engine.nonfinite``), per-step RNG seeding (a resumed run draws the same numbers), validation per setup
-with one prompt type, and tests on each evaluation loader and prompt type beside the mean-box baseline.
+``random`` draw), per-step RNG seeding (a resumed run draws the same numbers) and the step's logged terms
+(``engine.train_step``), the MoCo masks only when the contrastive term is on, the non-finite guard
+(``engine.nonfinite``), validation per setup with one prompt type, and tests on each evaluation loader and
+prompt type beside the mean-box baseline (metric names and result rows: ``engine.eval_layout``).
 
 Validation follows the official ``train.py``: the forward runs under the trainer's precision, returns the
 deep-supervision outputs and gets the contrastive masks, so ``val/loss`` is the full criterion, and the MoCo
@@ -15,37 +16,46 @@ head updates on validation batches, one EMA step per official validation batch (
 """
 from __future__ import annotations
 
-import random
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from torch import Tensor, nn
 
 from gageo.data.loaders import EvalLoader
-from gageo.data.prompts import draw_prompt_type
 from gageo.engine.baseline import mean_box_outputs, mean_target_box
 from gageo.engine.distributed import updated_on_any_rank
+from gageo.engine.eval_layout import (
+    STAGES,
+    check_val_prompt,
+    loader_at,
+    metric_key,
+    supported_prompts,
+    test_entries,
+    test_log_entries,
+    test_row,
+    val_log_entries,
+    validation_tag,
+)
 from gageo.engine.loading import load_model
 from gageo.engine.moco_state import MOCO_PER_RANK_KEY, gather_rank_queues, restore_rank_queue
 from gageo.engine.moco_validation import ValidationMoCoSchedule
 from gageo.engine.nonfinite import NonFiniteGuard, drop_nonfinite_gradients, non_finite_inputs
-from gageo.engine.presence import PresenceDiagnostics
+from gageo.engine.presence import (
+    PresenceDiagnostics,
+    presence_epoch_entries,
+    presence_epoch_line,
+    presence_on,
+)
 from gageo.engine.schedule import WarmupCosine, build_adamw, schedule_steps
-from gageo.engine.validation import ConfigError
+from gageo.engine.train_step import draw_step_prompt_type, seed_step, step_log_entries
 from gageo.models.io import PROMPT_TYPES, NetInputs, batch_net_inputs
 from gageo.utils.logging import get_logger
 
 log = get_logger(__name__)
 
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
-# criterion metric entries worth logging during training (no gradient; official names)
-TRAIN_METRIC_ENTRIES = ("bbox_iou", "mask_iou", "pos_error", "rotation_error_deg")
-MODEL_ROW = "GAGeo"
-BASELINE_ROW = "mean-box"
-STAGES: tuple[str, ...] = ("val", "test")
 
 
 class GAGeoLitModule(pl.LightningModule):
@@ -145,20 +155,13 @@ class GAGeoLitModule(pl.LightningModule):
                 self.eval_loaders["test"] = list(dm.eval_loaders("test"))
                 self.mean_box = self._mean_box(dm)
         for loader in self.eval_loaders["val"]:
-            if self.val_prompt not in loader.prompt_types:
-                raise ConfigError(f"model.val_prompt={self.val_prompt!r}: validation loader {loader.name!r} only "
-                                  f"provides {list(loader.prompt_types)} prompts")
-            key = self._key(loader.name)
+            check_val_prompt(self.val_prompt, loader)
+            key = metric_key(loader.name)
             if key not in self.val_metrics:
                 self.val_metrics[key] = self.metrics_factory()
         if stage == "test":
             for loader in self.eval_loaders["test"]:
-                for prompt in self.prompts_for(loader):
-                    key = self._key(loader.name, prompt)
-                    if key not in self.test_metrics:
-                        self.test_metrics[key] = self.metrics_factory()
-                if self.mean_box is not None:
-                    key = self._key(loader.name, "baseline")
+                for _, _, key in test_entries(loader, self.prompts_for(loader), self.mean_box is not None):
                     if key not in self.test_metrics:
                         self.test_metrics[key] = self.metrics_factory()
         if self.compile_net and stage == "fit":
@@ -176,15 +179,11 @@ class GAGeoLitModule(pl.LightningModule):
     def eval_loader(self, stage: str, dataloader_idx: int) -> EvalLoader:
         """The evaluation loader ``dataloader_idx`` of ``stage`` (``"val"`` | ``"test"``); a loader the
         datamodule did not announce gets a placeholder name (``val3``) and every prompt type."""
-        loaders = self.eval_loaders[stage]
-        if dataloader_idx < len(loaders):
-            return loaders[dataloader_idx]
-        name = f"{stage}{dataloader_idx}"
-        return EvalLoader(name=name, split=stage, setup=name, prompt_types=PROMPT_TYPES)
+        return loader_at(self.eval_loaders[stage], stage, dataloader_idx)
 
     def prompts_for(self, loader: EvalLoader) -> tuple[str, ...]:
         """Test prompt types that the loader's batches support (triplets: point only)."""
-        return tuple(p for p in self.test_prompts if p in loader.prompt_types)
+        return supported_prompts(self.test_prompts, loader)
 
     def eval_prompts(self, stage: str, loader: EvalLoader) -> tuple[str, ...]:
         """Prompt types evaluated on ``loader`` in ``stage``: the validation prompt, or the test prompts."""
@@ -193,13 +192,7 @@ class GAGeoLitModule(pl.LightningModule):
     def val_tag(self, loader: EvalLoader) -> str:
         """The prefix of a validation loader's logged metrics: ``val/<tag>/acc50`` with ``tag`` its setup
         (``d2s``) when there is one validation split (official), its name (``seen/d2s``) with several."""
-        several = len({x.split for x in self.eval_loaders["val"]}) > 1
-        return loader.name if several else loader.setup
-
-    @staticmethod
-    def _key(*parts: str) -> str:
-        # ModuleDict keys cannot contain "."; "/" is fine but keep keys simple
-        return "__".join(p.replace("/", "_") for p in parts)
+        return validation_tag(loader, self.eval_loaders["val"])
 
     # ------------------------------------------------------------------ forward helpers
     def net_inputs(self, batch: Mapping[str, Any], prompt_type: str, with_contrastive: bool = False,
@@ -224,19 +217,13 @@ class GAGeoLitModule(pl.LightningModule):
 
     # ------------------------------------------------------------------ training
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
-        # Seed every step from (seed, rank, global step, micro-batch): a run resumed from any checkpoint
-        # draws the same random numbers (dropout) as an uninterrupted one, without RNG bookkeeping.
-        step_seed = (self.seed * 1_000_003 + self.global_rank * 7919 + self.global_step * 104_729
-                     + batch_idx) % (2**63 - 1)
-        torch.manual_seed(step_seed)
-        random.seed(step_seed)
-        np.random.seed(step_seed % (2**32))
+        # a resumed run draws the same random numbers (dropout) as an uninterrupted one (engine.train_step)
+        seed_step(self.seed, self.global_rank, self.global_step, batch_idx)
 
     def step_prompt_type(self, batch_idx: int) -> str:
-        """The training prompt type of this micro-batch: a uniform draw from (seed, optimizer step,
-        micro-batch within the accumulation), the same on every rank and on a resumed run."""
+        """The training prompt type of this micro-batch (``gageo.engine.train_step.draw_step_prompt_type``)."""
         accumulation = int(getattr(self._trainer, "accumulate_grad_batches", 1) or 1) if self._trainer else 1
-        return draw_prompt_type(self.seed, [f"step/{self.global_step}/{batch_idx % accumulation}"])
+        return draw_step_prompt_type(self.seed, self.global_step, batch_idx, accumulation)
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> Tensor:
         # a fixed type (prompt=point|box|mask) or a per-batch draw (data.prompt_draw=batch) comes with the
@@ -261,16 +248,11 @@ class GAGeoLitModule(pl.LightningModule):
             return sum((p.sum() * 0.0 for p in self.parameters() if p.requires_grad), torch.zeros((), device=self.device))
         else:
             self._step_loss_finite = True
-            logged = {f"train/{k}": v.detach() for k, v in losses.items()
-                      if isinstance(v, Tensor) and v.numel() == 1 and k.startswith(("loss_", "inter_"))}
-            self.log_dict(logged, on_step=False, on_epoch=True, batch_size=bs, prog_bar=False)
-            # the metric entries are means over the samples that show their target (target-free ones have
-            # no box to score), so they are weighted by that count
-            positives = bs if batch.get("has_target") is None else int(torch.as_tensor(batch["has_target"]).sum())
-            entries = {f"train/{k}": v.detach() for k, v in losses.items()
-                       if isinstance(v, Tensor) and v.numel() == 1 and k in TRAIN_METRIC_ENTRIES}
-            if entries:
-                self.log_dict(entries, on_step=False, on_epoch=True, batch_size=max(positives, 1), prog_bar=False)
+            # the loss terms over the batch; the metric entries over the samples that show their target
+            # (target-free ones have no box to score)
+            for entries, size in step_log_entries(losses, batch, bs):
+                if entries:
+                    self.log_dict(entries, on_step=False, on_epoch=True, batch_size=size, prog_bar=False)
             self.log("train/loss", loss.detach(), on_step=True, on_epoch=True, batch_size=bs, prog_bar=True)
             if self._presence_on(batch):
                 self.presence.update(outputs["class_logits"], batch["has_target"])
@@ -279,12 +261,8 @@ class GAGeoLitModule(pl.LightningModule):
     def _presence_on(self, batch: Mapping[str, Any]) -> bool:
         """Whether this run trains with target-free tiles: the data module's ``presence`` is on, or (no
         data module) the batch holds a target-free sample."""
-        if batch.get("has_target") is None:
-            return False
         settings = getattr(getattr(self._trainer, "datamodule", None), "presence", None) if self._trainer else None
-        if settings is not None:
-            return bool(settings.on)
-        return not bool(torch.as_tensor(batch["has_target"]).all())
+        return presence_on(batch.get("has_target"), settings)
 
     def on_train_epoch_start(self) -> None:
         self.presence.reset()
@@ -293,12 +271,9 @@ class GAGeoLitModule(pl.LightningModule):
         summary = self.presence.summary()
         if not summary:
             return
-        for key, value in summary.items():
-            if key != "samples":
-                self.log(f"train/{key}", value, on_step=False, on_epoch=True)
-        log.info("epoch %d: %d target-free of %d training samples (this rank); %s", self.current_epoch,
-                 int(summary["target_free_tiles"]), int(summary["samples"]),
-                 ", ".join(f"{k} {v:.4f}" for k, v in summary.items() if k not in ("target_free_tiles", "samples")))
+        for name, value in presence_epoch_entries(summary).items():
+            self.log(name, value, on_step=False, on_epoch=True)
+        log.info(presence_epoch_line(self.current_epoch, summary))
 
     def _record_nonfinite(self, what: str, value: float) -> None:
         self.nonfinite.record(what, value, self.global_step, self._last_batch_ids)
@@ -349,7 +324,7 @@ class GAGeoLitModule(pl.LightningModule):
         bs = batch["query_image"].shape[0]
         loss = losses["loss"].detach()
         self._val_losses.append(torch.stack([loss.float() * bs, torch.tensor(float(bs), device=loss.device)]))
-        key = self._key(loader.name)
+        key = metric_key(loader.name)
         if key not in self.val_metrics:  # a loader the datamodule did not announce in eval_loaders
             self.val_metrics[key] = self.metrics_factory().to(self.device)
             if loader not in self.eval_loaders["val"]:
@@ -363,18 +338,14 @@ class GAGeoLitModule(pl.LightningModule):
         total, count = self.trainer.strategy.reduce(local, reduce_op="sum")
         if count > 0:
             self.log("val/loss", total / count, prog_bar=True, sync_dist=True)
-        loaders = [x for x in self.eval_loaders["val"] if self._key(x.name) in self.val_metrics]
-        updated = self._updated_on_any_rank([self.val_metrics[self._key(x.name)] for x in loaders])
+        loaders = [x for x in self.eval_loaders["val"] if metric_key(x.name) in self.val_metrics]
+        updated = self._updated_on_any_rank([self.val_metrics[metric_key(x.name)] for x in loaders])
         for loader, has_updates in zip(loaders, updated):
-            metric = self.val_metrics[self._key(loader.name)]
+            metric = self.val_metrics[metric_key(loader.name)]
             if not has_updates:
                 continue
-            values = metric.compute()
-            tag = self.val_tag(loader)
-            for mname, value in values.items():
-                if "/" in mname:  # per-group entries stay in test tables
-                    continue
-                self.log(f"val/{tag}/{mname}", float(value), prog_bar=(mname == "acc50"), sync_dist=True)
+            for name, value in val_log_entries(self.val_tag(loader), metric.compute()).items():
+                self.log(name, value, prog_bar=name.endswith("/acc50"), sync_dist=True)
             metric.reset()
 
     # ------------------------------------------------------------------ test
@@ -409,29 +380,22 @@ class GAGeoLitModule(pl.LightningModule):
                 log.info(f"test forward: autocast={torch.is_autocast_enabled(self.device.type)}, "
                          f"weights {'/'.join(weights)}, boxes {str(outputs['pred_boxes'].dtype).removeprefix('torch.')} "
                          f"(test_precision={self.test_precision})")
-            self.test_metrics[self._key(loader.name, prompt)].update(outputs, batch)
+            self.test_metrics[metric_key(loader.name, prompt)].update(outputs, batch)
         if self.mean_box is not None:
             size = int(batch["reference_image"].shape[-1])
-            self.test_metrics[self._key(loader.name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
+            self.test_metrics[metric_key(loader.name, "baseline")].update(mean_box_outputs(self.mean_box, batch, size), batch)
 
     def on_test_epoch_end(self) -> None:
         rows: list[dict[str, Any]] = []
         for loader in self.eval_loaders["test"]:
-            split, setup = loader.split, loader.setup
-            entries = [(MODEL_ROW, p, self._key(loader.name, p)) for p in self.prompts_for(loader)]
-            if self.mean_box is not None:
-                entries.append((BASELINE_ROW, "-", self._key(loader.name, "baseline")))
+            entries = test_entries(loader, self.prompts_for(loader), self.mean_box is not None)
             updated = self._updated_on_any_rank([self.test_metrics[key] for _, _, key in entries])
             for (model_name, prompt, key), has_updates in zip(entries, updated):
-                metric = self.test_metrics[key]
                 if not has_updates:
                     continue
-                values = {k: float(v) for k, v in metric.compute().items()}
-                rows.append({"model": model_name, "split": split, "setup": setup, "prompt": prompt, "metrics": values})
-                tag = "baseline" if model_name == BASELINE_ROW else prompt
-                for mname, value in values.items():
-                    if "/" not in mname:
-                        self.log(f"test/{split}/{setup}/{tag}/{mname}", value, sync_dist=True)
+                rows.append(test_row(model_name, loader, prompt, self.test_metrics[key].compute()))
+                for name, value in test_log_entries(rows[-1]).items():
+                    self.log(name, value, sync_dist=True)
         self.test_rows = rows
 
     def _updated_on_any_rank(self, metrics: Sequence[Any]) -> list[bool]:

@@ -4,7 +4,7 @@
 GAGeo ``nn.Module`` or any checkpoint ``Predictor.from_checkpoint`` reads, so loading is the predictor's) and
 runs it through the inference pipeline (``gageo.inference.pipeline``) with each raster window as the
 reference. ``search(query, area, point=...)`` prepares the query and its prompt as the pipeline prepares a
-pair's (prompts in original query pixels, scaled to the model side S), lays the window grid over the raster
+pair's (prompts in original query pixels, scaled to the model side S; ``gageo.search.query``), lays the window grid over the raster
 (``gageo.search.grid``), keeps the windows that meet the optional prior disc, reads each window resampled to
 S x S (never the whole raster), optionally keeps only the ``coarse_top_k`` windows a cheap retrieval score
 ranks best (the coarse stage, ``gageo.search.coarse``), and runs the network on (query, window) batches of
@@ -12,7 +12,8 @@ the rest. Per window the pipeline's answer (its best object query, the rule of t
 (``gageo.search.geometry``): its score ranks the window, its box, mask, camera position and rotation become
 map geometry. Overlapping windows' duplicates are merged by footprint IoU and the top-k candidates returned
 in a ``SearchResult``, less those under ``min_score`` ("not found" when none is left; the best score is
-kept either way), with the windows and wall seconds of each stage.
+kept either way), with the windows and wall seconds of each stage (``gageo.search.result``). The settings
+and their checks are ``gageo.search.settings``.
 
 Encoder work is done once: the query's features once per query, each window's once per (raster file,
 window, resampling, precision), both kept in the pipeline's LRU caches across queries (the predictor's cache
@@ -27,13 +28,9 @@ default.
 
 from __future__ import annotations
 
-import math
 import os
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -41,15 +38,9 @@ from torch import Tensor, nn
 
 from gageo.data.transforms import image_to_tensor
 from gageo.inference.errors import PredictInputError
-from gageo.inference.pipeline import (
-    FeatureCache,
-    InferencePipeline,
-    prepare_image,
-    prepare_prompt,
-    stack_views,
-)
-from gageo.inference.requests import describe, make_request, validate_request
+from gageo.inference.pipeline import FeatureCache, InferencePipeline, stack_views
 from gageo.models.io import NetOutputs
+from gageo.search.coarse import CoarseEmbeddings, select_top_k, window_scores
 from gageo.search.geometry import (
     Candidate,
     box_to_map,
@@ -58,193 +49,15 @@ from gageo.search.geometry import (
     merge_candidates,
 )
 from gageo.search.grid import SearchWindow, window_grid, window_side_px, windows_near
+from gageo.search.query import PreparedQuery, Prior, prepare_query
 from gageo.search.raster import AreaRaster, RasterError, apply, open_area, read_window
+from gageo.search.result import SearchResult
+from gageo.search.settings import SearchSettings
 from gageo.utils.precision import check_inference_precision
 
 QUERY_CACHE_SIZE = 64  # query images whose encoder features are kept across searches
 
-__all__ = ["AreaSearcher", "PreparedQuery", "Prior", "SearchResult", "SearchSettings", "default_model_gsd_m",
-           "prepare_query"]
-
-
-def default_model_gsd_m() -> float:
-    """The ground resolution GAGeo's laptop checkpoints were trained at: SynthCity's satellite GSD."""
-    from gageo.synthcity.settings import SynthCitySettings
-
-    return SynthCitySettings().gsd
-
-
-@dataclass(frozen=True)
-class SearchSettings:
-    """How an area is searched; see ``conf/search.yaml`` for each field."""
-
-    model_gsd_m: float = field(default_factory=default_model_gsd_m)
-    window_m: float | None = None          # default: model side S x model_gsd_m
-    overlap: float = 0.5
-    top_k: int = 5
-    nms_iou: float = 0.3
-    batch_size: int = 16
-    precision: str = "fp32"
-    resampling: str = "bilinear"
-    mask_threshold: float = 0.0
-    cache_windows: int = 4096
-    stride_m: float | None = None          # default: window x (1 - overlap)
-    coarse_top_k: int | None = None        # None / 0: no coarse stage (every window through the full net)
-    coarse_score: str = "encoder"
-    coarse_pool: int = 1
-    min_score: float | None = None         # None: always return top_k candidates
-
-    def __post_init__(self) -> None:
-        # checked at construction, so a bad value names its key instead of giving an empty or odd result
-        # (batch_size=-1 used to run no window at all and answer with no candidate)
-        _check_setting("model_gsd_m", self.model_gsd_m, "a number > 0 (metres per model input pixel)", _positive)
-        if self.window_m is not None:
-            _check_setting("window_m", self.window_m, "null or a number > 0 (metres)", _positive)
-        _check_setting("overlap", self.overlap, "a number in [0, 1)", lambda v: _number(v) and 0 <= v < 1)
-        _check_setting("top_k", self.top_k, "a whole number >= 1", lambda v: _whole(v) and v >= 1)
-        _check_setting("nms_iou", self.nms_iou, "a number in [0, 1]", lambda v: _number(v) and 0 <= v <= 1)
-        _check_setting("batch_size", self.batch_size, "a whole number >= 1", lambda v: _whole(v) and v >= 1)
-        _check_setting("precision", self.precision, "fp32 or bf16", lambda v: v in ("fp32", "bf16"))
-        from rasterio.enums import Resampling
-
-        names = sorted(r.name for r in Resampling)
-        _check_setting("resampling", self.resampling, f"one of {', '.join(names)}", lambda v: v in names)
-        _check_setting("mask_threshold", self.mask_threshold, "a finite number (a mask logit)",
-                       lambda v: _number(v) and math.isfinite(v))
-        _check_setting("cache_windows", self.cache_windows, "a whole number >= 0", lambda v: _whole(v) and v >= 0)
-        if self.stride_m is not None:  # its upper bound (the window side) is checked against the raster
-            _check_setting("stride_m", self.stride_m, "null or a number > 0 (metres, at most the window side)",
-                           _positive)
-        if self.coarse_top_k is not None:
-            _check_setting("coarse_top_k", self.coarse_top_k, "null or 0 (off) or a whole number >= 1 (windows "
-                           "kept for the full network)", lambda v: _whole(v) and v >= 0)
-        from gageo.search.coarse import COARSE_SCORES
-
-        _check_setting("coarse_score", self.coarse_score, " or ".join(COARSE_SCORES), lambda v: v in COARSE_SCORES)
-        _check_setting("coarse_pool", self.coarse_pool, "a whole number >= 1 (patches a side)",
-                       lambda v: _whole(v) and v >= 1)
-        if self.min_score is not None:
-            _check_setting("min_score", self.min_score, "null or a number in [0, 1] (a score)",
-                           lambda v: _number(v) and 0 <= v <= 1)
-
-    @property
-    def coarse(self) -> bool:
-        """Whether the coarse stage runs (``coarse_top_k`` >= 1)."""
-        return bool(self.coarse_top_k)
-
-
-def _number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _whole(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _positive(value: Any) -> bool:
-    return _number(value) and math.isfinite(value) and value > 0
-
-
-def _check_setting(key: str, value: Any, expected: str, ok: Any) -> None:
-    if not ok(value):
-        raise PredictInputError(f"search.{key}={value!r}: expected {expected} (conf/search.yaml)")
-
-
-@dataclass(frozen=True)
-class Prior:
-    """An approximate position (map coordinates of the raster's CRS) and a search radius in metres."""
-
-    x: float
-    y: float
-    radius_m: float
-
-    def __post_init__(self) -> None:
-        if not _positive(self.radius_m):
-            raise PredictInputError(f"prior.radius_m={self.radius_m!r}: expected a number > 0 (metres)")
-        if not all(_number(v) and math.isfinite(v) for v in (self.x, self.y)):
-            raise PredictInputError(f"prior: the centre ({self.x!r}, {self.y!r}) must be finite map coordinates")
-
-    @classmethod
-    def from_lonlat(cls, lon: float, lat: float, radius_m: float, crs: Any) -> Prior:
-        from rasterio.warp import transform
-
-        xs, ys = transform("EPSG:4326", crs, [float(lon)], [float(lat)])
-        return cls(float(xs[0]), float(ys[0]), float(radius_m))
-
-
-@dataclass
-class PreparedQuery:
-    """A validated query with its prompt, at the model side S."""
-
-    id: str
-    source: str                 # file path or "<array ...>"
-    prompt_type: str
-    prompt_original: Any        # point / box tuple, or "mask: <file>" description
-    prompt: Tensor              # [2] / [4] / [1,S,S] in S-pixels
-    image: Tensor               # [3,S,S] in [0,1]
-    cache_key: tuple
-    query_size: tuple[int, int]
-
-
-def prepare_query(query: Any, image_size: int, *, point: Any = None, box: Any = None, mask: Any = None,
-                  id: str | None = None, where: str = "request", base_dir: Path | None = None) -> PreparedQuery:
-    """Validate one query and its prompt (original query pixels) and scale both to the model side S.
-
-    The pair checks of ``gageo.inference.requests`` are reused with the query standing in for the
-    reference: an area search has no reference image, only the raster. Image and prompt are prepared by the
-    inference pipeline, as a predicted pair's."""
-    req = validate_request(make_request(query, query, point=point, box=box, mask=mask, id=id, where=where,
-                                        base_dir=base_dir))
-    image = prepare_image(req.query, image_size, where, "query")
-    prompt = prepare_prompt(req, image.size, image_size)
-    original = describe(req.mask) if req.prompt_type == "mask" else list(prompt.original)
-    return PreparedQuery(req.id, describe(req.query), req.prompt_type, original, prompt.tensor, image.tensor,
-                         image.key, image.size)
-
-
-@dataclass
-class SearchResult:
-    """The answer of one query against one area; candidates best first.
-
-    ``windows_total``: the raster's grid; ``windows_searched``: those the prior left (all without one), which
-    the coarse stage scores; ``windows_full``: those the full network ran on (``full_windows``, grid indices);
-    ``coarse_scores``: grid index -> coarse score (empty when the coarse stage is off or kept every window).
-    ``best_score``: the best window answer's score before ``min_score`` dropped any; ``found``: a candidate
-    is left. ``stage_seconds``: wall time of planning, the coarse stage, the full network and merging."""
-
-    query: PreparedQuery
-    area: AreaRaster
-    candidates: list[Candidate]
-    windows_total: int
-    windows_searched: int
-    window_side_px: int
-    window_m: float
-    prior: Prior | None
-    seconds: float
-    precision: str
-    checkpoint: str | None = None
-    raw_candidates: int = 0          # window answers before merging
-    windows_full: int = 0
-    full_windows: list[int] = field(default_factory=list)
-    coarse_scores: dict[int, float] = field(default_factory=dict)
-    best_score: float | None = None
-    min_score: float | None = None
-    stage_seconds: dict[str, float] = field(default_factory=dict)
-    settings: SearchSettings | None = None
-
-    @property
-    def found(self) -> bool:
-        return bool(self.candidates)
-
-    def to_json(self) -> dict[str, Any]:
-        from gageo.search.output import result_record
-
-        return result_record(self)
-
-    def to_geojson(self) -> dict[str, Any]:
-        from gageo.search.output import result_geojson
-
-        return result_geojson(self)
+__all__ = ["AreaSearcher"]
 
 
 class AreaSearcher:
@@ -279,8 +92,10 @@ class AreaSearcher:
                                           self.settings.cache_windows)
         self.query_cache = FeatureCache(QUERY_CACHE_SIZE)
         self.checkpoint = predictor.checkpoint
-        # the contrastive score's self-paired backbone embeddings, per window and per query (LRU)
-        self.coarse_cache: OrderedDict[tuple, Tensor] = OrderedDict()
+        # the coarse score's embeddings; the contrastive ones (self-paired backbone) per window and query, LRU
+        self.coarse_embeddings = CoarseEmbeddings(self.pipeline, self.settings.coarse_score,
+                                                  self.settings.coarse_pool, self.settings.precision,
+                                                  max(self.settings.cache_windows, 1) + QUERY_CACHE_SIZE)
         if self.settings.coarse and self.settings.coarse_score == "contrastive" and \
                 getattr(self.pipeline.net, "contrastive_head", None) is None:
             raise PredictInputError("search.coarse_score=contrastive: the network has no contrastive head "
@@ -337,6 +152,10 @@ class AreaSearcher:
         key = (query.cache_key, self.settings.precision)
         return self.pipeline.encode([key], query.image[None], self.query_cache)[0]
 
+    def _window_keys(self, raster: AreaRaster, windows: Sequence[SearchWindow]) -> list[tuple]:
+        return [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
+                 self.settings.precision) for w in windows]
+
     def window_features(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
                         ) -> list[dict[str, Tensor]]:
         """Encoder features of the windows (``images`` [N,3,S,S]), from the cache where they were seen."""
@@ -376,98 +195,20 @@ class AreaSearcher:
                             for w in windows])
 
     # ------------------------------------------------------------------ coarse stage
-    def _window_keys(self, raster: AreaRaster, windows: Sequence[SearchWindow]) -> list[tuple]:
-        return [(str(raster.path.resolve()), raster.mtime_ns, w.key, self.settings.resampling,
-                 self.settings.precision) for w in windows]
-
-    def _tokens(self, features: dict[str, Tensor], side: str) -> Tensor:
-        tokens = features.get("_tokens")
-        if tokens is None or tokens.ndim != 2:
-            raise PredictInputError(f"search.coarse_score={self.settings.coarse_score}: the network's encode() "
-                                    f"gives no {side}_tokens [P², C] patch tokens (contracts §2); got "
-                                    f"{sorted(features)}")
-        return tokens
-
-    def _self_paired(self, features: Sequence[dict[str, Tensor]], prompt_type: str | None = None,
-                     prompt: Tensor | None = None) -> Tensor:
-        """Backbone features [N,P²,2C] of each image paired with itself (``reference_features``; with a
-        prompt, the prompted ``query_features``): the contrastive score's inputs (module ``coarse``)."""
-        from gageo.models.io import net_inputs
-        from gageo.utils.precision import inference_autocast
-
-        net = self.pipeline.net
-        device = self.pipeline.device
-        stacked = {k: v.to(device) for k, v in stack_views(features, list(features)).items()}
-        n = len(features)
-        s = self.image_size
-        dummy = torch.zeros(n, 3, s, s, device=device)  # the backbone reads the cached features, not images
-        kind = prompt_type or "point"
-        given = torch.zeros(2) if prompt is None else prompt
-        inputs = net.cast_inputs(net_inputs(dummy, dummy, kind, given.to(device)[None].expand(n, *given.shape),
-                                            encoder_features=stacked))
-        with torch.inference_mode(), inference_autocast(self.settings.precision, device.type):
-            if prompt is None:  # a window: no prompt tokens
-                sparse = dummy.new_zeros(n, 0, net.backbone.embed_dim, dtype=net.weight_dtype)
-                out = net.backbone(inputs["encoder_features"], sparse,
-                                   torch.zeros(n, 0, 2, dtype=torch.int64, device=device))
-                return out["reference_features"].float()
-            sparse, positions, dense = net.encode_prompt(inputs)
-            return net.backbone(inputs["encoder_features"], sparse, positions, dense)["query_features"].float()
-
     def coarse_query_embedding(self, query: PreparedQuery, features: dict[str, Tensor]) -> Tensor:
         """The query's embedding [D] for the coarse score (module ``gageo.search.coarse``)."""
-        from gageo.search.coarse import prompt_region, region_embedding
-
-        tokens = self._tokens(features, "query")
-        grid = int(round(tokens.shape[0] ** 0.5))
-        region = prompt_region(query.prompt_type, query.prompt, self.image_size, grid)
-        if self.settings.coarse_score == "encoder":
-            return region_embedding(tokens, region)
-        key = ("contrastive-query", query.cache_key, query.prompt_type, query.prompt.numpy().tobytes(),
-               self.settings.precision)
-        if key not in self.coarse_cache:
-            backbone = self._self_paired([features], query.prompt_type, query.prompt)[0]
-            head = self.pipeline.net.contrastive_head
-            with torch.inference_mode():
-                self.coarse_cache[key] = head.encoder_k(region_embedding(backbone, region).to(
-                    next(head.parameters()).dtype)).float()
-        self._trim_coarse_cache()
-        return self.coarse_cache[key]
+        return self.coarse_embeddings.query_embedding(features, query.prompt_type, query.prompt, query.cache_key)
 
     def coarse_window_embeddings(self, raster: AreaRaster, windows: Sequence[SearchWindow], images: Tensor
                                  ) -> list[Tensor]:
         """Per window its location embeddings [L, D] for the coarse score."""
-        from gageo.search.coarse import grid_embeddings
-
-        features = self.window_features(raster, windows, images)
-        pool = self.settings.coarse_pool
-        if self.settings.coarse_score == "encoder":
-            return [grid_embeddings(self._tokens(f, "reference"), pool) for f in features]
-        keys = [("contrastive-window", pool, *k) for k in self._window_keys(raster, windows)]
-        missing = [i for i, k in enumerate(keys) if k not in self.coarse_cache]
-        if missing:
-            backbone = self._self_paired([features[i] for i in missing])
-            head = self.pipeline.net.contrastive_head
-            dtype = next(head.parameters()).dtype
-            with torch.inference_mode():
-                for row, i in enumerate(missing):
-                    self.coarse_cache[keys[i]] = head.encoder_q(grid_embeddings(backbone[row], pool).to(dtype)).float()
-        out = [self.coarse_cache[k] for k in keys]
-        for k in keys:
-            self.coarse_cache.move_to_end(k)
-        self._trim_coarse_cache()
-        return out
-
-    def _trim_coarse_cache(self) -> None:
-        while len(self.coarse_cache) > max(self.settings.cache_windows, 1) + QUERY_CACHE_SIZE:
-            self.coarse_cache.popitem(last=False)
+        return self.coarse_embeddings.window_embeddings(self.window_features(raster, windows, images),
+                                                        self._window_keys(raster, windows))
 
     def coarse_stage(self, query: PreparedQuery, raster: AreaRaster, ds: Any, chosen: list[SearchWindow],
                      progress: bool = False) -> tuple[list[SearchWindow], dict[int, float]]:
         """(the windows for the full network, grid index -> coarse score): every window of ``chosen`` when
         the coarse stage is off or K covers them all (no score computed), else the K best in grid order."""
-        from gageo.search.coarse import select_top_k, window_scores
-
         k = self.settings.coarse_top_k
         if not k or k >= len(chosen):
             return chosen, {}
