@@ -62,11 +62,14 @@ def forward_case(size: str, image_size: int, prompt: str, batch: int = 1, repeat
                  count_flops: bool = True, precision: str = "fp32", profile: bool = False) -> dict:
     import torch
 
+    from gageo.inference.network import INFERENCE_ONLY_SETTINGS
     from gageo.models import build_gageo
     from gageo.utils.precision import cast_for_inference, inference_autocast
 
     torch.manual_seed(0)
-    net = cast_for_inference(build_gageo(size=size, image_size=image_size).eval(), precision)
+    # the network as predict / search / the demo load it: without the deep-supervision parts
+    net = cast_for_inference(build_gageo(size=size, image_size=image_size, **INFERENCE_ONLY_SETTINGS).eval(),
+                             precision)
     inputs = _inputs(image_size, batch, prompt)
     with torch.inference_mode(), inference_autocast(precision, "cpu"):
         timing = time_call(lambda: net(inputs), repeats=repeats, warmup=1)

@@ -49,7 +49,10 @@ from gageo.weights.errors import CheckpointFileError, WeightsError
 from gageo.weights.official import find_official_run_config, load_gageo_checkpoint, read_gageo_checkpoint
 from gageo.weights.reader import load_torch_file, resolve_checkpoint
 
-__all__ = ["LoadedNetwork", "check_state_fits", "load_network", "resolve_device"]
+__all__ = ["INFERENCE_ONLY_SETTINGS", "LoadedNetwork", "check_state_fits", "load_network", "resolve_device"]
+
+# the build_gageo settings of an inference-only network (benchmarks build theirs the same way)
+INFERENCE_ONLY_SETTINGS = {"supervision_layers": []}
 
 
 def _mismatch(message: str) -> Exception:
@@ -186,7 +189,7 @@ def _load_official(path: Path, overrides: Mapping[str, Any], allow_pickle: bool,
     if overrides:
         described += f" with overrides {dict(overrides)}"
     if inference_only:  # after the settings were read off the full weights (they name the supervised layers)
-        kwargs["supervision_layers"] = []
+        kwargs.update(INFERENCE_ONLY_SETTINGS)
         state = _without_deep_supervision(state)
     net = build_gageo(**kwargs)
     check_state_fits(net, state, str(path), described)
@@ -221,7 +224,7 @@ def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None 
         if isinstance(checkpoint, Mapping) and "state_dict" in checkpoint and (
             "gageo_config" in checkpoint or "pytorch-lightning_version" in checkpoint
         ):
-            lightning_overrides = {**overrides, "supervision_layers": []} if inference_only else overrides
+            lightning_overrides = {**overrides, **INFERENCE_ONLY_SETTINGS} if inference_only else overrides
             loaded = _load_lightning(path, checkpoint, lightning_overrides, inference_only)
     if loaded is None:
         loaded = _load_official(path, overrides, allow_pickle,
