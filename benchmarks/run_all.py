@@ -22,12 +22,12 @@ from common import OUT_DIR as OUT  # noqa: E402
 SCRIPTS = [
     "bench_matmul.py", "bench_model.py", "bench_runtimes.py", "bench_train_step.py", "profile_train_step.py",
     "bench_dataloader.py", "bench_data_setup.py", "bench_synthcity.py", "bench_train_large.py",
-    "bench_parallel_jobs.py", "bench_front_door.py", "bench_moco_ema.py",
+    "bench_parallel_jobs.py", "bench_front_door.py", "bench_moco_ema.py", "profile_epoch.py",
     "gpu_check.py",  # on a machine without CUDA it says so and exits 0
 ]
 HELPERS = ["common.py", "official.py", "roofline.py", "run_all.py"]  # imported by the scripts, not run alone
 QUICK_ARGS = {"bench_model.py": ["--quick"], "bench_data_setup.py": ["--records", "500"],
-              "bench_runtimes.py": ["--sizes", "tiny"]}
+              "bench_runtimes.py": ["--sizes", "tiny"], "profile_epoch.py": ["--epochs", "1", "--train-batches", "20"]}
 
 
 def main() -> None:

@@ -256,6 +256,16 @@ def test_profile_train_step_times_make_trains_loader(tmp_path):
     assert "## make train's training loader (num_workers=0):" in out and "per batch of 2" in out, out[-3000:]
 
 
+def test_profile_epoch_splits_the_epoch_into_training_and_validation(tmp_path):
+    out = _run("profile_epoch.py", "--smoke", "--threads", "1", "--profile", out=tmp_path)
+    lines = out.splitlines()
+    row = lines[lines.index(next(line for line in lines if line.startswith("epoch  train s"))) + 1].split()
+    train_s, val_s, other_s, epoch_s = (float(v) for v in row[1:5])
+    assert train_s > 0 and val_s > 0 and other_s >= 0
+    assert abs(train_s + val_s + other_s - epoch_s) <= 0.15, row  # the parts add up to the epoch (rounding)
+    assert "validation_step" in out, out[-3000:]  # the profile of the validation loop names gageo's code
+
+
 def test_bench_parallel_jobs_times_one_job_and_two_side_by_side(tmp_path):
     _run("bench_parallel_jobs.py", "--steps", "1", "--batch", "2", "--rounds", "1", "--jobs", "2", "--threads", "2",
          out=tmp_path)
