@@ -99,6 +99,10 @@ def run(epochs: int, train_batches: int, profile: bool, data: Path | None, overr
     model = build_lit_module(cfg.model)
     model.run_config = resolved_config(cfg)
     callbacks = instantiate_children(cfg.get("callbacks"), "callbacks")
+    if cfg.get("exact_resume", True):  # as the train job adds it
+        from gageo.engine.resumable import ExactResumeCallback
+
+        callbacks.append(ExactResumeCallback())
     timer = _timing_callback(profile, epochs)
     trainer = build_trainer(cfg, [*callbacks, timer], instantiate_children(cfg.get("logger"), "logger"))
     trainer.fit(model=model, datamodule=datamodule)
