@@ -2,8 +2,8 @@
 
 Issue 34 item 5: the default run (12 epochs) should fit its 15 min, and the step alone
 (``profile_train_step.py``) is only part of an epoch. This composes the train job's own config (the
-default laptop recipe plus any ``key=value`` overrides given after ``--``), builds the datamodule, the
-Lightning module, the callbacks and the Trainer as ``gageo.engine.run.train`` does, runs ``--epochs`` epochs
+default laptop recipe plus any ``key=value`` overrides given after ``--``), runs it through
+``gageo.engine.run.train`` itself with a timing callback added (no test phase): ``--epochs`` epochs
 of ``--train-batches`` batches each followed by the full validation, and prints, per epoch, the seconds
 of the training batches, of the validation loop, and of everything else (checkpointing, the learning-curve
 plot, the loop's own hooks), each as a share of the epoch. With ``--profile`` the validation loop of the last
@@ -80,8 +80,7 @@ def run(epochs: int, train_batches: int, profile: bool, data: Path | None, overr
     import torch
 
     from gageo.config import compose_config
-    from gageo.engine.run import build_datamodule, build_lit_module, build_trainer, resolved_config
-    from gageo.utils.instantiate import instantiate_children
+    from gageo.engine.run import train
 
     torch.set_num_threads(threads)
     out = Path(tempfile.mkdtemp(prefix="gageo_profile_epoch_"))
@@ -94,18 +93,9 @@ def run(epochs: int, train_batches: int, profile: bool, data: Path | None, overr
         extra = [*tiny_overrides(tiny_dataset(out / "data")), "debug=limit", *extra, "trainer.limit_val_batches=2"]
     elif data is not None:
         extra.append(f"data.root={data}")
-    cfg = compose_config("train", [*extra, *overrides], output_dir=out)
-    datamodule = build_datamodule(cfg)
-    model = build_lit_module(cfg.model)
-    model.run_config = resolved_config(cfg)
-    callbacks = instantiate_children(cfg.get("callbacks"), "callbacks")
-    if cfg.get("exact_resume", True):  # as the train job adds it
-        from gageo.engine.resumable import ExactResumeCallback
-
-        callbacks.append(ExactResumeCallback())
     timer = _timing_callback(profile, epochs)
-    trainer = build_trainer(cfg, [*callbacks, timer], instantiate_children(cfg.get("logger"), "logger"))
-    trainer.fit(model=model, datamodule=datamodule)
+    # the train job itself, so the epoch measured is the one `make train` runs (its callbacks, loggers, resume)
+    train(compose_config("train", [*extra, *overrides], output_dir=out), extra_callbacks=[timer])
     if timer.profile is not None:
         text = io.StringIO()
         stats = pstats.Stats(timer.profile, stream=text).sort_stats("cumulative")

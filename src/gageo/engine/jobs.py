@@ -65,7 +65,7 @@ def write_status(out_dir: Path, status: str, **extra: Any) -> None:
     os.replace(tmp, out_dir / STATUS_FILE)
 
 
-def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], dict]:
+def task_wrapper(task: Callable[..., dict]) -> Callable[..., dict]:
     """Record the job's fate in ``status.json``; log the error of a failed job and re-raise it.
 
     In a Hydra multirun the basic launcher runs the remaining jobs and raises the first failure at the
@@ -73,7 +73,7 @@ def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], d
     """
 
     @functools.wraps(task)
-    def wrapped(cfg: DictConfig) -> dict:
+    def wrapped(cfg: DictConfig, **kwargs: Any) -> dict:  # kwargs: the task's own (Python callers only)
         register_resolvers()  # a job may run where no entry point ran (a Python caller, a launcher's worker)
         from gageo.utils.launch_env import check_distributed_env
 
@@ -88,7 +88,7 @@ def task_wrapper(task: Callable[[DictConfig], dict]) -> Callable[[DictConfig], d
         write_status(out_dir, "running", task=task.__name__, overrides=overrides)
         started = time.time()
         try:
-            result = task(cfg)
+            result = task(cfg, **kwargs)
         except BaseException as err:  # noqa: BLE001 - record every failure, then re-raise it
             write_status(out_dir, "failed", task=task.__name__, overrides=overrides,
                          error=f"{type(err).__name__}: {err}", traceback=traceback.format_exc(),

@@ -14,7 +14,7 @@ rebuilds a trained module for notebooks (the network alone: ``gageo.weights.load
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -129,14 +129,15 @@ def _start_run(cfg: DictConfig, stage: str) -> Path:
 
 
 @task_wrapper
-def train(cfg: DictConfig) -> dict[str, float]:
-    """Train (and test) as configured; returns every logged metric as floats."""
+def train(cfg: DictConfig, extra_callbacks: Sequence[pl.Callback] = ()) -> dict[str, float]:
+    """Train (and test) as configured; returns every logged metric as floats. ``extra_callbacks`` join the
+    configured ones (for Python callers that observe a run, e.g. ``benchmarks/profile_epoch.py``)."""
     out_dir = _start_run(cfg, stage="fit")
 
     datamodule = build_datamodule(cfg)
     model = build_lit_module(cfg.model)
     model.run_config = resolved_config(cfg)
-    callbacks = instantiate_children(cfg.get("callbacks"), "callbacks")
+    callbacks = [*instantiate_children(cfg.get("callbacks"), "callbacks"), *extra_callbacks]
     loggers = instantiate_children(cfg.get("logger"), "logger")
     if not loggers:  # LearningRateMonitor refuses to run without a logger
         callbacks = [cb for cb in callbacks if not isinstance(cb, pl.callbacks.LearningRateMonitor)]

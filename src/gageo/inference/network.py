@@ -121,6 +121,8 @@ def _load_lightning(path: Path, checkpoint: Mapping[str, Any], overrides: Mappin
     import hydra
     from omegaconf import OmegaConf
 
+    if inference_only:  # as _load_official does: the settings of the network built, the weights it reads
+        overrides = {**overrides, **INFERENCE_ONLY_SETTINGS}
     embedded = checkpoint.get("gageo_config")
     if not isinstance(embedded, Mapping) or "model" not in embedded or "net" not in embedded["model"]:
         raise _mismatch(
@@ -224,8 +226,7 @@ def load_network(ckpt_path: str | Path, net_overrides: Mapping[str, Any] | None 
         if isinstance(checkpoint, Mapping) and "state_dict" in checkpoint and (
             "gageo_config" in checkpoint or "pytorch-lightning_version" in checkpoint
         ):
-            lightning_overrides = {**overrides, **INFERENCE_ONLY_SETTINGS} if inference_only else overrides
-            loaded = _load_lightning(path, checkpoint, lightning_overrides, inference_only)
+            loaded = _load_lightning(path, checkpoint, overrides, inference_only)
     if loaded is None:
         loaded = _load_official(path, overrides, allow_pickle,
                                 checkpoint if isinstance(checkpoint, Mapping) else None, inference_only)
