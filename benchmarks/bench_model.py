@@ -15,7 +15,11 @@ The roofline header (``roofline.py``: CPU, flags, torch, threads, fp32 / bf16 ma
 comes first; each row gives the forward's FLOPs and the achieved fraction of the peak of its precision, and
 for the first prompt of each (size, resolution) a profile table says where the time goes (``torch.profiler``
 self CPU time by group: matmul / attention / norm / activation / copy-cast / other), gageo fp32 and bf16 and,
-for ``large``, the official fp32 forward beside, with the ratios.
+for ``large``, the official fp32 forward beside, with the ratios. Two floors say which ratio is reachable at
+all on this machine: ``floor_vs_official`` (gageo's FLOPs at the fp32 matmul peak, against the official time)
+and ``weights_vs_official`` (gageo's fp32 weights alone, against the official peak RSS).
+``ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2`` in the environment runs an AVX2-only CPU's kernels
+(``GAGEO_EMULATE_BF16=1`` beside it lets the bf16 rows run, emulated); the header and titles say so.
 
     python benchmarks/bench_model.py                          # tiny + large at 224 and 518, all prompts
     python benchmarks/bench_model.py --quick                  # skip the large 518 cases
@@ -187,6 +191,12 @@ def main() -> None:
                 if off.get("latency_s") and r.get("latency_s"):
                     row["fp32_vs_official"] = r["latency_s"] / off["latency_s"]
                     row["rss_vs_official"] = r["peak_rss_mb"] / off["peak_rss_mb"]
+                    # the ratios that even a forward at the floors would reach: every FLOP at the fp32
+                    # matmul peak measured now, and nothing in memory but the fp32 weights
+                    if row.get("gflop"):
+                        row["floor_vs_official"] = row["gflop"] / peak / off["latency_s"]
+                    if r.get("params_m"):
+                        row["weights_vs_official"] = 4 * r["params_m"] * 1e6 / 2**20 / off["peak_rss_mb"]
                     if b.get("latency_s"):
                         row["bf16_speedup_vs_official_fp32"] = off["latency_s"] / b["latency_s"]
             row["error"] = r.get("error") or b.get("error") or off.get("error")
@@ -195,8 +205,9 @@ def main() -> None:
                                          "official_fp32": off.get("profile")}
             rows.append(row)
     write_table("model_forward", rows,
-                ["size", "res", "prompt", "params_m", "latency_s", "official_s", "fp32_vs_official", "bf16_s",
-                 "bf16_speedup_vs_official_fp32", "peak_rss_mb", "official_rss_mb", "rss_vs_official",
+                ["size", "res", "prompt", "params_m", "latency_s", "official_s", "fp32_vs_official",
+                 "floor_vs_official", "bf16_s", "bf16_speedup_vs_official_fp32", "peak_rss_mb", "official_rss_mb",
+                 "rss_vs_official", "weights_vs_official",
                  "bf16_rss_mb", "gflop", "official_gflop", "gflop_vs_official", "achieved_gflops", "frac_of_matmul",
                  "official_frac_of_matmul", "bf16_frac_of_bf16_matmul", "error"],
                 f"GAGeo forward, batch 1, {args.threads} threads ({machine_note()}); latency_s = gageo fp32, "

@@ -54,6 +54,22 @@ def run_isolated(fn: Callable[..., dict], threads: int = 2, timeout_s: float = 9
     return payload
 
 
+def train_autocast(precision: str):
+    """The autocast context of a training step at ``precision``: ``bf16`` is what Lightning's ``bf16-mixed``
+    does on a CPU (fp32 weights, AdamW state and gradients; the forward and criterion under bf16 autocast),
+    the paper's training precision; ``fp32`` none."""
+    import contextlib
+    import functools
+
+    import torch
+
+    if precision == "fp32":
+        return contextlib.nullcontext
+    if precision == "bf16":
+        return functools.partial(torch.autocast, "cpu", dtype=torch.bfloat16)
+    raise ValueError(f"precision {precision!r} is not one of fp32, bf16")
+
+
 def time_call(fn: Callable[[], Any], repeats: int = 3, warmup: int = 1) -> dict:
     """Median / min wall time of ``fn`` in seconds over ``repeats`` calls after ``warmup`` calls."""
     for _ in range(warmup):
@@ -97,9 +113,11 @@ def write_table(name: str, rows: list[dict], columns: list[str], title: str) -> 
 def machine_note() -> str:
     """``<CPU model>, <n> cores, torch <version>`` for table titles (``roofline.print_header`` says more)."""
     import torch
-    from roofline import cpu_model
+    from roofline import cpu_model, isa_limits
 
-    return f"{cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}"
+    # a capped run (roofline.isa_limits) says so in every table title, never passing for the full CPU
+    capped = "".join(f", {k}={v}" for k, v in isa_limits().items())
+    return f"{cpu_model()}, {os.cpu_count()} cores{capped}, torch {torch.__version__}"
 
 
 def write_profile_table(name: str, profiles: Mapping[str, Mapping[str, Any] | None], title: str,

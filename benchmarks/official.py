@@ -17,7 +17,7 @@ import sys
 import types
 from pathlib import Path
 
-from common import REPO_ROOT, time_call
+from common import REPO_ROOT, time_call, train_autocast
 
 
 def official_dir() -> Path | None:
@@ -122,7 +122,7 @@ def official_forward_case(path: str, image_size: int, prompt: str, batch: int = 
 
 
 def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, steps: int = 2,
-                             count_flops: bool = True, profile: bool = False) -> dict:
+                             count_flops: bool = True, profile: bool = False, precision: str = "fp32") -> dict:
     """Official forward + DETRCriterion + backward + AdamW step with the release's frozen / trainable split
     (DINOv2 encoder and SAM prompt encoder frozen, mask down-scaling convs frozen, decoder and heads trained;
     three learning-rate groups), point prompt. Min wall time over ``steps`` after one warm-up step; FLOPs and
@@ -157,12 +157,16 @@ def official_train_step_case(path: str, image_size: int = 224, batch: int = 1, s
                "camera_position": torch.rand(batch, 2, generator=g), "sat_mask": mask.clone()}
     prompt = _official_prompt("point", batch, s)
 
+    autocast = train_autocast(precision)
+
     def step():
-        out = net(front_view=front, satellite_view=sat, mono_mask=mask, sat_mask=mask, **prompt)
-        loss = criterion(out, targets)["loss"]
-        opt.zero_grad(set_to_none=True)
+        with autocast():
+            out = net(front_view=front, satellite_view=sat, mono_mask=mask, sat_mask=mask, **prompt)
+            loss = criterion(out, targets)["loss"]
+        # the release's train.py order: backward, step, then zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        opt.zero_grad(set_to_none=True)
 
     from roofline import count_flops as flops_of
     from roofline import peak_rss_mb, profile_groups

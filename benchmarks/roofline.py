@@ -84,10 +84,24 @@ def cpu_flags() -> tuple[dict[str, bool | None], str]:
     return _torch_probe(), "torch cpuinfo probe"
 
 
+def isa_limits() -> dict[str, str]:
+    """The instruction-set caps set in this environment (``ATEN_CPU_CAPABILITY`` for torch's own kernels,
+    ``ONEDNN_MAX_CPU_ISA`` for oneDNN's matmuls and convolutions): with ``avx2`` / ``AVX2`` a benchmark runs
+    the AVX2-only path of a CPU without AVX512 or native bf16, on this machine's cores, caches and clocks."""
+    from gageo.utils.precision import ONEDNN_ISA_ENVS
+
+    return {env: os.environ[env] for env in ("ATEN_CPU_CAPABILITY", *ONEDNN_ISA_ENVS) if os.environ.get(env)}
+
+
 def bf16_is_native(flags: Mapping[str, bool | None] | None = None) -> bool | None:
-    """True where the CPU multiplies bf16 in hardware (AVX512_BF16 or AMX), False where oneDNN emulates it,
-    None where the flags are unknown."""
+    """True where the CPU multiplies bf16 in hardware (AVX512_BF16 or AMX) and oneDNN may use it, False where
+    oneDNN emulates it (no such unit, or a ``ONEDNN_MAX_CPU_ISA`` cap below it), None where the flags are
+    unknown."""
+    from gageo.utils.precision import _ONEDNN_ISAS_WITHOUT_BF16, onednn_isa_cap
+
     flags = flags if flags is not None else cpu_flags()[0]
+    if onednn_isa_cap() in _ONEDNN_ISAS_WITHOUT_BF16:
+        return False
     if flags.get("avx512_bf16") or flags.get("amx_bf16"):
         return True
     if flags.get("avx512_bf16") is None and flags.get("amx_bf16") is None:
@@ -101,6 +115,11 @@ def bf16_label(flags: Mapping[str, bool | None] | None = None) -> str:
     if native is None:
         return "bf16 support unknown"
     if not native:
+        from gageo.utils.precision import onednn_isa_cap
+
+        cap = onednn_isa_cap()
+        if cap and (flags.get("avx512_bf16") or flags.get("amx_bf16")):
+            return f"emulated: oneDNN capped at {cap}"
         return "emulated: no AVX512_BF16 / AMX"
     return "native: " + ("AMX" if flags.get("amx_bf16") else "AVX512_BF16")
 
@@ -170,7 +189,10 @@ def cpu_line() -> str:
     """``CPU: <model> (<cores> cores); AVX2 yes, ...`` without measuring anything (no torch import)."""
     flags, source = cpu_flags()
     shown = ", ".join(f"{f.upper()} {'?' if v is None else ('yes' if v else 'no')}" for f, v in flags.items())
-    return f"CPU: {cpu_model()} ({os.cpu_count()} cores); {shown} ({source})"
+    limits = isa_limits()
+    capped = ("; instruction sets capped by " + ", ".join(f"{k}={v}" for k, v in limits.items())
+              + " (this CPU's cores and caches, a lesser CPU's kernels)") if limits else ""
+    return f"CPU: {cpu_model()} ({os.cpu_count()} cores); {shown} ({source}){capped}"
 
 
 def header_lines(threads: int | None = None) -> list[str]:

@@ -73,6 +73,16 @@ def test_roofline_helper_facts():
     assert roofline.bf16_label({"avx512_bf16": True, "amx_bf16": False}) == "native: AVX512_BF16"
     assert roofline.bf16_label({"avx512_bf16": True, "amx_bf16": True}) == "native: AMX"
     assert roofline.bf16_is_native({"avx512_bf16": None, "amx_bf16": None}) is None
+    # a oneDNN cap below AVX512_CORE_BF16 (the AVX2-only path run on this CPU) is emulated bf16, and says so
+    import os
+    from unittest import mock
+
+    env = {k: v for k, v in os.environ.items() if k not in ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")}
+    with mock.patch.dict(os.environ, {**env, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}, clear=True):
+        assert roofline.bf16_is_native({"avx512_bf16": True, "amx_bf16": False}) is False
+        assert roofline.bf16_label({"avx512_bf16": True, "amx_bf16": False}) == "emulated: oneDNN capped at AVX2"
+        assert roofline.isa_limits() == {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+        assert "capped by ATEN_CPU_CAPABILITY=avx2, ONEDNN_MAX_CPU_ISA=AVX2" in roofline.cpu_line()
     expected = {"aten::addmm": "matmul", "aten::mm": "matmul", "aten::bmm": "matmul",
                 "aten::mkldnn_convolution": "matmul", "aten::_scaled_dot_product_flash_attention_for_cpu": "attention",
                 "aten::_softmax": "attention", "aten::native_layer_norm": "norm", "aten::gelu": "activation",
@@ -125,15 +135,19 @@ def test_bench_model_smoke_with_flops_and_profile(tmp_path):
 
 
 def test_bench_train_large_smoke(tmp_path):
-    _run("bench_train_large.py", "--smoke", "--threads", "1", out=tmp_path)
+    # both precisions: bf16 is the paper's bf16-mixed (autocast), emulated where this CPU has no native bf16
+    _run("bench_train_large.py", "--smoke", "--threads", "1", "--precisions", "fp32,bf16", out=tmp_path)
     rows = _table(tmp_path, "train_step_large")
     _no_errors(rows)
-    assert [r["case"] for r in rows] == ["gageo", "gageo + fused AdamW", "gageo + checkpointing true",
-                                         "gageo + checkpointing {every:2}"]
+    assert [r["case"] for r in rows] == [f"gageo {p}{case}" for p in ("fp32", "bf16") for case in (
+        "", " + fused AdamW", " + checkpointing true + fused AdamW", " + checkpointing {every:2} + fused AdamW")]
     assert float(rows[0]["step_s"]) > 0 and float(rows[0]["gflop_per_step"]) > 0 and float(rows[0]["frac_of_matmul"]) > 0
-    for row in rows:  # the phases of every row: forward + criterion, backward, optimizer step
+    for row in rows:  # the phases of every row: forward + criterion, backward, optimizer step; the floors
         assert all(float(row[k]) > 0 for k in ("forward_s", "backward_s", "optimizer_s")), row
-    _profile_ok(tmp_path, "train_step_large_profile", ["gageo"])
+        assert float(row["floor_s"]) > 0, row
+        trainable = float(row["trainable_m"])
+        assert float(row["state_mb"]) > 12 * trainable * 1e6 / 2**20, row
+    _profile_ok(tmp_path, "train_step_large_profile", ["gageo fp32", "gageo bf16"])
 
 
 def test_bench_runtimes_smoke(tmp_path):

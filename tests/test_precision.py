@@ -145,3 +145,25 @@ def test_eval_precision_sets_the_trainer_and_test_precision():
         apply_eval_precision(OmegaConf.merge(base, {"precision": "int8"}))
     assert compose_config("eval", ["ckpt_path=x"]).precision is None
     assert compose_config("predict", ["ckpt_path=x"]).precision == "fp32"
+
+
+def test_a_onednn_isa_cap_below_bf16_means_no_native_bf16(monkeypatch):
+    # ONEDNN_MAX_CPU_ISA=AVX2 (how a benchmark runs an AVX2-only CPU's kernels here) leaves the bf16 units
+    # unused, so bf16 is emulated whatever the CPU has; ALL / unset keep the CPU's own answer
+    import gageo.utils.precision as precision
+
+    for env in precision.ONEDNN_ISA_ENVS:
+        monkeypatch.delenv(env, raising=False)
+    uncapped = precision.cpu_supports_bf16()
+    assert precision.onednn_isa_cap() is None
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "all")
+    assert precision.onednn_isa_cap() is None and precision.cpu_supports_bf16() == uncapped
+    for cap in ("avx2", "AVX512_CORE", "AVX512_CORE_VNNI"):
+        monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", cap)
+        assert precision.onednn_isa_cap() == cap.upper()
+        assert precision.cpu_supports_bf16() is False
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
+    monkeypatch.setenv("DNNL_MAX_CPU_ISA", "AVX2")  # oneDNN's older name
+    assert precision.cpu_supports_bf16() is False
+    monkeypatch.setenv("DNNL_MAX_CPU_ISA", "AVX512_CORE_BF16")
+    assert precision.cpu_supports_bf16() == uncapped

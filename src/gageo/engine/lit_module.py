@@ -5,8 +5,9 @@ the paper's loop: AdamW with the warm-up + cosine schedule (``engine.schedule``)
 per micro-batch drawn from (seed, step) so every DDP rank uses the same one (the official seeded
 ``random`` draw), per-step RNG seeding (a resumed run draws the same numbers) and the step's logged terms
 (``engine.train_step``), the MoCo masks only when the contrastive term is on, the non-finite guard
-(``engine.nonfinite``), validation per setup with one prompt type, and tests on each evaluation loader and
-prompt type beside the mean-box baseline (metric names and result rows: ``engine.eval_layout``).
+(``engine.nonfinite``), gradients freed right after each optimizer step (``engine.gradient_release``),
+validation per setup with one prompt type, and tests on each evaluation loader and prompt type beside the
+mean-box baseline (metric names and result rows: ``engine.eval_layout``).
 
 Validation follows the official ``train.py``: the forward runs under the trainer's precision, returns the
 deep-supervision outputs and gets the contrastive masks, so ``val/loss`` is the full criterion, and the MoCo
@@ -38,6 +39,7 @@ from gageo.engine.eval_layout import (
     val_log_entries,
     validation_tag,
 )
+from gageo.engine.gradient_release import ReleaseGradientsAfterStep
 from gageo.engine.loading import load_model
 from gageo.engine.moco_state import MOCO_PER_RANK_KEY, gather_rank_queues, restore_rank_queue
 from gageo.engine.moco_validation import ValidationMoCoSchedule
@@ -58,7 +60,7 @@ log = get_logger(__name__)
 TEST_PRECISIONS: tuple[str, ...] = ("32-true", "trainer")
 
 
-class GAGeoLitModule(pl.LightningModule):
+class GAGeoLitModule(ReleaseGradientsAfterStep, pl.LightningModule):
     """Trains / evaluates a GAGeo network with the paper's recipe.
 
     Args:

@@ -22,8 +22,27 @@ INFERENCE_PRECISIONS = ("fp32", "bf16")
 EMULATE_BF16_ENV = "GAGEO_EMULATE_BF16"
 
 
+# oneDNN's instruction-set cap, read when oneDNN starts (``DNNL_MAX_CPU_ISA`` is its older name): capped below
+# AVX512_CORE_BF16, oneDNN leaves the bf16 units unused and emulates bf16 even on a CPU that has them. With
+# ``ATEN_CPU_CAPABILITY=avx2`` beside it, this is how a benchmark runs the AVX2-only path on a newer CPU.
+ONEDNN_ISA_ENVS = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")
+_ONEDNN_ISAS_WITHOUT_BF16 = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE", "AVX512_CORE_VNNI")
+
+
+def onednn_isa_cap() -> str | None:
+    """The oneDNN instruction-set cap set in the environment (upper case), or None (no cap: ``ALL``)."""
+    for env in ONEDNN_ISA_ENVS:
+        value = os.environ.get(env, "").strip().upper()
+        if value and value not in ("ALL", "DEFAULT"):
+            return value
+    return None
+
+
 def cpu_supports_bf16() -> bool:
-    """Whether this CPU has native bf16 (AVX512-BF16 or AMX); without it bf16 autocast is emulated."""
+    """Whether this CPU has native bf16 (AVX512-BF16 or AMX) and oneDNN may use it (no cap below
+    AVX512_CORE_BF16, :func:`onednn_isa_cap`); without it bf16 autocast is emulated."""
+    if onednn_isa_cap() in _ONEDNN_ISAS_WITHOUT_BF16:
+        return False
     try:
         return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
     except AttributeError:  # older torch
