@@ -15,13 +15,17 @@ and activations together). The official column needs the release (``GAGEO_OFFICI
 comes first; each row gives the step's FLOPs (forward + backward, ``FlopCounterMode``) and the achieved
 fraction of the matmul peak of its precision measured in the same run, and two floors that say which ratio
 is reachable at all: ``floor_s`` (those FLOPs at that peak) and ``state_mb`` (fp32 weights, gradients and
-AdamW moments), each also as a ratio to the official step. A profile table (op groups by self CPU time of
+AdamW moments), each also as a ratio to the official step. (The peak is a short measurement at the start:
+on a shared or throttled machine it can read low, and a row's ``frac_of_matmul`` above 1 says so.)
+``--rounds N`` runs every case N times, interleaved, and keeps each case's fastest round: on a shared
+machine one round's ratios move by ±0.1. A profile table (op groups by self CPU time of
 one more step) puts gageo's step beside the official one, with the ratios. ``ATEN_CPU_CAPABILITY=avx2
 ONEDNN_MAX_CPU_ISA=AVX2`` in the environment runs an AVX2-only CPU's kernels (the header and every title
 say so).
 
     python benchmarks/bench_train_large.py              # ~8 min on a 2-core CPU, ~15 GB peak
-    python benchmarks/bench_train_large.py --precisions fp32,bf16   # both; ~16 min
+    python benchmarks/bench_train_large.py --precisions fp32,bf16   # both; ~25 min
+    python benchmarks/bench_train_large.py --precisions fp32,bf16 --rounds 2 --no-profile
     python benchmarks/bench_train_large.py --smoke      # the same code path at size=tiny, 112 px, no official
 """
 
@@ -111,6 +115,22 @@ def gageo_train_step_case(image_size: int = 224, batch: int = 1, steps: int = 2,
             "flops": flops, "profile": prof, "peak_rss_mb": rss}
 
 
+def merge_rounds(runs: list[dict]) -> dict:
+    """One row from a case's rounds: the first round's entries (FLOPs, profile, counts), the least time of
+    each phase over the rounds, the largest peak RSS, and ``rounds``; a round with an error is reported."""
+    good = [r for r in runs if "error" not in r]
+    if not good:
+        return {**runs[0], "rounds": len(runs)}
+    out = {**good[0], "rounds": len(good)}
+    for key in ("step_s", "forward_s", "backward_s", "optimizer_s"):
+        if all(key in r for r in good):
+            out[key] = min(r[key] for r in good)
+    out["peak_rss_mb"] = max(r["peak_rss_mb"] for r in good)
+    if len(good) < len(runs):
+        out["error"] = next(r["error"] for r in runs if "error" in r)
+    return out
+
+
 def floors(row: dict, peak_gflops: float) -> dict:
     """What no implementation of the same step can go below on this machine: ``floor_s``, the step's FLOPs at
     the matmul peak measured in this run (every FLOP at full rate; attention and the rest count as matmul),
@@ -133,6 +153,9 @@ def main() -> None:
     parser.add_argument("--precisions", default="fp32",
                         help="comma list of fp32 / bf16 (bf16: the forward and criterion under bf16 autocast, as "
                              "Lightning's bf16-mixed, the paper's precision; both codes run each)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="run every case this many times, interleaved; each row keeps its fastest round's "
+                             "times and its largest peak RSS")
     parser.add_argument("--no-profile", action="store_true", help="skip the where-the-time-goes table")
     parser.add_argument("--no-checkpointing-row", action="store_true", help="skip the activation-checkpointing row")
     parser.add_argument("--smoke", action="store_true",
@@ -147,38 +170,52 @@ def main() -> None:
     roof = print_header(args.threads)
     official = official_dir() if args.size == "large" and not args.smoke else None
     profile = not args.no_profile
+    # (activation_checkpointing, fused AdamW): the default first; the smoke run keeps one row of each kind.
+    # Checkpointing rows run with fused AdamW, the fastest optimizer step, so that they show the least time
+    # and memory at which the same gradients come out.
+    cases = [("false", False), ("false", True)]
+    if not args.no_checkpointing_row:
+        cases += [("true", True), ("{every:2}", True)]
+
+    def label(precision: str, ckpt: str, fused: bool) -> str:
+        return (f"gageo {precision}" + ("" if ckpt == "false" else f" + checkpointing {ckpt}")
+                + (" + fused AdamW" if fused else ""))
+
+    # every case once per round, the official one first in each precision: with --rounds > 1 the load of a
+    # shared machine falls on all of them alike, and each keeps its least disturbed round (merge_rounds)
+    measured: dict[str, list[dict]] = {}
+    for round_index in range(args.rounds):
+        profile_now = profile and round_index == 0
+        for precision in precisions:
+            if official is not None:
+                measured.setdefault(f"official {precision}", []).append(run_isolated(
+                    official_train_step_case, threads=args.threads, timeout_s=3600, path=str(official),
+                    image_size=args.image_size, steps=args.steps, profile=profile_now, precision=precision))
+            for ckpt, fused in cases:
+                measured.setdefault(label(precision, ckpt, fused), []).append(run_isolated(
+                    gageo_train_step_case, threads=args.threads, timeout_s=3600, image_size=args.image_size,
+                    steps=args.steps, activation_checkpointing=ckpt, size=args.size,
+                    profile=profile_now and ckpt == "false" and not fused, fused=fused, precision=precision))
+    results = {name: merge_rounds(runs) for name, runs in measured.items()}
+
     rows = []
     profiles: dict[str, dict | None] = {}
-    official_rows: dict[str, dict] = {}
     for precision in precisions:
         # FLOPs are the same work at either precision; the achieved fraction is of that precision's peak
         peak = roof["bf16_gflops"] if precision == "bf16" and roof.get("bf16_gflops") else roof["fp32_gflops"]
-        if official is not None:
-            off = run_isolated(official_train_step_case, threads=args.threads, timeout_s=3600, path=str(official),
-                               image_size=args.image_size, steps=args.steps, profile=profile, precision=precision)
-            official_rows[precision] = off
+        off = results.get(f"official {precision}")
+        if off is not None:
             got = achieved(off.get("flops"), off.get("step_s"), peak)
             rows.append({"case": f"official {precision}", **off, "gflop_per_step": got.get("gflop"),
                          "frac_of_matmul": got.get("frac_of_peak")})
             profiles[f"official {precision}"] = off.get("profile")
-        # (activation_checkpointing, fused AdamW): the default first; the smoke run keeps one row of each kind
-        # checkpointing rows run with fused AdamW: the fastest optimizer step, so that they show the least
-        # time and memory at which the same gradients come out
-        cases = [("false", False), ("false", True)]
-        if not args.no_checkpointing_row:
-            cases += [("true", True), ("{every:2}", True)]
         for ckpt, fused in cases:
-            default_row = ckpt == "false" and not fused
-            r = run_isolated(gageo_train_step_case, threads=args.threads, timeout_s=3600, image_size=args.image_size,
-                             steps=args.steps, activation_checkpointing=ckpt, size=args.size,
-                             profile=profile and default_row, fused=fused, precision=precision)
+            r = results[label(precision, ckpt, fused)]
             got = achieved(r.get("flops"), r.get("step_s"), peak)
-            label = (f"gageo {precision}" + ("" if ckpt == "false" else f" + checkpointing {ckpt}")
-                     + (" + fused AdamW" if fused else ""))
-            row = {"case": label, **r, **floors(r, peak),
+            row = {"case": label(precision, ckpt, fused), **r, **floors(r, peak),
                    "gflop_per_step": got.get("gflop"), "frac_of_matmul": got.get("frac_of_peak")}
             # against the official code at the same precision, and against its fp32 step
-            for key, ref in (("", official_rows.get(precision)), ("_fp32", official_rows.get("fp32"))):
+            for key, ref in (("", off), ("_fp32", results.get("official fp32"))):
                 if ref and "step_s" in ref and "step_s" in r:
                     row[f"time_vs_official{key}"] = r["step_s"] / ref["step_s"]
                     row[f"memory_vs_official{key}"] = r["peak_rss_mb"] / ref["peak_rss_mb"]
@@ -187,16 +224,15 @@ def main() -> None:
                         row[f"floor_vs_official{key}"] = row["floor_s"] / ref["step_s"]
                     if "state_mb" in row:
                         row[f"state_vs_official{key}"] = row["state_mb"] / ref["peak_rss_mb"]
-            off = official_rows.get(precision)
             if off and off.get("flops") and r.get("flops"):
                 row["gflop_vs_official"] = r["flops"] / off["flops"]
-            if default_row:
+            if ckpt == "false" and not fused:
                 profiles[f"gageo {precision}"] = r.get("profile")
             rows.append(row)
-    columns = ["case", "trainable_m", "step_s", "forward_s", "backward_s", "optimizer_s", "peak_rss_mb",
+    columns = ["case", "rounds", "trainable_m", "step_s", "forward_s", "backward_s", "optimizer_s", "peak_rss_mb",
                "time_vs_official", "memory_vs_official", "floor_s", "floor_vs_official", "state_mb",
                "state_vs_official"]
-    if "fp32" in official_rows and precisions != ["fp32"]:
+    if "official fp32" in results and precisions != ["fp32"]:
         columns += ["time_vs_official_fp32", "memory_vs_official_fp32", "floor_vs_official_fp32"]
     columns += ["gflop_per_step", "gflop_vs_official", "frac_of_matmul", "error"]
     write_table("train_step_large", rows, columns,

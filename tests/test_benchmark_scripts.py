@@ -134,6 +134,23 @@ def test_bench_model_smoke_with_flops_and_profile(tmp_path):
     assert [r["case"] for r in multi] == ["tiny 112"] and float(multi[0]["ratio"]) > 0
 
 
+def test_bench_train_large_merges_rounds_fastest_time_largest_memory():
+    import sys
+
+    sys.path.insert(0, str(BENCH))
+    from bench_train_large import merge_rounds
+
+    runs = [{"step_s": 3.0, "forward_s": 1.0, "backward_s": 1.5, "optimizer_s": 0.5, "peak_rss_mb": 100.0, "flops": 7},
+            {"step_s": 2.0, "forward_s": 1.2, "backward_s": 0.9, "optimizer_s": 0.4, "peak_rss_mb": 120.0, "flops": 7}]
+    merged = merge_rounds(runs)
+    assert merged == {"step_s": 2.0, "forward_s": 1.0, "backward_s": 0.9, "optimizer_s": 0.4, "peak_rss_mb": 120.0,
+                      "flops": 7, "rounds": 2}
+    # a failed round is not hidden: the others are merged and its error is reported
+    failed = merge_rounds([runs[0], {"error": "timed out after 3600 s"}])
+    assert failed["rounds"] == 1 and failed["step_s"] == 3.0 and failed["error"] == "timed out after 3600 s"
+    assert merge_rounds([{"error": "x"}]) == {"error": "x", "rounds": 1}
+
+
 def test_bench_train_large_smoke(tmp_path):
     # both precisions: bf16 is the paper's bf16-mixed (autocast), emulated where this CPU has no native bf16
     _run("bench_train_large.py", "--smoke", "--threads", "1", "--precisions", "fp32,bf16", out=tmp_path)
