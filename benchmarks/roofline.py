@@ -97,10 +97,10 @@ def bf16_is_native(flags: Mapping[str, bool | None] | None = None) -> bool | Non
     """True where the CPU multiplies bf16 in hardware (AVX512_BF16 or AMX) and oneDNN may use it, False where
     oneDNN emulates it (no such unit, or a ``ONEDNN_MAX_CPU_ISA`` cap below it), None where the flags are
     unknown."""
-    from gageo.utils.precision import _ONEDNN_ISAS_WITHOUT_BF16, onednn_isa_cap
+    from gageo.utils.precision import onednn_cap_excludes_bf16
 
     flags = flags if flags is not None else cpu_flags()[0]
-    if onednn_isa_cap() in _ONEDNN_ISAS_WITHOUT_BF16:
+    if onednn_cap_excludes_bf16():
         return False
     if flags.get("avx512_bf16") or flags.get("amx_bf16"):
         return True

@@ -38,10 +38,15 @@ def onednn_isa_cap() -> str | None:
     return None
 
 
+def onednn_cap_excludes_bf16() -> bool:
+    """Whether :func:`onednn_isa_cap` is below AVX512_CORE_BF16, so that bf16 runs emulated on any CPU."""
+    return onednn_isa_cap() in _ONEDNN_ISAS_WITHOUT_BF16
+
+
 def cpu_supports_bf16() -> bool:
     """Whether this CPU has native bf16 (AVX512-BF16 or AMX) and oneDNN may use it (no cap below
-    AVX512_CORE_BF16, :func:`onednn_isa_cap`); without it bf16 autocast is emulated."""
-    if onednn_isa_cap() in _ONEDNN_ISAS_WITHOUT_BF16:
+    AVX512_CORE_BF16, :func:`onednn_cap_excludes_bf16`); without it bf16 autocast is emulated."""
+    if onednn_cap_excludes_bf16():
         return False
     try:
         return bool(torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
