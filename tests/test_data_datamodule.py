@@ -203,6 +203,9 @@ def test_hydra_instantiates_the_data_configs(tmp_path, name):
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
+    from gageo.config import register_resolvers
+
+    register_resolvers()  # the data configs use ${gageo_synthcity_dir:...}; alone, no other test registers it
     path = Path(__file__).resolve().parents[1] / "conf" / "data" / f"{name}.yaml"
     if not path.is_file():
         pytest.skip(reason=f"{path} not present")
@@ -312,3 +315,28 @@ def test_cvogl_settings_are_parsed_once():
     assert CVOGLSettings.from_any({"subsets": []}).subsets == ()  # explicitly none
     with pytest.raises(ValueError, match=r"unknown cvogl setting\(s\) \['subset'\]"):
         CVOGLSettings.from_any({"subset": ["CVOGL_SVI"]})
+
+
+def test_sample_loading_seeds_only_the_cpu_generators(folder, monkeypatch):
+    """A sample is loaded under its own seed on the CPU generators alone: no accelerator generator is
+    reseeded (``torch.manual_seed`` would reset the training's CUDA stream with every sample, since
+    ``fork_rng(devices=[])`` restores the CPU state only), and the global CPU state is restored."""
+    from gageo.data.resumable_loader import SeededDataset
+
+    touched = []
+    for backend in ("cuda", "xpu", "mtia", "mps"):
+        module = getattr(torch, backend, None)
+        if module is not None and hasattr(module, "manual_seed_all"):
+            monkeypatch.setattr(module, "manual_seed_all", lambda seed, b=backend: touched.append(b))
+    dm = _dm(folder)
+    dm.setup("fit")
+    seeded = SeededDataset(dm.train_dataset, seed=5)
+    torch.manual_seed(77)
+    touched.clear()
+    before = torch.get_rng_state()
+    first = seeded[(1, 3)]
+    assert touched == [] and torch.equal(torch.get_rng_state(), before)
+    torch.manual_seed(999)  # whatever ran before: the same sample
+    again = seeded[(1, 3)]
+    assert torch.equal(first["reference_image"], again["reference_image"])
+    assert torch.equal(first["query_image"], again["query_image"])

@@ -62,7 +62,13 @@ class EpochTaggedSampler(Sampler):
 
 class SeededDataset(Dataset):
     """Loads sample ``index`` of epoch ``epoch`` (given as a pair) under its own RNG seeds; the global
-    RNG state is restored afterwards, so loading has no side effect on the training RNG."""
+    RNG state is restored afterwards, so loading has no side effect on the training RNG.
+
+    Only the CPU generators are seeded (torch's default generator, ``random``, NumPy): samples are
+    made on the CPU. ``torch.manual_seed`` would also reseed every accelerator's generator, which
+    ``fork_rng(devices=[])`` does not restore (with ``num_workers=0`` on a GPU, the training's CUDA
+    stream would be reset by every sample), and it queues a lazy accelerator call with a recorded
+    stack trace each time (a third of a laptop batch's loading time)."""
 
     def __init__(self, dataset: Dataset, seed: int) -> None:
         self.dataset = dataset
@@ -81,7 +87,7 @@ class SeededDataset(Dataset):
         seed = sample_seed(self.seed, epoch, index)
         py_state, np_state = random.getstate(), np.random.get_state()
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
+            torch.default_generator.manual_seed(seed)
             random.seed(seed)
             np.random.seed(seed % (2**32))
             try:
