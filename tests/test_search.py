@@ -126,7 +126,9 @@ class RedStub(nn.Module):
 
 @pytest.fixture()
 def searcher() -> AreaSearcher:
-    return AreaSearcher(RedStub(), SearchSettings(model_gsd_m=GSD, overlap=0.5, batch_size=8))
+    # RedStub's encoder gives no patch tokens, so no coarse score: ranked by objectness alone (the coarse
+    # score's part of the default ranking is tested in test_search_ranking.py)
+    return AreaSearcher(RedStub(), SearchSettings(model_gsd_m=GSD, overlap=0.5, batch_size=8, rank_by="objectness"))
 
 
 def _target_polygon() -> Polygon:

@@ -82,11 +82,11 @@ def _same(a, b) -> None:
 
 # ------------------------------------------------------------------------------------------ coarse stage
 def test_coarse_off_and_k_at_least_the_windows_are_the_exhaustive_search(area_tif, red_query):
-    exhaustive = _searcher().search(red_query, area_tif, point=(60, 45))
+    exhaustive = _searcher(rank_by="objectness").search(red_query, area_tif, point=(60, 45))
     assert exhaustive.windows_full == exhaustive.windows_searched == 35 and exhaustive.coarse_scores == {}
     for k in (0, 35, 100):
         net = CountingStub()
-        res = _searcher(net, coarse_top_k=k).search(red_query, area_tif, point=(60, 45))
+        res = _searcher(net, coarse_top_k=k, rank_by="objectness").search(red_query, area_tif, point=(60, 45))
         _same(res, exhaustive)
         assert net.rows == 35 and res.full_windows == list(range(35))
     # with a prior, K >= the windows the prior leaves is again the exhaustive search of those windows

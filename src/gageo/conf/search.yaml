@@ -89,6 +89,14 @@ search:
   # "not found": candidates scoring below it are dropped (null = always return top_k; else in [0, 1]); a
   # query left with none reports found: false with its best score
   min_score: null
+  # how the windows' answers are ordered before duplicates are merged: objectness (the best object query's
+  # objectness) | objectness_and_coarse (its z-score over the query's windows + coarse_weight x the z-score
+  # of the window's coarse_score, computed for every searched window even without a coarse stage; the
+  # candidates' score, which min_score thresholds, stays the objectness)
+  rank_by: objectness_and_coarse
+  # the coarse score's weight in objectness_and_coarse (a number >= 0); 1.0 was chosen on the seen cities'
+  # validation queries (docs/search.md)
+  coarse_weight: 1.0
 
 # batch mode and the evaluation: Lightning's predict loop (devices: N with strategy: ddp where available)
 trainer:

@@ -129,7 +129,10 @@ class CoarseEmbeddings:
         if tokens is None or tokens.ndim != 2:
             raise PredictInputError(f"search.coarse_score={self.score}: the network's encode() "
                                     f"gives no {side}_tokens [P², C] patch tokens (contracts §2); got "
-                                    f"{sorted(features)}")
+                                    f"{sorted(features)}. The coarse score is used by the coarse stage "
+                                    f"(search.coarse_top_k) and by search.rank_by=objectness_and_coarse (the "
+                                    f"default); without patch tokens use search.rank_by=objectness and no "
+                                    f"coarse stage")
         return tokens
 
     def _self_paired(self, features: Sequence[dict[str, Tensor]], prompt_type: str | None = None,

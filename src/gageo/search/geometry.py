@@ -15,7 +15,10 @@ query's optical axis on the satellite image is ``R[:2, 2]`` = (east, south) comp
 
 Windows overlap, so one building is found by several windows: ``merge_candidates`` keeps the best-scoring
 answer and drops every other whose footprint IoU with a kept one reaches ``nms_iou`` (greedy NMS on shapely
-polygons), counting the dropped ones in the kept candidate's ``merged``.
+polygons), counting the dropped ones in the kept candidate's ``merged``. "Best" is the objectness, or with
+``search.rank_by=objectness_and_coarse`` the ``rank_score`` of ``rank_scores``, which adds the window's coarse
+retrieval score to it (both standardised over the query's windows); the candidate's ``score`` stays the
+objectness either way, the value ``min_score`` thresholds.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Candidate", "box_to_map", "heading_from_rotation_deg", "mask_footprint", "merge_candidates",
-           "polygon_iou"]
+           "polygon_iou", "rank_scores"]
 
 
 @dataclass(frozen=True)
@@ -49,6 +52,7 @@ class Candidate:
     roll_deg: float = 0.0
     object_query: int = 0
     merged: int = 0                               # duplicates from overlapping windows merged into it
+    rank_score: float | None = None               # what orders it before merging (None: the score; rank_scores)
 
     @property
     def centre_xy(self) -> tuple[float, float]:
@@ -110,10 +114,28 @@ def polygon_iou(a: Any, b: Any) -> float:
     return float(inter / union) if union > 0 else 0.0
 
 
+def _standardised(values: np.ndarray) -> np.ndarray:
+    """(v - mean) / std over the query's windows; all zeros when they are all equal (one window)."""
+    std = float(values.std())
+    return np.zeros_like(values) if std == 0.0 else (values - values.mean()) / std
+
+
+def rank_scores(objectness: Sequence[float], coarse: Sequence[float], coarse_weight: float) -> list[float]:
+    """``search.rank_by=objectness_and_coarse``: z(objectness) + coarse_weight * z(coarse score), each
+    standardised over the same windows of one query (their scales differ: a sigmoid near 0.5 against a
+    cosine), so the two pieces of evidence count alike whatever the checkpoint's calibration."""
+    obj = np.asarray(objectness, dtype=np.float64)
+    crs = np.asarray(coarse, dtype=np.float64)
+    if obj.shape != crs.shape:
+        raise ValueError(f"rank_scores: {obj.size} objectness values for {crs.size} coarse scores")
+    return [float(v) for v in _standardised(obj) + float(coarse_weight) * _standardised(crs)]
+
+
 def merge_candidates(candidates: Sequence[Candidate], nms_iou: float = 0.3,
                      top_k: int | None = None) -> list[Candidate]:
-    """Greedy NMS by footprint IoU, best score first; at most ``top_k`` kept (None = all)."""
-    order = sorted(candidates, key=lambda c: (-c.score, c.window))
+    """Greedy NMS by footprint IoU, best first (``rank_score`` where set, else ``score``); at most
+    ``top_k`` kept (None = all)."""
+    order = sorted(candidates, key=lambda c: (-(c.score if c.rank_score is None else c.rank_score), c.window))
     kept: list[Candidate] = []
     merged: list[int] = []
     for cand in order:

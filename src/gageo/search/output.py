@@ -63,6 +63,7 @@ def _candidate_properties(result: Any, rank: int, cand: Any) -> dict[str, Any]:
 
     return {
         "rank": rank, "score": round(cand.score, 6), "query_id": result.query.id,
+        "rank_score": None if cand.rank_score is None else round(cand.rank_score, 6),
         "map_crs": result.area.crs_string, "map_geometry": mapping(cand.footprint),
         "footprint_area_m2": round(float(cand.footprint.area), 3),
         "centre_map": [round(v, 3) for v in cand.centre_xy],
@@ -89,6 +90,7 @@ def _stages(result: Any) -> dict[str, Any]:
     return {"windows_full": getattr(result, "windows_full", result.windows_searched),
             "coarse_top_k": None if getattr(result, "settings", None) is None else result.settings.coarse_top_k,
             "coarse_score": None if getattr(result, "settings", None) is None else result.settings.coarse_score,
+            "rank_by": None if getattr(result, "settings", None) is None else result.settings.rank_by,
             "stage_seconds": {k: round(v, 4) for k, v in (getattr(result, "stage_seconds", None) or {}).items()}}
 
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import torch
@@ -47,6 +48,7 @@ from gageo.search.geometry import (
     heading_from_rotation_deg,
     mask_footprint,
     merge_candidates,
+    rank_scores,
 )
 from gageo.search.grid import SearchWindow, window_grid, window_side_px, windows_near
 from gageo.search.query import PreparedQuery, Prior, prepare_query
@@ -72,8 +74,6 @@ class AreaSearcher:
 
     def __init__(self, model: Any, settings: SearchSettings | None = None, device: str | None = None,
                  net_overrides: dict | None = None, allow_pickle: bool = False, **overrides: Any) -> None:
-        from dataclasses import replace
-
         from gageo.inference.predictor import Predictor
 
         if isinstance(model, Predictor):
@@ -208,9 +208,11 @@ class AreaSearcher:
     def coarse_stage(self, query: PreparedQuery, raster: AreaRaster, ds: Any, chosen: list[SearchWindow],
                      progress: bool = False) -> tuple[list[SearchWindow], dict[int, float]]:
         """(the windows for the full network, grid index -> coarse score): every window of ``chosen`` when
-        the coarse stage is off or K covers them all (no score computed), else the K best in grid order."""
+        the coarse stage is off or K covers them all, else the K best in grid order. The scores are computed
+        when the coarse stage runs or the ranking needs them (``rank_by=objectness_and_coarse``), else {}."""
         k = self.settings.coarse_top_k
-        if not k or k >= len(chosen):
+        keep_all = not k or k >= len(chosen)
+        if keep_all and not self.settings.needs_coarse_scores:
             return chosen, {}
         q = self.coarse_query_embedding(query, self.query_features(query))
         scores: list[float] = []
@@ -220,7 +222,8 @@ class AreaSearcher:
             scores += window_scores(q, self.coarse_window_embeddings(raster, part, self.read_windows(ds, raster, part)))
             bar.update(len(part))
         bar.close()
-        return [chosen[i] for i in select_top_k(scores, k)], {w.index: sc for w, sc in zip(chosen, scores, strict=True)}
+        by_window = {w.index: sc for w, sc in zip(chosen, scores, strict=True)}
+        return (chosen if keep_all else [chosen[i] for i in select_top_k(scores, k)]), by_window
 
     def finish(self, query: PreparedQuery, raster: AreaRaster, windows: list[SearchWindow],
                chosen: list[SearchWindow], raw: list[Candidate], prior: Prior | None, seconds: float,
@@ -231,6 +234,13 @@ class AreaSearcher:
         t = time.perf_counter()
         k = self.settings.top_k if top_k is None else top_k
         full = chosen if full is None else full
+        if self.settings.rank_by == "objectness_and_coarse" and raw:
+            if coarse_scores is None or any(c.window not in coarse_scores for c in raw):
+                raise ValueError("search.rank_by=objectness_and_coarse: a window answer has no coarse score "
+                                 "(finish() needs the coarse_stage() scores of every window that ran)")
+            ranks = rank_scores([c.score for c in raw], [coarse_scores[c.window] for c in raw],
+                                self.settings.coarse_weight)
+            raw = [replace(c, rank_score=r) for c, r in zip(raw, ranks, strict=True)]
         candidates = merge_candidates(raw, self.settings.nms_iou, k)
         best = max((c.score for c in raw), default=None)
         if self.settings.min_score is not None:

@@ -15,7 +15,12 @@ from typing import Any
 
 from gageo.inference.errors import PredictInputError
 
-__all__ = ["SearchSettings", "check_setting", "default_model_gsd_m", "is_number", "is_positive", "is_whole"]
+# how the windows' answers are ordered before merging (gageo.search.geometry.rank_scores):
+# objectness: the best object query's objectness alone; objectness_and_coarse: its z-score over the query's
+# searched windows plus coarse_weight times the z-score of the window's coarse score
+RANK_BY = ("objectness", "objectness_and_coarse")
+
+__all__ = ["RANK_BY", "SearchSettings", "check_setting", "default_model_gsd_m", "is_number", "is_positive", "is_whole"]
 
 
 def default_model_gsd_m() -> float:
@@ -44,6 +49,8 @@ class SearchSettings:
     coarse_score: str = "encoder"
     coarse_pool: int = 1
     min_score: float | None = None         # None: always return top_k candidates
+    rank_by: str = "objectness_and_coarse"  # objectness | objectness_and_coarse (RANK_BY)
+    coarse_weight: float = 1.0             # the coarse score's weight in objectness_and_coarse (>= 0)
 
     def __post_init__(self) -> None:
         # checked at construction, so a bad value names its key instead of giving an empty or odd result
@@ -77,11 +84,19 @@ class SearchSettings:
         if self.min_score is not None:
             check_setting("min_score", self.min_score, "null or a number in [0, 1] (a score)",
                           lambda v: is_number(v) and 0 <= v <= 1)
+        check_setting("rank_by", self.rank_by, " or ".join(RANK_BY), lambda v: v in RANK_BY)
+        check_setting("coarse_weight", self.coarse_weight, "a finite number >= 0",
+                      lambda v: is_number(v) and math.isfinite(v) and v >= 0)
 
     @property
     def coarse(self) -> bool:
         """Whether the coarse stage runs (``coarse_top_k`` >= 1)."""
         return bool(self.coarse_top_k)
+
+    @property
+    def needs_coarse_scores(self) -> bool:
+        """Whether every searched window gets a coarse score: for the coarse stage, or for the ranking."""
+        return self.coarse or self.rank_by == "objectness_and_coarse"
 
 
 def is_number(value: Any) -> bool:
