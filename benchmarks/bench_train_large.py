@@ -14,11 +14,11 @@ and activations together). The official column needs the release (``GAGEO_OFFICI
 ``../shared/official``); without it only gageo's rows are printed. The roofline header (``roofline.py``)
 comes first; each row gives the step's FLOPs (forward + backward, ``FlopCounterMode``) and the achieved
 fraction of the matmul peak of its precision measured in the same run, and two floors that say which ratio
-is reachable at all: ``floor_s`` (those FLOPs at that peak) and ``state_mb`` (fp32 weights, gradients and
+is reachable without doing less work: ``floor_s`` (those FLOPs at that peak) and ``state_mb`` (fp32 weights, gradients and
 AdamW moments), each also as a ratio to the official step. (The peak is a short measurement at the start:
 on a shared or throttled machine it can read low, and a row's ``frac_of_matmul`` above 1 says so.)
 ``--rounds N`` runs every case N times, interleaved, and keeps each case's fastest round: on a shared
-machine one round's ratios move by ±0.1. A profile table (op groups by self CPU time of
+machine one round's ratios moved by up to ±0.15 (2026-12-24). A profile table (op groups by self CPU time of
 one more step) puts gageo's step beside the official one, with the ratios. ``ATEN_CPU_CAPABILITY=avx2
 ONEDNN_MAX_CPU_ISA=AVX2`` in the environment runs an AVX2-only CPU's kernels (the header and every title
 say so).
@@ -132,10 +132,12 @@ def merge_rounds(runs: list[dict]) -> dict:
 
 
 def floors(row: dict, peak_gflops: float) -> dict:
-    """What no implementation of the same step can go below on this machine: ``floor_s``, the step's FLOPs at
-    the matmul peak measured in this run (every FLOP at full rate; attention and the rest count as matmul),
-    and ``state_mb``, the fp32 weights, gradients and AdamW's two moments (4 + 4 + 8 bytes a trainable
-    parameter, 4 a frozen one), which live through every step whatever is recomputed."""
+    """Lower bounds of this step as it is computed here: ``floor_s``, its FLOPs at the matmul peak measured
+    in this run (every FLOP at full rate; attention and the rest count as matmul; a step doing fewer FLOPs,
+    or a peak read low on a busy machine, goes below it), and ``state_mb``, the fp32 weights, gradients and
+    AdamW's two moments (4 + 4 + 8 bytes a trainable parameter, 4 a frozen one), which live through every
+    step whatever is recomputed (only a smaller optimizer state, such as bf16 or 8-bit moments, or ZeRO
+    sharding over ranks, goes below it)."""
     out = {}
     if row.get("flops"):
         out["floor_s"] = row["flops"] / (peak_gflops * 1e9)
