@@ -11,7 +11,9 @@ Where the folder (or a file a test needs) is absent the test skips with the reas
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -19,8 +21,11 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 # Image-check caches of read-only dataset folders (the shared reference data) go to the user cache
-# folder; during tests that is a throw-away folder, never the user's ~/.cache.
-os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="gageo-test-cache-")
+# folder; during tests that is a throw-away folder, never the user's ~/.cache, removed when the test
+# process ends (each pytest process and xdist worker makes its own; they used to pile up in /tmp)
+_TEST_CACHE_HOME = tempfile.mkdtemp(prefix="gageo-test-cache-")
+os.environ["XDG_CACHE_HOME"] = _TEST_CACHE_HOME
+atexit.register(shutil.rmtree, _TEST_CACHE_HOME, ignore_errors=True)
 SHIPPED_REFERENCE_DIR = Path(__file__).resolve().parent / "reference"
 REFERENCE_DIR = Path(os.environ.get("GAGEO_REFERENCE_DIR") or SHIPPED_REFERENCE_DIR)
 REQUIRE_REFERENCE = os.environ.get("GAGEO_REQUIRE_REFERENCE", "").strip().lower() not in ("", "0", "false", "no")
