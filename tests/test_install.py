@@ -51,8 +51,11 @@ def venv(tmp_path_factory) -> Path:
     # the dependencies: this environment's site-packages as a plain path entry (its .pth files, the
     # editable gageo among them, are not processed from there)
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    # without PYTHONPATH: a checkout's src/ on it (PYTHONPATH=src pytest) shows pip the editable install's
+    # gageo.egg-info, and pip then skips the wheel as "already installed"
     subprocess.run([sys.executable, "-m", "pip", "--python", str(env_dir / "bin" / "python"), "install", "-q",
-                    "--no-deps", "--no-index", str(wheel)], check=True, capture_output=True, text=True, timeout=600)
+                    "--no-deps", "--no-index", str(wheel)], check=True, capture_output=True, text=True, timeout=600,
+                   env=_clean_env())
     return env_dir
 
 
