@@ -88,6 +88,13 @@ def test_rank_scores_by_hand():
     assert rank_scores([0.4, 0.4], [0.2, 0.9], 0.0) == [0.0, 0.0]
     with pytest.raises(ValueError, match="2 objectness values for 3 coarse scores"):
         rank_scores([0.1, 0.2], [0.1, 0.2, 0.3], 1.0)
+    # with a prior: + prior_weight * z(-distance); distances 10, 20, 60 m: mean 30, std sqrt(1400 / 3)
+    sd = (1400 / 3) ** 0.5
+    with_prior = rank_scores([0.5, 0.6, 0.7], [0.9, 0.1, 0.5], 2.0, [10.0, 20.0, 60.0], 0.5)
+    np.testing.assert_allclose(with_prior, [e + 0.5 * d / sd for e, d in zip(expected, [20.0, 10.0, -30.0])],
+                               rtol=1e-12)
+    with pytest.raises(ValueError, match="3 objectness values for 2 prior distances"):
+        rank_scores([0.5, 0.6, 0.7], [0.9, 0.1, 0.5], 1.0, [1.0, 2.0], 1.0)
 
 
 def test_merge_orders_by_rank_score_where_set_and_keeps_the_score():
@@ -133,11 +140,31 @@ def test_with_a_coarse_stage_the_ranking_standardises_over_the_windows_that_ran(
     assert res.windows_full == 6 and len(res.coarse_scores) == 35 and _is(res.candidates[0], _target_polygon())
 
 
+def test_a_prior_ranks_nearer_answers_higher(decoy_tif, red_query):
+    """A prior whose disc admits every window, centred on the decoy: with prior_weight 0 the ranking is the
+    one without a prior (the red building first); weighted, the decoy next to the fix comes first."""
+    from gageo.search import Prior
+
+    decoy = _decoy_polygon().centroid
+    prior = Prior(decoy.x, decoy.y, 400.0)
+    for weight, expected in ((0.0, _target_polygon()), (5.0, _decoy_polygon())):
+        searcher = AreaSearcher(DecoyStub(), SearchSettings(model_gsd_m=GSD, overlap=0.5, batch_size=8,
+                                                            prior_weight=weight))
+        res = searcher.search(red_query, decoy_tif, point=(60, 45), prior=prior)
+        assert res.windows_searched == 35 and _is(res.candidates[0], expected), weight
+    # rank_by=objectness ignores the weight: the prior only limits the windows
+    searcher = AreaSearcher(DecoyStub(), SearchSettings(model_gsd_m=GSD, overlap=0.5, rank_by="objectness",
+                                                        prior_weight=5.0))
+    res = searcher.search(red_query, decoy_tif, point=(60, 45), prior=Prior(decoy.x, decoy.y, 400.0))
+    assert res.candidates[0].rank_score is None
+
+
 @pytest.mark.parametrize(("key", "value", "expected"), [
     ("rank_by", "coarse", r"search\.rank_by='coarse': expected objectness or objectness_and_coarse"),
     ("coarse_weight", -0.5, r"search\.coarse_weight=-0\.5: expected a finite number >= 0"),
     ("coarse_weight", float("inf"), r"search\.coarse_weight=inf"),
     ("coarse_weight", True, r"search\.coarse_weight=True"),
+    ("prior_weight", -1.0, r"search\.prior_weight=-1\.0: expected a finite number >= 0"),
 ])
 def test_ranking_settings_are_checked_naming_their_key(key, value, expected):
     with pytest.raises(PredictInputError, match=expected):

@@ -97,6 +97,10 @@ search:
   # the coarse score's weight in objectness_and_coarse (a number >= 0); 1.0 was chosen on the seen cities'
   # validation queries (docs/search.md)
   coarse_weight: 1.0
+  # with a prior, objectness_and_coarse also adds prior_weight x the z-score of minus the distance from the
+  # prior's centre to each answer's footprint (a number >= 0; 0 = the prior only limits the windows); 1.0
+  # was chosen on the seen cities' validation queries (docs/search.md)
+  prior_weight: 1.0
 
 # batch mode and the evaluation: Lightning's predict loop (devices: N with strategy: ddp where available)
 trainer:

@@ -120,15 +120,24 @@ def _standardised(values: np.ndarray) -> np.ndarray:
     return np.zeros_like(values) if std == 0.0 else (values - values.mean()) / std
 
 
-def rank_scores(objectness: Sequence[float], coarse: Sequence[float], coarse_weight: float) -> list[float]:
+def rank_scores(objectness: Sequence[float], coarse: Sequence[float], coarse_weight: float,
+                prior_distance_m: Sequence[float] | None = None, prior_weight: float = 0.0) -> list[float]:
     """``search.rank_by=objectness_and_coarse``: z(objectness) + coarse_weight * z(coarse score), each
     standardised over the same windows of one query (their scales differ: a sigmoid near 0.5 against a
-    cosine), so the two pieces of evidence count alike whatever the checkpoint's calibration."""
+    cosine), so the pieces of evidence count alike whatever the checkpoint's calibration. With a prior,
+    ``prior_distance_m`` (each answer's footprint centre to the prior's centre) adds prior_weight *
+    z(-distance): of the answers the prior's disc admits, the nearer ones are likelier."""
     obj = np.asarray(objectness, dtype=np.float64)
     crs = np.asarray(coarse, dtype=np.float64)
     if obj.shape != crs.shape:
         raise ValueError(f"rank_scores: {obj.size} objectness values for {crs.size} coarse scores")
-    return [float(v) for v in _standardised(obj) + float(coarse_weight) * _standardised(crs)]
+    total = _standardised(obj) + float(coarse_weight) * _standardised(crs)
+    if prior_distance_m is not None:
+        dist = np.asarray(prior_distance_m, dtype=np.float64)
+        if dist.shape != obj.shape:
+            raise ValueError(f"rank_scores: {obj.size} objectness values for {dist.size} prior distances")
+        total = total + float(prior_weight) * _standardised(-dist)
+    return [float(v) for v in total]
 
 
 def merge_candidates(candidates: Sequence[Candidate], nms_iou: float = 0.3,

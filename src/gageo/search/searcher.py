@@ -28,6 +28,7 @@ default.
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Sequence
@@ -238,8 +239,9 @@ class AreaSearcher:
             if coarse_scores is None or any(c.window not in coarse_scores for c in raw):
                 raise ValueError("search.rank_by=objectness_and_coarse: a window answer has no coarse score "
                                  "(finish() needs the coarse_stage() scores of every window that ran)")
+            distances = None if prior is None else [math.dist(c.centre_xy, (prior.x, prior.y)) for c in raw]
             ranks = rank_scores([c.score for c in raw], [coarse_scores[c.window] for c in raw],
-                                self.settings.coarse_weight)
+                                self.settings.coarse_weight, distances, self.settings.prior_weight)
             raw = [replace(c, rank_score=r) for c, r in zip(raw, ranks, strict=True)]
         candidates = merge_candidates(raw, self.settings.nms_iou, k)
         best = max((c.score for c in raw), default=None)

@@ -17,7 +17,8 @@ from gageo.inference.errors import PredictInputError
 
 # how the windows' answers are ordered before merging (gageo.search.geometry.rank_scores):
 # objectness: the best object query's objectness alone; objectness_and_coarse: its z-score over the query's
-# searched windows plus coarse_weight times the z-score of the window's coarse score
+# searched windows plus coarse_weight times the z-score of the window's coarse score, and, with a prior,
+# prior_weight times the z-score of minus the distance from the prior's centre to the answer's footprint
 RANK_BY = ("objectness", "objectness_and_coarse")
 
 __all__ = ["RANK_BY", "SearchSettings", "check_setting", "default_model_gsd_m", "is_number", "is_positive", "is_whole"]
@@ -51,6 +52,7 @@ class SearchSettings:
     min_score: float | None = None         # None: always return top_k candidates
     rank_by: str = "objectness_and_coarse"  # objectness | objectness_and_coarse (RANK_BY)
     coarse_weight: float = 1.0             # the coarse score's weight in objectness_and_coarse (>= 0)
+    prior_weight: float = 1.0              # with a prior: the weight of -(distance to the fix) in it (>= 0)
 
     def __post_init__(self) -> None:
         # checked at construction, so a bad value names its key instead of giving an empty or odd result
@@ -86,6 +88,8 @@ class SearchSettings:
                           lambda v: is_number(v) and 0 <= v <= 1)
         check_setting("rank_by", self.rank_by, " or ".join(RANK_BY), lambda v: v in RANK_BY)
         check_setting("coarse_weight", self.coarse_weight, "a finite number >= 0",
+                      lambda v: is_number(v) and math.isfinite(v) and v >= 0)
+        check_setting("prior_weight", self.prior_weight, "a finite number >= 0",
                       lambda v: is_number(v) and math.isfinite(v) and v >= 0)
 
     @property
