@@ -23,7 +23,7 @@ from gageo.search import AreaSearcher, SearchSettings, prepare_query  # noqa: E4
 from gageo.search.batch import search_batch  # noqa: E402
 from gageo.search.geometry import Candidate, merge_candidates, rank_scores  # noqa: E402
 from test_search import GSD, ORIGIN, TARGET_PX, _target_polygon, _write_tif, one_thread  # noqa: E402, F401
-from test_search_two_stage import TokenStub  # noqa: E402
+from test_search_two_stage import TokenStub, red_query_image, red_target_rgb  # noqa: E402
 
 DECOY_PX = (40, 200, 64, 226)  # raster pixels (col0, row0, col1, row1) of the blue decoy (1.3x the red area), far away
 
@@ -45,10 +45,7 @@ class DecoyStub(TokenStub):
 
 @pytest.fixture(scope="module")
 def decoy_tif(tmp_path_factory):
-    rng = np.random.default_rng(1)
-    rgb = rng.integers(60, 160, size=(300, 400, 3), dtype=np.uint8)
-    c0, r0, c1, r1 = TARGET_PX
-    rgb[r0:r1, c0:c1] = (230, 20, 20)
+    rgb = red_target_rgb(1)
     c0, r0, c1, r1 = DECOY_PX
     rgb[r0:r1, c0:c1] = (20, 20, 230)
     return _write_tif(tmp_path_factory.mktemp("decoy") / "ortho.tif", rgb)
@@ -56,9 +53,7 @@ def decoy_tif(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def red_query() -> np.ndarray:
-    q = np.full((90, 120, 3), 128, np.uint8)
-    q[30:60, 40:80] = (230, 20, 20)
-    return q
+    return red_query_image()
 
 
 def _search(area, query, **settings):

@@ -52,22 +52,32 @@ class CountingStub(TokenStub):
         return super().forward(inputs, return_aux)
 
 
-@pytest.fixture(scope="module")
-def area_tif(tmp_path_factory) -> Path:
-    rng = np.random.default_rng(0)
-    rgb = rng.integers(60, 160, size=(300, 400, 3), dtype=np.uint8)
-    rgb[..., 0] = np.minimum(rgb[..., 0], 150)
+def red_target_rgb(seed: int, red_cap: int | None = None) -> np.ndarray:
+    """A 300 x 400 random grey-ish raster (red channel capped at ``red_cap`` if given) with the red building
+    at ``TARGET_PX``."""
+    rgb = np.random.default_rng(seed).integers(60, 160, size=(300, 400, 3), dtype=np.uint8)
+    if red_cap is not None:
+        rgb[..., 0] = np.minimum(rgb[..., 0], red_cap)
     c0, r0, c1, r1 = TARGET_PX
     rgb[r0:r1, c0:c1] = (230, 20, 20)
-    return _write_tif(tmp_path_factory.mktemp("area2") / "ortho.tif", rgb)
+    return rgb
 
 
-@pytest.fixture(scope="module")
-def red_query() -> np.ndarray:
+def red_query_image() -> np.ndarray:
     """A grey query photo with a red block under the prompt point (60, 45)."""
     q = np.full((90, 120, 3), 128, np.uint8)
     q[30:60, 40:80] = (230, 20, 20)
     return q
+
+
+@pytest.fixture(scope="module")
+def area_tif(tmp_path_factory) -> Path:
+    return _write_tif(tmp_path_factory.mktemp("area2") / "ortho.tif", red_target_rgb(0, red_cap=150))
+
+
+@pytest.fixture(scope="module")
+def red_query() -> np.ndarray:
+    return red_query_image()
 
 
 def _searcher(net=None, **settings) -> AreaSearcher:
