@@ -1,7 +1,7 @@
 """Print, for SynthCity dataset versions side by side, how often a building's own satellite image leaves its
 heading undetermined (``gageo.synthcity.symmetry``), as a Markdown table.
 
-    python scripts/synthcity_symmetry.py [--versions 1,2] [--city-indices 0,1,...] [key=value SynthCitySettings ...]
+    python scripts/synthcity_symmetry.py [--versions 1,2,3] [--city-indices 0,1,...] [key=value SynthCitySettings ...]
 
 Builds the cities in memory (no files are written): a footprint counts as symmetric when it overlaps
 itself turned by 90°, 180° or 270° about its centroid with IoU >= --min-iou, and as identical when its
@@ -36,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
     from gageo.synthcity.symmetry import symmetry_summary
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--versions", default="1,2", help="comma-separated dataset versions")
+    parser.add_argument("--versions", default="1,2,3", help="comma-separated dataset versions")
     parser.add_argument("--city-indices", default="", help="comma-separated city indices (default: every city)")
     parser.add_argument("--min-iou", type=float, default=0.9)
     parser.add_argument("--max-diff", type=float, default=4.0)

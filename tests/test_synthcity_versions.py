@@ -1,7 +1,9 @@
-"""SynthCity dataset versions: version 1 is written bit for bit as before versions existed (file hashes from
-the old generator), version 2 keeps version 1's layout and cameras and adds cues that break the footprints'
-rotation symmetry in the satellite image; the manifest records the version, unknown versions and a folder
-of another version are refused naming the file, and the config picks the version with one value."""
+"""SynthCity dataset versions: version 1 is written bit for bit as before versions existed and version 2 as
+before version 3 existed (file hashes from the older generators); versions 2 and 3 keep version 1's layout
+and cameras and add cues that break the footprints' rotation symmetry in the satellite image (version 3 with
+one marked side, so that the roof keeps its façades' colour); the manifest records the version, unknown
+versions and a folder of another version are refused naming the file, and the config picks the version
+with one value."""
 
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from gageo.synthcity.symmetry import building_symmetry
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")  # pycocotools vs numpy 2
 
 V1_REFERENCE = Path(__file__).parent / "reference" / "synthcity_v1_hashes.json"
+V2_REFERENCE = Path(__file__).parent / "reference" / "synthcity_v2_hashes.json"
 # a small city (each generation here takes about a second)
 TINY = dict(cities=1, unseen_cities=1, ground_pairs_per_city=6, drone_pairs_per_city=6, unseen_pairs_per_city=4,
             city_size_m=260.0, tile_extent_m=160.0, raw_size=214, workers=1)
@@ -42,6 +45,16 @@ def test_version_1_is_written_bit_for_bit_as_before_versions_existed(tmp_path):
     assert sorted(digest) == sorted(reference["files"])
     changed = [name for name in digest if digest[name] != reference["files"][name]]
     assert not changed, f"version 1 output changed: {changed[:5]} (of {len(changed)})"
+
+
+def test_version_2_is_written_bit_for_bit_as_before_version_3_existed(tmp_path):
+    reference = json.loads(V2_REFERENCE.read_text())
+    settings = SynthCitySettings.from_any(reference["settings"])
+    assert settings.version == 2
+    digest = _digest(generate(tmp_path / "v2", settings, progress=False))
+    assert sorted(digest) == sorted(reference["files"])
+    changed = [name for name in digest if digest[name] != reference["files"][name]]
+    assert not changed, f"version 2 output changed: {changed[:5]} (of {len(changed)})"
 
 
 def test_manifests_record_the_version_from_2_on_and_the_fingerprints_differ(tmp_path):
@@ -71,7 +84,7 @@ def test_unknown_and_inconsistent_versions_are_refused_naming_the_manifest(tmp_p
     with pytest.raises(ValueError, match=r"synthcity\.json: its version \(2\) and the version in its settings \(1\)"):
         read_manifest(root)
     with pytest.raises(ValueError, match="version must be one of"):
-        SynthCitySettings(version=3).validate()
+        SynthCitySettings(version=4).validate()
 
 
 def test_a_folder_of_another_version_is_refused_by_ensure_and_replaced_only_on_purpose(tmp_path):
@@ -96,19 +109,46 @@ def test_a_folder_of_another_version_is_refused_by_ensure_and_replaced_only_on_p
 
 @pytest.fixture(scope="module")
 def cities():
-    """City 0 of the tiny settings, version 1 and version 2."""
-    return {v: city_context(SynthCitySettings(**TINY, version=v), 0) for v in (1, 2)}
+    """City 0 of the tiny settings, versions 1, 2 and 3."""
+    return {v: city_context(SynthCitySettings(**TINY, version=v), 0) for v in (1, 2, 3)}
 
 
-def test_version_2_keeps_version_1_layout_sun_and_footprints(cities):
-    a, b = cities[1].city, cities[2].city
+@pytest.mark.parametrize("version", [2, 3])
+def test_versions_2_and_3_keep_version_1_layout_sun_and_footprints(cities, version):
+    a, b = cities[1].city, cities[version].city
     assert len(a.buildings) == len(b.buildings) > 10 and len(a.trees) == len(b.trees)
     assert np.array_equal(a.light.sun_dir, b.light.sun_dir)
     for x, y in zip(a.buildings, b.buildings):
         assert np.array_equal(x.outline, y.outline) and x.height == y.height
+        assert np.array_equal(x.facade_rgb, y.facade_rgb) and np.array_equal(x.roof_rgb, y.roof_rgb)
         assert x.cues is None and y.cues is not None
     # the satellite masks (instance ids) are the same: the cues lie inside the footprints
-    assert np.array_equal(cities[1].sat.instance, cities[2].sat.instance)
+    assert np.array_equal(cities[1].sat.instance, cities[version].sat.instance)
+
+
+def test_version_3_marks_one_side_and_keeps_the_facade_colour_on_the_others(cities):
+    city = cities[3].city
+    marked_sides = set()
+    for b in city.buildings:
+        cues = b.cues
+        assert cues.marked_side in (0, 1, 2, 3)
+        marked_sides.add(cues.marked_side)
+        others = [k for k in range(4) if k != cues.marked_side]
+        assert np.array_equal(cues.side_rgb[others], np.tile(b.facade_rgb, (3, 1)))
+        assert np.abs(cues.side_rgb[cues.marked_side] - b.facade_rgb).max() > 0.1, (b.id, cues.side_rgb)
+        # the marked side's roof band is wider than version 2's trim, and within its bounds
+        thinnest = min(float(min(np.linalg.norm(r[1] - r[0]), np.linalg.norm(r[3] - r[0]))) for r in b.rects)
+        assert min(max(1.2, 0.22 * thinnest), 0.3 * thinnest) == pytest.approx(cues.trim_m)
+        # only the marked side's edges carry a band: its quads are coloured with the accent, none other
+        marked_edges = int((cues.edge_side == cues.marked_side).sum())
+        flat = (city.mesh.instance == b.id) & (city.mesh.material == 0)
+        accent = np.all(city.mesh.albedo[flat] == cues.side_rgb[cues.marked_side], axis=1)
+        assert int(accent.sum()) == 2 * marked_edges   # two triangles per band quad
+    assert marked_sides == {0, 1, 2, 3}
+    # the roof structure and the door are drawn as version 2 draws them (after the marked side)
+    for two, three in zip(cities[2].city.buildings, city.buildings):
+        assert two.cues.marked_side is None
+        assert three.cues.roof_box.shape == two.cues.roof_box.shape == (4, 2)
 
 
 def test_version_2_cues_tell_the_four_sides_apart(cities):
@@ -150,13 +190,13 @@ def test_walls_take_their_sides_colour_in_the_mesh(cities):
     assert np.array_equal(mesh.albedo[walls], expected.astype(np.float32))
 
 
-def test_version_1_roofs_hide_the_heading_and_version_2_roofs_show_it(cities):
+def test_version_1_roofs_hide_the_heading_and_versions_2_and_3_roofs_show_it(cities):
     symmetric = 0
     for bid in sorted(cities[1].sat_boxes):
         if cities[1].sat_visible.get(bid, 0) < 0.9:
             continue
-        one, two = building_symmetry(cities[1], bid), building_symmetry(cities[2], bid)
-        assert one.iou == two.iou   # the same footprints
+        one, two, three = (building_symmetry(cities[v], bid) for v in (1, 2, 3))
+        assert one.iou == two.iou == three.iou   # the same footprints
         turns = one.symmetric_turns(0.9)
         if cities[1].city.building_index[bid].shape == "rect":
             assert 180 in turns, (bid, one.iou)   # a rectangle maps onto itself under a half turn
@@ -164,23 +204,24 @@ def test_version_1_roofs_hide_the_heading_and_version_2_roofs_show_it(cities):
             symmetric += 1
             assert one.roof_diff[turn] == 0.0      # a flat roof of one colour
             assert two.roof_diff[turn] > 8.0, (bid, turn, two.roof_diff)
+            assert three.roof_diff[turn] > 8.0, (bid, turn, three.roof_diff)
     assert symmetric >= 5
 
 
 def test_config_selects_the_version_and_its_own_default_folder():
     from gageo.config import compose_config
 
-    for version, folder in ((1, "synthcity"), (2, "synthcity_v2")):
+    for version, folder in ((1, "synthcity"), (2, "synthcity_v2"), (3, "synthcity_v3")):
         cfg = compose_config("train", ["print_config=false", f"data.synthcity.version={version}"])
         assert Path(cfg.data.root).name == folder
         assert SynthCitySettings.from_any(dict(cfg.data.synthcity)).version == version
     assert default_folder(1) == "synthcity" and default_folder("2") == "synthcity_v2"
-    for bad in (3, "2.5", True, "x"):
+    for bad in (4, "2.5", True, "x"):
         with pytest.raises(ValueError, match="SynthCity dataset versions are"):
             default_folder(bad)
 
 
-def test_symmetry_script_prints_both_versions(capsys):
+def test_symmetry_script_prints_every_version(capsys):
     import importlib.util
 
     spec = importlib.util.spec_from_file_location(
@@ -192,6 +233,7 @@ def test_symmetry_script_prints_both_versions(capsys):
     assert script.main(["--city-indices", "0", *settings]) == 0
     rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
             for line in capsys.readouterr().out.splitlines()[2:]}
-    assert set(rows) == {"1", "2"} and rows["1"][0] == rows["2"][0]     # same buildings
-    assert rows["1"][1] == rows["2"][1] != "0.0%"                       # same symmetric footprints
-    assert rows["1"][2] == rows["1"][1] and rows["2"][2] == "0.0%"      # identical roofs: all in v1, none in v2
+    assert set(rows) == {"1", "2", "3"} and rows["1"][0] == rows["2"][0] == rows["3"][0]   # same buildings
+    assert rows["1"][1] == rows["2"][1] == rows["3"][1] != "0.0%"       # same symmetric footprints
+    # identical roofs: all in v1, none in v2 or v3
+    assert rows["1"][2] == rows["1"][1] and rows["2"][2] == rows["3"][2] == "0.0%"

@@ -1,5 +1,5 @@
-"""Buildings and trees of a SynthCity city: their records, the symmetry-breaking cues of dataset version 2,
-and their meshes.
+"""Buildings and trees of a SynthCity city: their records, the symmetry-breaking cues of dataset versions 2
+and 3, and their meshes.
 
 A building is an extruded footprint (``outline``, covered by convex ``rects``) with its colours; a tree a
 crown on a trunk. Dataset version 2 adds to every building, from a generator of its own (so the layout, the
@@ -10,11 +10,21 @@ centre, towards one corner, and casts its shadow on the roof (and the ground) fr
 has a door with a paved doorstep on the ground in front of it. The satellite sees the trim colours, the
 roof structure, its shadow and the doorstep; the queries see the façade colours, the trim from above, the
 roof structure and the door. ``gageo.synthcity.city`` lays them out.
+
+Version 3 keeps the colour link between the views that version 2 loses. In version 1 (and in real
+cities) a roof's colour goes with its façades' (``gageo.synthcity.city``), and that is what lets a network
+find the queried building in the satellite tile; version 2's four hues per building put three of the four
+façades in other hues than the roof, so the query's colour points to the wrong roofs (``docs/synthcity.md``
+measures it). Version 3 marks **one** side instead: its façades take an accent colour (the building's
+hue turned half round, saturated) and a wide band along the roof edge above it takes the same accent, wide
+enough to see at the laptop's 112 px tiles; the other sides keep the building's own façade colour. The
+roof structure, its shadow, the door and the doorstep are drawn as in version 2.
 """
 
 from __future__ import annotations
 
 import colorsys
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -35,7 +45,7 @@ class Building:
     window_rgb: np.ndarray
     window_style: int
     shape: str
-    cues: BuildingCues | None = None   # dataset version 2 only
+    cues: BuildingCues | None = None   # dataset versions 2 and 3 only
 
     @property
     def centroid(self) -> np.ndarray:
@@ -54,7 +64,7 @@ class Building:
 
 @dataclass
 class BuildingCues:
-    """The symmetry-breaking cues of one building (dataset version 2), in world coordinates."""
+    """The symmetry-breaking cues of one building (dataset versions 2 and 3), in world coordinates."""
 
     side_rgb: np.ndarray        # [4,3] façade / trim colour of side k (side k faces local +x turned by k*90 deg)
     edge_side: np.ndarray       # [P] side of each outline edge (edge i runs from outline[i] to outline[i+1])
@@ -67,6 +77,9 @@ class BuildingCues:
     door_span: tuple[float, float]   # metres along that edge
     door_rgb: np.ndarray
     doorstep: np.ndarray        # [4,2] paved area in front of the door (painted into the ground raster)
+    # version 3: the one marked side (its façades and its roof band take the accent); None (version 2): every
+    # side has its own hue and a trim band
+    marked_side: int | None = None
 
 
 @dataclass
@@ -118,8 +131,16 @@ def _clip_convex(poly: np.ndarray, clip: np.ndarray) -> np.ndarray:
     return out
 
 
-def draw_cues(b: Building, rng: np.random.Generator, reach_xy: np.ndarray) -> BuildingCues:
-    """The symmetry-breaking cues of ``b`` (module docstring); ``reach_xy``: shadow offset per metre of height."""
+# version 3: the marked side's roof band is this share of the footprint's thinnest piece (about 2-3 px of a
+# 10 px building at the laptop's 112 px crops), at least the version-2 trim's 1.2 m
+MARKED_BAND_SHARE = 0.22
+
+
+def draw_cues(b: Building, rng: np.random.Generator, reach_xy: np.ndarray, version: int = 2) -> BuildingCues:
+    """The symmetry-breaking cues of ``b`` for dataset ``version`` 2 or 3 (module docstring); ``reach_xy``:
+    shadow offset per metre of height. Version 2's draws are those it always made, in the same order."""
+    if version == 3:
+        return _draw_marked_side_cues(b, rng, reach_xy)
     outline = b.outline
     edge = np.roll(outline, -1, axis=0) - outline
     length = np.linalg.norm(edge, axis=1)
@@ -160,6 +181,19 @@ def draw_cues(b: Building, rng: np.random.Generator, reach_xy: np.ndarray) -> Bu
                         door_edge, (s0, s0 + width), np.array([0.3, 0.18, 0.1], np.float32), doorstep)
 
 
+def _draw_marked_side_cues(b: Building, rng: np.random.Generator, reach_xy: np.ndarray) -> BuildingCues:
+    """Version 3: version 2's cues with one marked side in place of four hues (module docstring)."""
+    marked = int(rng.integers(0, 4))
+    h, sat, val = colorsys.rgb_to_hsv(*(float(c) for c in b.facade_rgb))
+    accent = rgb_from_hsv(h + 0.5 + rng.normal(0, 0.02), max(sat, 0.65), min(max(val, 0.55), 0.9))
+    cues = draw_cues(b, rng, reach_xy, version=2)   # roof structure, shadow and door as version 2 draws them
+    side_rgb = np.tile(np.asarray(b.facade_rgb, np.float32), (4, 1))
+    side_rgb[marked] = accent
+    thinnest = min(float(min(np.linalg.norm(r[1] - r[0]), np.linalg.norm(r[3] - r[0]))) for r in b.rects)
+    band = min(max(1.2, MARKED_BAND_SHARE * thinnest), 0.3 * thinnest)
+    return dataclasses.replace(cues, side_rgb=side_rgb, trim_m=float(band), marked_side=marked)
+
+
 def _flat_mesh(polys: list[np.ndarray], z: float, rgb: list[np.ndarray], bid: int) -> Mesh:
     """Horizontal convex polygons at height ``z`` (fans, normal up), one colour each."""
     tris, cols = [], []
@@ -179,15 +213,17 @@ def _flat_mesh(polys: list[np.ndarray], z: float, rgb: list[np.ndarray], bid: in
 
 
 def _cue_mesh(b: Building) -> Mesh:
-    """Trim bands, roof structure, its shadow on the roof and the door of a version-2 building."""
+    """Trim bands, roof structure, its shadow on the roof and the door of a version-2 or -3 building (version
+    3: the band along the marked side's edges only)."""
     cues = b.cues
     p = b.outline
     inward = _inward_normals(p)
     prev = np.roll(inward, 1, axis=0)
     # mitred trim quads: on a rectilinear outline the inner corner of vertex i is p_i + t (n_(i-1) + n_i)
     inner = p + cues.trim_m * (prev + inward)
-    trims = [np.array([p[i], p[(i + 1) % len(p)], inner[(i + 1) % len(p)], inner[i]]) for i in range(len(p))]
-    trim_rgb = [cues.side_rgb[k] for k in cues.edge_side]
+    edges = [i for i in range(len(p)) if cues.marked_side is None or cues.edge_side[i] == cues.marked_side]
+    trims = [np.array([p[i], p[(i + 1) % len(p)], inner[(i + 1) % len(p)], inner[i]]) for i in edges]
+    trim_rgb = [cues.side_rgb[cues.edge_side[i]] for i in edges]
     shadow = _flat_mesh([cues.roof_shadow], b.height + _LIFT_M, [b.roof_rgb * SHADOW_FACTOR], b.id)
     trim = _flat_mesh(trims, b.height + 2 * _LIFT_M, trim_rgb, b.id)
     box = building_mesh(Building(b.id, cues.roof_box, [cues.roof_box], cues.roof_box_height, cues.roof_box_rgb,
@@ -209,7 +245,7 @@ def _cue_mesh(b: Building) -> Mesh:
 
 def building_mesh(b: Building) -> Mesh:
     """Walls (two triangles per outline edge, outward normals, facade coordinates) and a flat roof; with
-    cues (dataset version 2), the walls take their side's colour and the cue geometry is added."""
+    cues (dataset versions 2 and 3), the walls take their side's colour and the cue geometry is added."""
     p = b.outline
     q = np.roll(p, -1, axis=0)
     n = len(p)

@@ -12,7 +12,7 @@ colour, so a building is recognisable across views while neighbours can still lo
 open ground and sidewalks, never over a roof, so a building's satellite mask is its whole footprint.
 Buildings and trees cast shadows (from the city's sun) into the ground raster, which every view shares.
 
-Dataset version 2 adds cues that tell a building's sides apart in both views (``gageo.synthcity.buildings``).
+Dataset versions 2 and 3 add cues that tell a building's sides apart in both views (``gageo.synthcity.buildings``).
 """
 
 from __future__ import annotations
@@ -158,11 +158,12 @@ def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], cells: int) 
 
 
 def build_city(name: str, style: CityStyle, seed_seq: np.random.SeedSequence, size_m: float, gsd: float,
-               cue_seed: np.random.SeedSequence | None = None) -> City:
+               cue_seed: np.random.SeedSequence | None = None, cue_version: int = 2) -> City:
     """Generate one city (layout, ground raster, buildings, trees, mesh) deterministically.
 
-    ``cue_seed`` given (dataset version 2): every building also gets its ``BuildingCues``, drawn from a
-    generator of that seed alone, so that everything drawn without cues stays the same."""
+    ``cue_seed`` given (dataset versions 2 and 3, ``cue_version``): every building also gets its
+    ``BuildingCues``, drawn from a generator of that seed alone, so that everything drawn without cues stays
+    the same."""
     rng = np.random.default_rng(seed_seq)
     angle = float(rng.uniform(0.0, 90.0))
     centre = np.array([size_m / 2, size_m / 2])
@@ -311,7 +312,7 @@ def build_city(name: str, style: CityStyle, seed_seq: np.random.SeedSequence, si
         cue_rng = np.random.default_rng(cue_seed)
         doorsteps = np.zeros(ground_rgb.shape[:2], np.uint8)
         for b in buildings:
-            b.cues = draw_cues(b, cue_rng, reach_xy)
+            b.cues = draw_cues(b, cue_rng, reach_xy, cue_version)
             _fill_poly(doorsteps, b.cues.doorstep, 1, size_m, res)
         # on the ground: painted before the shadows, which darken the doorsteps like the rest of the ground
         ground_rgb[doorsteps > 0] = DOORSTEP_RGB

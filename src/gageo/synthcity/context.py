@@ -65,9 +65,11 @@ def city_context(settings: SynthCitySettings, index: int) -> CityContext:
     gsd = settings.gsd
     n_px = int(round(settings.city_side_m(seen) / gsd))
     size_m = n_px * gsd
-    # version 2's cues come from a stream of their own (key 5: the others use 0..3), the rest is version 1's
+    # the cues of versions 2 and 3 come from a stream of their own (key 5: the others use 0..3), the rest is
+    # version 1's
     cue_seed = np.random.SeedSequence([settings.seed, index, 5]) if settings.version >= 2 else None
-    city = build_city(name, STYLES[style], np.random.SeedSequence([settings.seed, index, 0]), size_m, gsd, cue_seed)
+    city = build_city(name, STYLES[style], np.random.SeedSequence([settings.seed, index, 0]), size_m, gsd, cue_seed,
+                      cue_version=settings.version)
     sat_cam = OrthoSatellite((0.0, size_m), gsd, n_px)
     sat = render_satellite(sat_cam, city.mesh, city.ground.rgb, city.light)
     footprint = _footprint_counts(city, sat_cam)

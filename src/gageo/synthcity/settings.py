@@ -8,7 +8,10 @@ preset (518 / 518 / 1280) is ``SynthCitySettings.paper_like()``. World units are
 dataset version (``DATASET_VERSIONS``): 1 is the original city, written bit for bit as before (its
 fingerprint and manifest do not mention the version); 2 adds the symmetry-breaking cues of
 ``gageo.synthcity.city`` (a colour per façade side, a roof trim, an off-centre roof structure with its
-shadow, a door with its doorstep) to the same layout, so that a building's heading shows in both views.
+shadow, a door with its doorstep) to the same layout, so that a building's heading shows in both views;
+3 marks one side instead of giving each its own hue (an accent on its façades and a wide band on the roof
+edge above it, with version 2's roof structure, shadow and door), so that the roof keeps its façades'
+colour, as in version 1.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ GENERATOR_VERSION = "synthcity-6"
 
 _NOT_IN_FINGERPRINT = ("workers",)
 # Dataset versions this code writes and reads; what each adds is in the module docstring.
-DATASET_VERSIONS = (1, 2)
+DATASET_VERSIONS = (1, 2, 3)
 # Added after synthcity-6: left out of the fingerprint and the manifest at their default, so that every
 # dataset written before keeps its fingerprint and its manifest's bytes.
 _RECORDED_UNLESS_DEFAULT = {"geotiff": False, "version": 1, "unseen_city_size_m": 0.0}
@@ -36,7 +39,8 @@ RAW_TO_CROP = 2.5   # default raw-tile / crop side ratio (the paper: 1280 / 518 
 class SynthCitySettings:
     """What to generate. All lengths in metres, angles in degrees, image sizes in pixels (square)."""
 
-    # dataset version (DATASET_VERSIONS): 1 = the original city, 2 = with symmetry-breaking cues
+    # dataset version (DATASET_VERSIONS): 1 = the original city, 2 = with symmetry-breaking cues (a hue per
+    # side), 3 = with one marked side (the roof keeps its façades' colour)
     version: int = 1
     seed: int = 0
     # cities: `cities` seen cities feed train / val / test, `unseen_cities` other cities feed unseen_test

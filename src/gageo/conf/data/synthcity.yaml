@@ -1,5 +1,5 @@
 # SynthCity (embedded default): generated on first use into ${paths.data_dir}/synthcity (dataset version 1)
-# or ${paths.data_dir}/synthcity_v2 (version 2) in the CMA-Loc layout and reused afterwards (settings
+# or ${paths.data_dir}/synthcity_v<N> (version N) in the CMA-Loc layout and reused afterwards (settings
 # fingerprint). Same reader as real CMA-Loc.
 _target_: gageo.data.datamodule.GeoLocDataModule
 root: ${gageo_synthcity_dir:${paths.data_dir},${oc.select:data.synthcity.version,1}}
@@ -42,8 +42,10 @@ triplet_root: null
 synthcity:
   # dataset version: 1 = the original city (bit for bit as before) | 2 = with symmetry-breaking cues (a colour
   # per facade side with a roof trim to match, an off-centre roof structure and its shadow, a door and its
-  # doorstep), so that a building's heading shows in both views (docs/synthcity.md). A folder of the other
-  # version is refused, never replaced: each version has its own default root
+  # doorstep), so that a building's heading shows in both views (docs/synthcity.md) | 3 = version 2's cues
+  # with one marked side (an accent on its facades and a wide roof band) in place of a hue per side, so that
+  # the roof keeps its facades' colour. A folder of another version is refused, never replaced: each version
+  # has its own default root
   version: 1
   seed: 0
   query_size: ${data.image_size}
