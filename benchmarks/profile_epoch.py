@@ -9,7 +9,8 @@ of the training batches, of the validation loop, and of everything else (checkpo
 plot, the loop's own hooks), each as a share of the epoch. With ``--profile`` the validation loop of the last
 epoch runs under ``cProfile`` and the functions with the most cumulative time are listed (gageo's own
 first), so the share can be traced to its code. Data: ``--data`` (a SynthCity folder), else the config's
-folder, generated first when missing, as the train job does. Output goes to a temporary run folder.
+folder, generated first when missing, as the train job does. The run's folder (checkpoints, logs, and the
+smoke run's tiny data) is a temporary one, removed at the end, or ``--output DIR``, kept.
 
     python benchmarks/profile_epoch.py [--epochs 2] [--train-batches 50] [--profile] [-- data.synthcity.version=2 ...]
     python benchmarks/profile_epoch.py --smoke        # tiny data from tests/helpers, seconds (the tests)
@@ -21,6 +22,7 @@ import argparse
 import cProfile
 import io
 import pstats
+import shutil
 import sys
 import tempfile
 import time
@@ -76,14 +78,27 @@ def _timing_callback(profile_last: bool, epochs: int):
 
 
 def run(epochs: int, train_batches: int, profile: bool, data: Path | None, overrides: list[str],
-        smoke: bool, threads: int) -> list[dict[str, float]]:
+        smoke: bool, threads: int, output: Path | None = None) -> list[dict[str, float]]:
+    """The per-epoch timings; the run's folder is ``output`` (kept) or a temporary one (removed, even on error:
+    a smoke run leaves about 60 MB of checkpoints and data)."""
+    if output is not None:
+        output.mkdir(parents=True, exist_ok=True)
+        return _run_in(output, epochs, train_batches, profile, data, overrides, smoke, threads)
+    out = Path(tempfile.mkdtemp(prefix="gageo_profile_epoch_"))
+    try:
+        return _run_in(out, epochs, train_batches, profile, data, overrides, smoke, threads)
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def _run_in(out: Path, epochs: int, train_batches: int, profile: bool, data: Path | None, overrides: list[str],
+            smoke: bool, threads: int) -> list[dict[str, float]]:
     import torch
 
     from gageo.config import compose_config
     from gageo.engine.run import train
 
     torch.set_num_threads(threads)
-    out = Path(tempfile.mkdtemp(prefix="gageo_profile_epoch_"))
     extra = [f"trainer.max_epochs={epochs}", f"trainer.limit_train_batches={train_batches}", "test=false",
              "logger=csv"]
     if smoke:
@@ -113,12 +128,15 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=None, help="an existing SynthCity folder (default: the config's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--smoke", action="store_true", help="tiny data, 1 epoch of 2 batches (seconds)")
+    parser.add_argument("--output", type=Path, default=None,
+                        help="keep the run's folder here (default: a temporary folder, removed at the end)")
     parser.add_argument("overrides", nargs="*", help="train config overrides (after --)")
     args = parser.parse_args()
     if args.smoke:
         args.epochs, args.train_batches = 1, 2
     print_header(args.threads)
-    rows = run(args.epochs, args.train_batches, args.profile, args.data, args.overrides, args.smoke, args.threads)
+    rows = run(args.epochs, args.train_batches, args.profile, args.data, args.overrides, args.smoke, args.threads,
+               args.output)
     print(f"{'epoch':>5} {'train s':>8} {'val s':>7} {'other s':>8} {'epoch s':>8}   train / val / other %")
     for r in rows:
         e = r["epoch_s"]

@@ -22,8 +22,8 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 GROUPS = ["matmul", "attention", "norm", "activation", "copy-cast", "other", "total"]
 
 
-def _run(script: str, *args: str, out: Path) -> str:
-    env = {**os.environ, "GAGEO_BENCHMARK_DIR": str(out), "OMP_NUM_THREADS": "1"}
+def _run(script: str, *args: str, out: Path, env: dict[str, str] | None = None) -> str:
+    env = {**os.environ, "GAGEO_BENCHMARK_DIR": str(out), "OMP_NUM_THREADS": "1", **(env or {})}
     proc = subprocess.run([sys.executable, str(BENCH / script), *args], env=env, capture_output=True, text=True,
                           timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
@@ -288,7 +288,10 @@ def test_profile_train_step_times_make_trains_loader(tmp_path):
 
 
 def test_profile_epoch_splits_the_epoch_into_training_and_validation(tmp_path):
-    out = _run("profile_epoch.py", "--smoke", "--threads", "1", "--profile", out=tmp_path)
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    out = _run("profile_epoch.py", "--smoke", "--threads", "1", "--profile", out=tmp_path, env={"TMPDIR": str(scratch)})
+    assert not list(scratch.glob("gageo_profile_epoch_*"))   # its temporary run folder is removed
     lines = out.splitlines()
     row = lines[lines.index(next(line for line in lines if line.startswith("epoch  train s"))) + 1].split()
     train_s, val_s, other_s, epoch_s = (float(v) for v in row[1:5])
