@@ -145,6 +145,10 @@ def test_version_3_marks_one_side_and_keeps_the_facade_colour_on_the_others(citi
         accent = np.all(city.mesh.albedo[flat] == cues.side_rgb[cues.marked_side], axis=1)
         assert int(accent.sum()) == 2 * marked_edges   # two triangles per band quad
     assert marked_sides == {0, 1, 2, 3}
+    from gageo.synthcity.buildings import draw_cues
+
+    with pytest.raises(ValueError, match="dataset version 4 has no cues"):
+        draw_cues(city.buildings[0], np.random.default_rng(0), np.zeros(2), version=4)
     # the roof structure and the door are drawn as version 2 draws them (after the marked side)
     for two, three in zip(cities[2].city.buildings, city.buildings):
         assert two.cues.marked_side is None

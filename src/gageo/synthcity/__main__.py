@@ -2,8 +2,9 @@
 
 * ``generate`` (default): ``out=<folder>`` plus any ``SynthCitySettings`` field as ``key=value``
   (``cities=8 seed=0 query_size=518 ...``; ``paper=true`` starts from the paper-like sizes; ``version=2`` /
-  ``version=3`` the dataset versions with symmetry-breaking cues). Existing output with the same settings fingerprint is
-  reused unless ``force=true``; a folder of another dataset version is refused unless ``force=true``.
+  ``version=3`` the dataset versions with symmetry-breaking cues). Existing output with the same settings
+  fingerprint is reused unless ``force=true``; a folder of another dataset version is refused unless
+  ``force=true``.
 * ``preview``: ``out=<folder> split=test n=12 file=<png>`` writes a contact sheet (default
   ``<out>/preview_<split>.png``).
 * ``stats``: prints the manifest statistics of ``out``.

@@ -17,7 +17,7 @@ find the queried building in the satellite tile; version 2's four hues per build
 façades in other hues than the roof, so the query's colour points to the wrong roofs (``docs/synthcity.md``
 measures it). Version 3 marks **one** side instead: its façades take an accent colour (the building's
 hue turned half round, saturated) and a wide band along the roof edge above it takes the same accent, wide
-enough to see at the laptop's 112 px tiles; the other sides keep the building's own façade colour. The
+enough to see in the laptop's 112 px crops; the other sides keep the building's own façade colour. The
 roof structure, its shadow, the door and the doorstep are drawn as in version 2.
 """
 
@@ -131,14 +131,17 @@ def _clip_convex(poly: np.ndarray, clip: np.ndarray) -> np.ndarray:
     return out
 
 
-# version 3: the marked side's roof band is this share of the footprint's thinnest piece (about 2-3 px of a
-# 10 px building at the laptop's 112 px crops), at least the version-2 trim's 1.2 m
+# version 3: the marked side's roof band is this share of the footprint's thinnest piece (about 5 px of a
+# 25 px building in the laptop's crops, which are cut from the raw tile at full resolution), at least the
+# version-2 trim's 1.2 m
 MARKED_BAND_SHARE = 0.22
 
 
 def draw_cues(b: Building, rng: np.random.Generator, reach_xy: np.ndarray, version: int = 2) -> BuildingCues:
     """The symmetry-breaking cues of ``b`` for dataset ``version`` 2 or 3 (module docstring); ``reach_xy``:
     shadow offset per metre of height. Version 2's draws are those it always made, in the same order."""
+    if version not in (2, 3):
+        raise ValueError(f"dataset version {version} has no cues (versions 2 and 3 have)")
     if version == 3:
         return _draw_marked_side_cues(b, rng, reach_xy)
     outline = b.outline
