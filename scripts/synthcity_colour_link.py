@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 def main(argv: list[str] | None = None) -> int:
     from gageo.synthcity.colour_link import BLOCK_PX, colour_link_samples, summarize
+    from gageo.synthcity.manifest import MANIFEST, manifest_version
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", nargs="+", type=Path, help="generated folders (with json/ and urban/)")
@@ -30,8 +31,8 @@ def main(argv: list[str] | None = None) -> int:
           "tile blocks nearer than the target (median) | (mean) |")
     print("|---|---:|---|---:|---:|---:|---:|")
     for folder in args.folders:
-        manifest = folder / "synthcity.json"
-        version = json.loads(manifest.read_text()).get("version", 1) if manifest.is_file() else "-"
+        manifest = folder / MANIFEST   # a CMA-Loc folder has none
+        version = manifest_version(json.loads(manifest.read_text()), manifest) if manifest.is_file() else "-"
         for setup, row in summarize(list(colour_link_samples(folder, args.split, args.block))).items():
             print(f"| {folder} | {version} | {setup} | {row['records']} | {row['distance_median']:.3f} | "
                   f"{row['nearer_share_median']:.3f} | {row['nearer_share_mean']:.3f} |")
